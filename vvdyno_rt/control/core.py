@@ -1,0 +1,119 @@
+"""Controller: the virtual-vehicle dyno controller of DSCC2014-6290, one step per loop tick.
+
+Pure and deterministic: no I/O, no clock, no globals; the same inputs give the same outputs.
+    step(w [rad/s], T_meas [N*m, raw from the cell], dP [Pa]) -> U (normalized displacement command)
+Intermediate signals (t_veh_hat, w_v, t_ff, u_ff, u_fb, flags) stay readable for telemetry.
+"""
+
+from __future__ import annotations
+
+import math
+
+from ..config import Config
+from .design import FeedbackDesign, synthesize
+from .feedback import Feedback
+from .feedforward import Feedforward
+from .observer import TorqueObserver
+from .vehicle import VirtualVehicle
+
+FLAG_SAT_HIGH = 1
+FLAG_SAT_LOW = 2
+FLAG_RATE_LIMITED = 4
+FLAG_NONFINITE = 8
+
+
+def actuator_params(cfg: Config) -> tuple[float, float, float]:
+    """(K [N*m per U], a [rad/s], b [N*m*s/rad]) the feedforward inverts."""
+    ff = cfg.controller.feedforward
+    j = cfg.rig.j_shaft_kgm2
+    if ff.k_source == "rig":
+        return cfg.rig.k_nm_per_u, cfg.rig.a_rad_s, cfg.rig.damping_nms_per_rad
+    m = cfg.controller.feedback.model
+    a, bj = (m.p1, m.p2) if m.p1 >= m.p2 else (m.p2, m.p1)
+    return m.k * j / a, a, bj * j
+
+
+class Controller:
+    def __init__(self, cfg: Config, design: FeedbackDesign | None = None):
+        c = cfg.controller
+        self.dt = dt = cfg.loop.dt_s
+        self.design = design or synthesize(cfg)
+        if not self.design.checks["discrete"]["stable"]:
+            raise ValueError("feedback design gives an unstable discrete closed loop")
+        self.observer = TorqueObserver(cfg.rig.j_trans_kgm2, c.observer.pole_rad_s, dt, c.observer.order)
+        self.vehicle = VirtualVehicle(cfg.vehicle, dt)
+        k, a, b = actuator_params(cfg)
+        self.k_nm_per_u, self.a_rad_s, self.b_damping = k, a, b
+        self.ff = Feedforward(
+            j_shaft=cfg.rig.j_shaft_kgm2,
+            j_veh=cfg.vehicle.j_veh_kgm2,
+            k_nm_per_u=k,
+            a_rad_s=a,
+            damping=b,
+            lambda_rad_s=c.feedforward.lambda_rad_s,
+            dt=dt,
+            dp_nominal_pa=cfg.rig.dp_nominal_pa,
+            damping_compensation=c.feedforward.damping_compensation,
+            pressure_compensation=c.feedforward.pressure_compensation,
+            enabled=c.feedforward.enabled,
+        )
+        self.fb = Feedback(self.design, anti_windup=c.feedback.anti_windup)
+        self.prediction_s = c.feedforward.prediction_s if c.observer.order == 3 else 0.0
+        lim = c.limits
+        self.u_min, self.u_max, self.safe_u = lim.u_min, lim.u_max, lim.safe_u
+        self.du_max = lim.u_rate_per_s * dt if lim.u_rate_per_s else math.inf
+        self.t_sign = float(c.sensors.torque_sign)
+        self.t_offset = c.sensors.torque_offset_nm
+        # telemetry
+        self.t_veh_hat = self.w_v = self.t_ff = self.u_ff = self.u_fb = 0.0
+        self.u = self.safe_u
+        self.flags = 0
+
+    def reset(self, w: float, t_meas_raw: float, dp_pa: float, u_now: float | None = None) -> None:
+        """Bumpless start: w_v = w, observer at (w, T_meas), feedforward filter at its steady state."""
+        t_meas = self.t_sign * t_meas_raw - self.t_offset
+        self.observer.reset(w, t_meas)
+        self.vehicle.reset(w)
+        self.ff.reset(t_meas, self.vehicle.road.torque(w), w, dp_pa)
+        self.fb.reset(w)
+        self.t_veh_hat, self.w_v = t_meas, w
+        self.u = self.safe_u if u_now is None else u_now
+        self.flags = 0
+
+    def step(self, w: float, t_meas_raw: float, dp_pa: float) -> float:
+        if not (math.isfinite(w) and math.isfinite(t_meas_raw) and math.isfinite(dp_pa)):
+            self.flags = FLAG_NONFINITE
+            self.u = self.safe_u
+            return self.u
+        t_meas = self.t_sign * t_meas_raw - self.t_offset
+        obs = self.observer
+        t_hat = obs.step(t_meas, w)
+        w_v = self.vehicle.step(t_hat)
+        t_use = t_hat + self.prediction_s * obs.t_rate if self.prediction_s else t_hat
+        u_ff = self.ff.step(t_use, self.vehicle.road.torque(w_v), w_v, dp_pa)
+        fb = self.fb
+        u_fb = fb.step(w_v - w, w)
+        u = u_ff + u_fb
+        flags = 0
+        if u > self.u_max:
+            u = self.u_max
+            flags = FLAG_SAT_HIGH
+            fb.saturated(1.0)
+        elif u < self.u_min:
+            u = self.u_min
+            flags = FLAG_SAT_LOW
+            fb.saturated(-1.0)
+        du = u - self.u
+        if du > self.du_max:
+            u = self.u + self.du_max
+            flags |= FLAG_RATE_LIMITED
+        elif du < -self.du_max:
+            u = self.u - self.du_max
+            flags |= FLAG_RATE_LIMITED
+        if not math.isfinite(u):
+            u = self.safe_u
+            flags |= FLAG_NONFINITE
+        self.t_veh_hat, self.w_v, self.t_ff, self.u_ff, self.u_fb = t_hat, w_v, self.ff.t_ff, u_ff, u_fb
+        self.u = u
+        self.flags = flags
+        return u

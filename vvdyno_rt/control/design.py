@@ -1,0 +1,248 @@
+"""Feedback synthesis by affine (Youla) parameterization, discretization and the closed-loop checks.
+
+For a stable second-order model M(s) = k / (s^2 + d1 s + d0) and the target
+T0(s) = wn^2 / (s^2 + 2 zeta wn s + wn^2):
+    Q = T0 / M,   C = Q / (1 - Q M) = T0 / (M (1 - T0)) = (wn^2 / k) (s^2 + d1 s + d0) / (s (s + 2 zeta wn))
+a PID with a filtered D term. Realised as  C = g [1 + ki / s + kf / (s + c)],  c = 2 zeta wn,
+g = wn^2 / k (or the override), ki = d0 / c, kf = d1 - c - d0 / c; discretized by Tustin with pre-warp.
+
+Structures (DESIGN §2):
+  series: M = the open-loop model P (eq. 12 / eq. 10), U = U_ff + C (w_v - w).
+  paper:  M = Gp of eq. 11 (inner P loop Kp around the open-loop model), r = C (w_v - w),
+          U = U_ff + Kp (r - w). As seen by the open-loop plant the controller is Kp (1 + C).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+from scipy import signal
+
+from ..config import Config
+
+
+class DesignError(Exception):
+    """The design is unusable (unstable discrete loop, ...)."""
+
+
+@dataclass
+class Tf:
+    """A continuous or discrete transfer function num/den (descending powers)."""
+
+    num: list[float]
+    den: list[float]
+    dt: float | None = None  # None: continuous
+
+    def __call__(self, x: complex | np.ndarray) -> complex | np.ndarray:
+        return np.polyval(self.num, x) / np.polyval(self.den, x)
+
+    def freq(self, w: np.ndarray) -> np.ndarray:
+        x = np.exp(1j * w * self.dt) if self.dt else 1j * w
+        return self(x)
+
+    def __mul__(self, other: Tf) -> Tf:
+        return Tf(list(np.polymul(self.num, other.num)), list(np.polymul(self.den, other.den)), self.dt or other.dt)
+
+    def __add__(self, other: Tf) -> Tf:
+        num = np.polyadd(np.polymul(self.num, other.den), np.polymul(other.num, self.den))
+        return Tf(list(num), list(np.polymul(self.den, other.den)), self.dt or other.dt)
+
+    def feedback(self) -> Tf:
+        """L / (1 + L)."""
+        return Tf(list(self.num), list(np.polyadd(self.den, self.num)), self.dt)
+
+    def poles(self) -> np.ndarray:
+        return np.roots(self.den)
+
+    def as_dict(self) -> dict:
+        return {"num": [float(x) for x in self.num], "den": [float(x) for x in self.den], "dt": self.dt}
+
+
+def tf_str(t: Tf, var: str = "s") -> str:
+    def poly(c: list[float]) -> str:
+        c = [float(x) for x in c]
+        n = len(c) - 1
+        terms = []
+        for i, a in enumerate(c):
+            p = n - i
+            if abs(a) < 1e-12:
+                continue
+            mag = f"{abs(a):.6g}"
+            if p == 0:
+                t_ = mag
+            else:
+                v = var if p == 1 else f"{var}^{p}"
+                t_ = v if abs(abs(a) - 1) < 1e-12 else f"{mag} {v}"
+            terms.append(("- " if a < 0 else "+ ") + t_)
+        s = " ".join(terms) or "0"
+        return s[2:] if s.startswith("+ ") else "-" + s[2:] if s.startswith("- ") else s
+
+    return f"({poly(t.num)}) / ({poly(t.den)})"
+
+
+def zoh_tf(t: Tf, dt: float) -> Tf:
+    num, den, _ = signal.cont2discrete((t.num, t.den), dt, method="zoh")
+    num = np.atleast_2d(num)[0]
+    num = np.trim_zeros(num, "f") if np.any(num) else num
+    return Tf(list(num), list(den), dt)
+
+
+def tustin_tf(t: Tf, dt: float, prewarp: float | None) -> Tf:
+    fs = 1.0 / dt
+    if prewarp:
+        fs = prewarp / (2.0 * math.tan(prewarp * dt / 2.0))
+    num, den = signal.bilinear(t.num, t.den, fs=fs)
+    return Tf(list(num), list(den), dt)
+
+
+@dataclass
+class FeedbackDesign:
+    structure: str
+    model: Tf  # M(s): what C is designed around (P or Gp)
+    plant_ol: Tf  # the open-loop model P(s), U -> w
+    target: Tf  # T0(s)
+    c: Tf  # C(s)
+    gain: float  # g actually used
+    gain_synthesized: float  # wn^2 / k
+    ki: float
+    kf: float
+    pole_c: float
+    kp_inner: float  # paper structure only (0 for series)
+    dt: float
+    prewarp: float
+    k_tustin: float  # the s -> k_tustin (z-1)/(z+1) factor
+    c_discrete: Tf = field(default=None)  # type: ignore[assignment]
+    checks: dict = field(default_factory=dict)
+
+    def summary(self) -> dict:
+        d = {
+            "structure": self.structure,
+            "model": {**self.model.as_dict(), "text": tf_str(self.model)},
+            "plant_open_loop": {**self.plant_ol.as_dict(), "text": tf_str(self.plant_ol)},
+            "target_T0": {**self.target.as_dict(), "text": tf_str(self.target)},
+            "C": {
+                **self.c.as_dict(),
+                "text": f"{self.gain:.6g} * " + tf_str(Tf([x / self.gain for x in self.c.num], self.c.den)),
+                "gain": self.gain,
+                "gain_synthesized": self.gain_synthesized,
+                "pid_form": {"g": self.gain, "ki": self.ki, "kf": self.kf, "filter_pole_rad_s": self.pole_c},
+            },
+            "C_discrete": {**self.c_discrete.as_dict(), "method": "tustin", "prewarp_rad_s": self.prewarp},
+            "kp_inner": self.kp_inner,
+            "checks": self.checks,
+        }
+        return d
+
+
+def synthesize(cfg: Config, *, delay_samples: int = 1) -> FeedbackDesign:
+    fb = cfg.controller.feedback
+    dt = cfg.loop.dt_s
+    wn, zeta = fb.omega_n_rad_s, fb.zeta
+    m = fb.model
+    plant_ol = Tf([m.k], [1.0, m.p1 + m.p2, m.p1 * m.p2])
+    if fb.structure == "series":
+        k, d1, d0 = m.k, m.p1 + m.p2, m.p1 * m.p2
+        kp_inner = 0.0
+    else:
+        k = fb.inner_model_num
+        d1, d0 = fb.inner_model_den
+        kp_inner = fb.kp_inner
+    model = Tf([k], [1.0, d1, d0])
+    c_pole = 2.0 * zeta * wn
+    g_syn = wn * wn / k
+    g = fb.gain_override if fb.gain_override is not None else g_syn
+    ki = d0 / c_pole
+    kf = d1 - c_pole - d0 / c_pole
+    c_tf = Tf([g, g * d1, g * d0], [1.0, c_pole, 0.0])
+    target = Tf([wn * wn], [1.0, c_pole, wn * wn])
+    prewarp = fb.prewarp_rad_s or wn
+    k_t = prewarp / math.tan(prewarp * dt / 2.0)
+    des = FeedbackDesign(
+        structure=fb.structure, model=model, plant_ol=plant_ol, target=target, c=c_tf, gain=g,
+        gain_synthesized=g_syn, ki=ki, kf=kf, pole_c=c_pole, kp_inner=kp_inner, dt=dt, prewarp=prewarp, k_tustin=k_t,
+    )
+    des.c_discrete = tustin_tf(c_tf, dt, prewarp)
+    des.checks = closed_loop_checks(des, delay_samples=delay_samples)
+    return des
+
+
+def effective_controller(des: FeedbackDesign, c: Tf) -> Tf:
+    """The controller as seen by the open-loop plant (from -w to U)."""
+    if des.structure == "series":
+        return c
+    one = Tf([1.0], [1.0], c.dt)
+    return Tf([des.kp_inner], [1.0], c.dt) * (one + c)
+
+
+def closed_loop_checks(des: FeedbackDesign, *, delay_samples: int = 1) -> dict:
+    freqs = np.array([0.1, 0.5, 1.0, 2.0, 5.0, 10.0, 20.0, 50.0])
+    # continuous: C M / (1 + C M) against T0 (exact by construction when the gain is not overridden)
+    cm = des.c * des.model
+    t_cl = cm.feedback()
+    err = np.abs(t_cl.freq(freqs) - des.target.freq(freqs)) / np.abs(des.target.freq(freqs))
+    # discrete C against continuous C below 100 rad/s
+    fgrid = np.logspace(-1, 2, 60)
+    c_err = np.abs(des.c_discrete.freq(fgrid) - des.c.freq(fgrid)) / np.abs(des.c.freq(fgrid))
+    # continuous margins of the loop the open-loop plant sees
+    l_cont = effective_controller(des, des.c) * des.plant_ol
+    gm_c, pm_c, wc_c = margins(l_cont, None)
+    # discrete loop: ZOH plant, Tustin C, measurement delay
+    pd = zoh_tf(des.plant_ol, des.dt)
+    delay = Tf([1.0], [1.0] + [0.0] * delay_samples, des.dt)
+    l_disc = effective_controller(des, des.c_discrete) * pd * delay
+    char = np.polyadd(l_disc.den, l_disc.num)
+    poles = np.roots(char)
+    gm_d, pm_d, wc_d = margins(l_disc, des.dt)
+    return {
+        "closed_loop_vs_T0_max_rel_err": float(err.max()),
+        "closed_loop_vs_T0_at_rad_s": {f"{w:g}": float(e) for w, e in zip(freqs, err)},
+        "c_discrete_vs_continuous_max_rel_err_below_100_rad_s": float(c_err.max()),
+        "continuous": {"gain_margin_db": gm_c, "phase_margin_deg": pm_c, "crossover_rad_s": wc_c},
+        "discrete": {
+            "delay_samples": delay_samples,
+            "gain_margin_db": gm_d,
+            "phase_margin_deg": pm_d,
+            "crossover_rad_s": wc_d,
+            "closed_loop_poles": [[float(p.real), float(p.imag)] for p in poles],
+            "max_pole_radius": float(np.max(np.abs(poles))),
+            "stable": bool(np.all(np.abs(poles) < 1.0)),
+        },
+    }
+
+
+def margins(loop: Tf, dt: float | None) -> tuple[float | None, float | None, float | None]:
+    """Gain margin [dB], phase margin [deg], gain-crossover [rad/s] from a dense frequency sweep."""
+    wmax = math.pi / dt * 0.999 if dt else 1e5
+    w = np.logspace(-3, math.log10(wmax), 20000)
+    L = loop.freq(w)
+    mag = np.abs(L)
+    ph = np.unwrap(np.angle(L))
+    pm = wc = gm = None
+    idx = np.where((mag[:-1] >= 1.0) & (mag[1:] < 1.0))[0]
+    if idx.size:
+        i = idx[0]
+        wc = float(w[i])
+        pm = float(180.0 + math.degrees(ph[i]))
+        pm = (pm + 180.0) % 360.0 - 180.0
+    # phase crossover: phase passes -180 deg (mod 360)
+    shifted = (ph + math.pi) / (2 * math.pi)
+    cross = np.where(np.floor(shifted[:-1]) != np.floor(shifted[1:]))[0]
+    if cross.size:
+        gms = [-20 * math.log10(mag[i]) for i in cross if mag[i] > 0]
+        gm = float(min(gms)) if gms else None
+    return gm, pm, wc
+
+
+def design_report(cfg: Config) -> dict:
+    des = synthesize(cfg)
+    out = des.summary()
+    out["loop_rate_hz"] = cfg.loop.rate_hz
+    return out
+
+
+def as_plain(obj):  # noqa: ANN001 - json helper
+    if isinstance(obj, Tf):
+        return obj.as_dict()
+    return asdict(obj)

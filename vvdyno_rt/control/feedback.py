@@ -1,0 +1,63 @@
+"""The discrete feedback C(z) with anti-windup, in both structures of DESIGN §2.
+
+C(s) = g [1 + ki / s + kf / (s + c)], each term by Tustin with the design's pre-warp
+(s -> kt (z - 1) / (z + 1)), so the sum equals the Tustin image of C exactly.
+  series: u_fb = C (w_v - w)
+  paper:  r = C (w_v - w), u_fb = Kp (r - w); started bumpless with r = w.
+Anti-windup: conditional integration -- while U is saturated, the integrator does not move further
+into the saturation.
+"""
+
+from __future__ import annotations
+
+from .design import FeedbackDesign
+
+
+class Feedback:
+    __slots__ = ("g", "gki", "gkf", "kt", "fa", "fb", "paper", "kp", "anti_windup", "xi", "xf", "e1", "xi_prev", "r", "e")
+
+    def __init__(self, des: FeedbackDesign, anti_windup: bool = True):
+        self.g = des.gain
+        self.gki = des.gain * des.ki
+        self.gkf = des.gain * des.kf
+        kt = des.k_tustin
+        c = des.pole_c
+        self.kt = kt
+        self.fa = (kt - c) / (kt + c)
+        self.fb = 1.0 / (kt + c)
+        self.paper = des.structure == "paper"
+        self.kp = des.kp_inner
+        self.anti_windup = anti_windup
+        self.xi = 0.0
+        self.xf = 0.0
+        self.e1 = 0.0
+        self.xi_prev = 0.0
+        self.r = 0.0
+        self.e = 0.0
+
+    def reset(self, w: float) -> None:
+        self.xf = 0.0
+        self.e1 = 0.0
+        self.e = 0.0
+        # paper structure: C's integrator holds r = w, so the inner P term starts at zero
+        self.xi = (w / self.gki) if (self.paper and self.gki) else 0.0
+        self.xi_prev = self.xi
+        self.r = w if self.paper else 0.0
+
+    def step(self, e: float, w: float) -> float:
+        s = e + self.e1
+        self.xi_prev = self.xi
+        self.xi = self.xi + s / self.kt
+        self.xf = self.fa * self.xf + self.fb * s
+        self.e1 = e
+        self.e = e
+        out = self.g * e + self.gki * self.xi + self.gkf * self.xf
+        if self.paper:
+            self.r = out
+            return self.kp * (out - w)
+        return out
+
+    def saturated(self, direction: float) -> None:
+        """Called when U was clamped: direction > 0 at the upper limit, < 0 at the lower one."""
+        if self.anti_windup and direction * self.e > 0.0:
+            self.xi = self.xi_prev

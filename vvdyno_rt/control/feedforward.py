@@ -1,0 +1,91 @@
+"""Feedforward torque (paper eq. 15) and causal actuator inversion (eq. 16).
+
+    T_ff  = -(J_shaft / J_veh) T_drag(w_v) - ((J_veh - J_shaft) / J_veh) T̂_veh
+    D_cmd = (T_ff [+ b w_v]) / K [* dP_nom / dP_meas]          damping / pressure compensation switchable
+    U_ff  = lambda / (s + lambda) * (s + a) / a * D_cmd        Tustin, plain floats
+"""
+
+from __future__ import annotations
+
+
+class ActuatorInversion:
+    """F(s) = (lambda/a) (s + a) / (s + lambda), DC gain 1, discretized by Tustin."""
+
+    __slots__ = ("b0", "b1", "a1", "x1", "y1")
+
+    def __init__(self, a: float, lam: float, dt: float):
+        kt = 2.0 / dt
+        g = lam / a
+        den = kt + lam
+        self.b0 = g * (kt + a) / den
+        self.b1 = g * (a - kt) / den
+        self.a1 = (lam - kt) / den
+        self.x1 = 0.0
+        self.y1 = 0.0
+
+    def reset(self, d: float) -> None:
+        self.x1 = d
+        self.y1 = d
+
+    def step(self, x: float) -> float:
+        y = self.b0 * x + self.b1 * self.x1 - self.a1 * self.y1
+        self.x1 = x
+        self.y1 = y
+        return y
+
+
+class Feedforward:
+    __slots__ = ("c_drag", "c_veh", "k", "b", "dp_nom", "pressure_comp", "enabled", "inv", "t_ff", "d_cmd")
+
+    def __init__(
+        self,
+        *,
+        j_shaft: float,
+        j_veh: float,
+        k_nm_per_u: float,
+        a_rad_s: float,
+        damping: float,
+        lambda_rad_s: float,
+        dt: float,
+        dp_nominal_pa: float,
+        damping_compensation: bool,
+        pressure_compensation: bool,
+        enabled: bool = True,
+    ):
+        self.c_drag = j_shaft / j_veh
+        self.c_veh = (j_veh - j_shaft) / j_veh
+        self.k = k_nm_per_u
+        self.b = damping if damping_compensation else 0.0
+        self.dp_nom = dp_nominal_pa
+        self.pressure_comp = pressure_compensation
+        self.enabled = enabled
+        self.inv = ActuatorInversion(a_rad_s, lambda_rad_s, dt)
+        self.t_ff = 0.0
+        self.d_cmd = 0.0
+
+    def torque(self, t_veh_hat: float, t_drag_wv: float) -> float:
+        return -self.c_drag * t_drag_wv - self.c_veh * t_veh_hat
+
+    def displacement(self, t_ff: float, w_v: float, dp_pa: float) -> float:
+        k = self.k
+        if self.pressure_comp and dp_pa > 0.1 * self.dp_nom:
+            k = k * dp_pa / self.dp_nom
+        return (t_ff + self.b * w_v) / k
+
+    def reset(self, t_veh_hat: float, t_drag_wv: float, w_v: float, dp_pa: float) -> None:
+        self.t_ff = self.torque(t_veh_hat, t_drag_wv)
+        self.d_cmd = self.displacement(self.t_ff, w_v, dp_pa) if self.enabled else 0.0
+        self.inv.reset(self.d_cmd)
+
+    def step(self, t_veh_hat: float, t_drag_wv: float, w_v: float, dp_pa: float) -> float:
+        if not self.enabled:
+            self.t_ff = 0.0
+            return 0.0
+        t_ff = -self.c_drag * t_drag_wv - self.c_veh * t_veh_hat
+        self.t_ff = t_ff
+        k = self.k
+        if self.pressure_comp and dp_pa > 0.1 * self.dp_nom:
+            k = k * dp_pa / self.dp_nom
+        d = (t_ff + self.b * w_v) / k
+        self.d_cmd = d
+        return self.inv.step(d)
