@@ -164,6 +164,10 @@ class FeedforwardConfig(_Model):
     pressure_compensation: bool = True
     k_source: Literal["model", "rig"] = "model"  # K from the feedback model (k J / p1) or from the rig's physics
     prediction_s: NonNegFloat = 0.0  # T_veh extrapolated by this much (uses the 3rd observer state)
+    # Adaptive torque gain per quadrant (pumping / motoring): moves the feedback's steady share into the
+    # feedforward, so a wrong K or a mode-dependent efficiency stops costing tracking. 0 disables.
+    adapt_rate_per_s: NonNegFloat = 0.0
+    adapt_limits: tuple[PosFloat, PosFloat] = (0.7, 1.4)
 
 
 class FeedbackConfig(_Model):

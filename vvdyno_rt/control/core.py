@@ -59,6 +59,10 @@ class Controller:
         )
         self.fb = Feedback(self.design, anti_windup=c.feedback.anti_windup)
         self.prediction_s = c.feedforward.prediction_s if c.observer.order == 3 else 0.0
+        # adaptive feedforward scale, one per quadrant: [0] pumping (U_ff * w < 0), [1] motoring
+        self.adapt_gain = c.feedforward.adapt_rate_per_s * dt
+        self.adapt_lo, self.adapt_hi = c.feedforward.adapt_limits
+        self.theta = [1.0, 1.0]
         lim = c.limits
         self.u_min, self.u_max, self.safe_u = lim.u_min, lim.u_max, lim.safe_u
         self.du_max = lim.u_rate_per_s * dt if lim.u_rate_per_s else math.inf
@@ -76,6 +80,7 @@ class Controller:
         self.vehicle.reset(w)
         self.ff.reset(t_meas, self.vehicle.road.torque(w), w, dp_pa)
         self.fb.reset(w)
+        self.theta = [1.0, 1.0]
         self.t_veh_hat, self.w_v = t_meas, w
         self.u = self.safe_u if u_now is None else u_now
         self.flags = 0
@@ -93,6 +98,13 @@ class Controller:
         u_ff = self.ff.step(t_use, self.vehicle.road.torque(w_v), w_v, dp_pa)
         fb = self.fb
         u_fb = fb.step(w_v - w, w)
+        if self.adapt_gain:
+            q = 0 if u_ff * w < 0.0 else 1
+            th = self.theta[q]
+            u_ff *= th
+            # normalized gradient step towards th' with th' U_ff0 = th U_ff0 + u_fb
+            th += self.adapt_gain * u_fb * u_ff / (u_ff * u_ff + 1e-4)
+            self.theta[q] = self.adapt_lo if th < self.adapt_lo else self.adapt_hi if th > self.adapt_hi else th
         u = u_ff + u_fb
         flags = 0
         if u > self.u_max:

@@ -1,1 +1,116 @@
+"""Drive cycles: the shipped EPA/UN traces (1 Hz, m/s) or a user CSV, scaled and floored like the paper's UDDS.
 
+A CSV has a header row with `time_s,speed_mps` (or `time_s,speed_mph` / `time_s,speed_kmh`), strictly
+increasing times and non-negative finite speeds. Errors name the file and the line.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+
+from ..config import ConfigError
+from ..units import MPH_MPS
+
+SHIPPED = {"udds": "udds.csv", "hwfet": "hwfet.csv", "us06": "us06.csv", "wltc3": "wltc3.csv"}
+_UNITS = {"speed_mps": 1.0, "speed_mph": MPH_MPS, "speed_kmh": 1 / 3.6}
+
+
+@dataclass(frozen=True)
+class Cycle:
+    name: str
+    t: tuple[float, ...]
+    v: tuple[float, ...]  # m/s, after scale and floor
+
+    @property
+    def duration_s(self) -> float:
+        return self.t[-1]
+
+    def speed_at(self, t: float) -> float:
+        """Linear interpolation; held at the ends."""
+        ts = self.t
+        if t <= ts[0]:
+            return self.v[0]
+        if t >= ts[-1]:
+            return self.v[-1]
+        # 1 Hz traces: direct index; general traces: bisect
+        i = int(t - ts[0]) if self._uniform else _bisect(ts, t)
+        if ts[i + 1] < t:
+            i = _bisect(ts, t)
+        t0, t1 = ts[i], ts[i + 1]
+        return self.v[i] + (self.v[i + 1] - self.v[i]) * (t - t0) / (t1 - t0)
+
+    @property
+    def _uniform(self) -> bool:
+        return len(self.t) > 1 and self.t[1] - self.t[0] == 1.0 and self.t[-1] - self.t[0] == len(self.t) - 1
+
+
+def _bisect(ts: tuple[float, ...], t: float) -> int:
+    lo, hi = 0, len(ts) - 1
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        if ts[mid] <= t:
+            lo = mid
+        else:
+            hi = mid
+    return lo
+
+
+def read_csv(path: str | Path) -> tuple[list[float], list[float]]:
+    p = Path(path)
+    try:
+        fh = p.open(newline="")
+    except OSError as e:
+        raise ConfigError(f"{p}: cannot read cycle file: {e.strerror or e}") from None
+    with fh:
+        reader = csv.reader(fh)
+        header = next(reader, None)
+        if header is None:
+            raise ConfigError(f"{p}:1: empty cycle file (expected a header `time_s,speed_mps`)")
+        header = [h.strip() for h in header]
+        if len(header) < 2 or header[0] != "time_s" or header[1] not in _UNITS:
+            raise ConfigError(f"{p}:1: expected header `time_s,speed_mps` (or speed_mph / speed_kmh), got {','.join(header)!r}")
+        factor = _UNITS[header[1]]
+        ts: list[float] = []
+        vs: list[float] = []
+        for row in reader:
+            line = reader.line_num
+            if not row or all(not c.strip() for c in row):
+                continue
+            if len(row) < 2:
+                raise ConfigError(f"{p}:{line}: expected 2 columns (time_s, {header[1]}), got {len(row)}")
+            try:
+                t, v = float(row[0]), float(row[1])
+            except ValueError:
+                raise ConfigError(f"{p}:{line}: expected numbers, got {row[0]!r}, {row[1]!r}") from None
+            if not (math.isfinite(t) and math.isfinite(v)):
+                raise ConfigError(f"{p}:{line}: time and speed must be finite")
+            if v < 0:
+                raise ConfigError(f"{p}:{line}: speed must be >= 0, got {v}")
+            if ts and t <= ts[-1]:
+                raise ConfigError(f"{p}:{line}: time must increase strictly ({t} after {ts[-1]})")
+            ts.append(t)
+            vs.append(v * factor)
+    if len(ts) < 2:
+        raise ConfigError(f"{p}: a cycle needs at least 2 rows, got {len(ts)}")
+    return ts, vs
+
+
+def load_cycle(name_or_path: str, speed_scale: float = 1.0, min_speed_mps: float = 0.0) -> Cycle:
+    key = name_or_path.lower()
+    if key in SHIPPED:
+        ref = resources.files("vvdyno_rt.cycles") / "data" / SHIPPED[key]
+        with resources.as_file(ref) as fp:
+            ts, vs = read_csv(fp)
+        name = key
+    elif name_or_path.endswith(".csv") or "/" in name_or_path or Path(name_or_path).exists():
+        ts, vs = read_csv(name_or_path)
+        name = str(name_or_path)
+    else:
+        raise ConfigError(f"unknown cycle {name_or_path!r}: expected one of {', '.join(SHIPPED)} or a CSV file path")
+    v = tuple(max(x * speed_scale, min_speed_mps) for x in vs)
+    t0 = ts[0]
+    return Cycle(name=name, t=tuple(x - t0 for x in ts), v=v)

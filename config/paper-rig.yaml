@@ -1,0 +1,36 @@
+# The paper's rig (DSCC2014-6290 §4) with the identified controller model of eq. 12 and our best tuning.
+# All units are in the field names. Layer on top: vvdyno-rt sim -c config/paper-rig.yaml -c my-vehicle.yaml
+rig:
+  j_dyno_kgm2: 0.2436
+  j_trans_kgm2: 0.0064
+  damping_nms_per_rad: 0.0667
+  efficiency: 0.8
+  swash_time_constant_s: 0.18     # 1/a
+  dp_nominal_psi: 2100
+  displacement_max_cc_per_rev: 63.34  # K = eta dP Dmax / 2pi = 116.8 N*m per U, eq. 10
+vehicle:
+  name: default-car
+  mass_kg: 1500
+  wheel_radius_m: 0.30
+  final_drive_ratio: 4.0          # J_veh = 8.44 kg m^2, J_shaft / J_veh = 3.0 %
+  road_load: {kind: physical, crr: 0.010, cd_a_m2: 0.70, air_density_kg_m3: 1.2}
+controller:
+  observer:
+    pole_rad_s: 500
+    order: 3                      # torque-rate state: no lag on ramps, and a rate for the prediction
+  feedforward:
+    enabled: true
+    lambda_rad_s: 300
+    damping_compensation: true
+    pressure_compensation: true
+    k_source: model               # K, a, b from the identified model below (eq. 12): a real mismatch
+    prediction_s: 0.006           # covers 1/lambda + cell delay + compute/ZOH
+    adapt_rate_per_s: 0.5         # per-quadrant torque-gain adaptation (pumping / motoring efficiency)
+  feedback:
+    structure: series
+    model: {k: 2835, p1: 5.6028, p2: 0.2972}   # eq. 12
+    omega_n_rad_s: 100
+    zeta: 1.0
+  limits: {u_min: -1.0, u_max: 1.0, safe_u: 0.0}
+loop:
+  rate_hz: 1000

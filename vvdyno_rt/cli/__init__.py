@@ -1,0 +1,50 @@
+"""vvdyno-rt command line: one module per subcommand (the CLI grows by adding a file to COMMANDS)."""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from ..config import ConfigError
+
+COMMANDS = ["design", "sim", "run", "emulate", "demo", "check", "replay", "verify", "report", "export"]
+
+
+def build_parser() -> tuple[argparse.ArgumentParser, dict]:
+    from .. import __version__
+
+    parser = argparse.ArgumentParser(prog="vvdyno-rt", description="Virtual-vehicle controller for a hydrostatic dynamometer (DSCC2014-6290).")
+    parser.add_argument("--version", action="version", version=f"vvdyno-rt {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    modules = {}
+    for name in COMMANDS:
+        try:
+            mod = importlib.import_module(f"{__name__}.{name}")
+        except ModuleNotFoundError as e:
+            if e.name == f"{__name__}.{name}":
+                continue
+            raise
+        p = sub.add_parser(name, help=mod.HELP, description=mod.__doc__)
+        mod.add_arguments(p)
+        modules[name] = mod
+    return parser, modules
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser, modules = build_parser()
+    args = parser.parse_args(argv)
+    if not args.command:
+        parser.print_help()
+        return 2
+    try:
+        return int(modules[args.command].run(args) or 0)
+    except ConfigError as e:
+        print(f"vvdyno-rt {args.command}: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

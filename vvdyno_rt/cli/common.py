@@ -1,0 +1,69 @@
+"""Options and loading shared by the subcommands."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+
+from ..config import Config, ConfigError, PlantConfig, load_config, load_plant
+
+
+def add_config_options(p: argparse.ArgumentParser, plant: bool = False) -> None:
+    p.add_argument("--config", "-c", action="append", default=[], metavar="YAML",
+                   help="controller config file; repeat to layer (later wins)")
+    p.add_argument("--set", action="append", default=[], metavar="PATH=VALUE", dest="sets",
+                   help="override one field, e.g. controller.feedback.omega_n_rad_s=20 (plant.* goes to the plant config)")
+    if plant:
+        p.add_argument("--plant", action="append", default=[], metavar="YAML",
+                       help="plant (emulator truth) config file; repeat to layer")
+
+
+def split_sets(sets: list[str]) -> tuple[list[str], list[str]]:
+    ctl, pl = [], []
+    for s in sets:
+        (pl if s.startswith("plant.") else ctl).append(s[len("plant."):] if s.startswith("plant.") else s)
+    return ctl, pl
+
+
+def load_both(args: argparse.Namespace) -> tuple[Config, PlantConfig]:
+    ctl_sets, plant_sets = split_sets(args.sets)
+    cfg = load_config(args.config, ctl_sets)
+    pc = load_plant(getattr(args, "plant", []) or [], plant_sets)
+    return cfg, pc
+
+
+def load_controller(args: argparse.Namespace) -> Config:
+    ctl_sets, plant_sets = split_sets(args.sets)
+    if plant_sets:
+        raise ConfigError(f"--set {plant_sets[0]!r}: this command has no plant config")
+    return load_config(args.config, ctl_sets)
+
+
+def clean(obj):
+    """JSON-safe: NaN/inf -> None, numpy scalars -> float."""
+    if isinstance(obj, dict):
+        return {k: clean(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [clean(v) for v in obj]
+    if hasattr(obj, "item") and not isinstance(obj, (str, bytes)):
+        obj = obj.item()
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
+
+
+def print_json(obj) -> None:
+    sys.stdout.write(json.dumps(clean(obj), sort_keys=True) + "\n")
+    sys.stdout.flush()
+
+
+def print_table(d: dict, keys: list[str] | None = None, out=sys.stdout) -> None:
+    keys = keys or list(d)
+    width = max(len(k) for k in keys) if keys else 0
+    for k in keys:
+        v = d.get(k)
+        if isinstance(v, float):
+            v = f"{v:.4g}"
+        print(f"  {k:<{width}}  {v}", file=out)

@@ -1,0 +1,62 @@
+"""Show the feedback design computed from the config: C(s), its discrete coefficients, the closed-loop
+check C·M/(1+C·M) against T0, gain and phase margins, and the discrete closed-loop poles.
+Exits 2 with a clear message when the discrete closed loop is not stable."""
+
+from __future__ import annotations
+
+import sys
+
+from ..control.core import actuator_params
+from ..control.design import synthesize, tf_str
+from .common import add_config_options, load_controller, print_json
+
+HELP = "show the synthesized feedback (continuous and discrete), margins and closed-loop poles"
+
+
+def add_arguments(p) -> None:
+    add_config_options(p)
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+
+
+def run(args) -> int:
+    cfg = load_controller(args)
+    des = synthesize(cfg)
+    k, a, b = actuator_params(cfg)
+    out = des.summary()
+    out["loop_rate_hz"] = cfg.loop.rate_hz
+    out["feedforward"] = {"k_nm_per_u": k, "a_rad_s": a, "b_nms_per_rad": b, **cfg.controller.feedforward.model_dump(mode="json")}
+    out["observer"] = cfg.controller.observer.model_dump(mode="json")
+    out["vehicle"] = {"j_veh_kgm2": cfg.vehicle.j_veh_kgm2, "j_shaft_kgm2": cfg.rig.j_shaft_kgm2,
+                      "j_shaft_over_j_veh": cfg.rig.j_shaft_kgm2 / cfg.vehicle.j_veh_kgm2}
+    disc = des.checks["discrete"]
+    if args.json:
+        print_json(out)
+    else:
+        ck = des.checks
+        print(f"structure      {des.structure}   loop {cfg.loop.rate_hz:g} Hz")
+        print(f"model M(s)     {tf_str(des.model)}")
+        if des.structure == "paper":
+            print(f"inner loop     Kp = {des.kp_inner:g} around P(s) = {tf_str(des.plant_ol)}")
+        print(f"target T0(s)   {tf_str(des.target)}")
+        print(f"C(s)           {out['C']['text']}")
+        if des.gain != des.gain_synthesized:
+            print(f"               gain {des.gain:g} overrides the synthesized {des.gain_synthesized:.6g} (T0 then not met)")
+        print(f"PID form       g={des.gain:.6g} ki={des.ki:.6g} kf={des.kf:.6g} filter pole {des.pole_c:g} rad/s")
+        print(f"C(z) Tustin    num={['%.9g' % x for x in des.c_discrete.num]} den={['%.9g' % x for x in des.c_discrete.den]} (pre-warp {des.prewarp:g} rad/s)")
+        print(f"C·M/(1+C·M) vs T0: max rel. error {ck['closed_loop_vs_T0_max_rel_err']:.3g}")
+        print(f"C(z) vs C(s) below 100 rad/s: max rel. error {ck['c_discrete_vs_continuous_max_rel_err_below_100_rad_s']:.3g}")
+        for name in ("continuous", "discrete"):
+            m = ck[name]
+            gm = "inf" if m["gain_margin_db"] is None else f"{m['gain_margin_db']:.1f} dB"
+            pm = "n/a" if m["phase_margin_deg"] is None else f"{m['phase_margin_deg']:.1f} deg"
+            wc = "n/a" if m["crossover_rad_s"] is None else f"{m['crossover_rad_s']:.3g} rad/s"
+            print(f"margins ({name:10s}) GM {gm}, PM {pm}, crossover {wc}")
+        print(f"discrete closed-loop poles (|z| max {disc['max_pole_radius']:.6f}, delay {disc['delay_samples']} sample):")
+        for re_, im in disc["closed_loop_poles"]:
+            print(f"   {re_:+.6f} {im:+.6f}j")
+        print(f"feedforward    K {k:.4g} N·m/U, a {a:.4g} rad/s, b {b:.4g} N·m·s/rad, lambda {cfg.controller.feedforward.lambda_rad_s:g} rad/s")
+    if not disc["stable"]:
+        print(f"vvdyno-rt design: the discrete closed loop is unstable (max |z| = {disc['max_pole_radius']:.6f} >= 1); "
+              "lower controller.feedback.omega_n_rad_s or raise loop.rate_hz", file=sys.stderr)
+        return 2
+    return 0

@@ -1,0 +1,45 @@
+"""Controller + plant emulator in one process, no bus, as fast as the CPU allows; deterministic for a seed.
+Writes a run database and prints the metrics (one JSON object with --json)."""
+
+from __future__ import annotations
+
+import sys
+
+from .. import sim
+from ..cycles import load_cycle
+from .common import add_config_options, load_both, print_json, print_table
+
+HELP = "offline closed-loop simulation (controller + emulator, no bus)"
+
+KEYS = ["speed_track_rms_rpm", "speed_track_max_rpm", "torque_err_std_nm", "torque_err_true_std_nm",
+        "road_fidelity_rms_rpm", "driver_err_std_rpm", "u_saturated_fraction", "realtime_factor", "steps", "db"]
+
+
+def add_arguments(p) -> None:
+    add_config_options(p, plant=True)
+    p.add_argument("--cycle", help="udds, hwfet, us06, wltc3 or a CSV path (default: the plant config's)")
+    p.add_argument("--duration", type=float, metavar="S", help="seconds to run (default: the whole cycle)")
+    p.add_argument("--seed", type=int, help="noise seed (default: the plant config's)")
+    p.add_argument("--db", metavar="PATH", help="run database (default runs/sim-<utc>.sqlite)")
+    p.add_argument("--no-db", action="store_true", help="do not write a run database")
+    p.add_argument("--json", action="store_true", help="print exactly one JSON object on stdout")
+
+
+def run(args) -> int:
+    cfg, pc = load_both(args)
+    if args.seed is not None:
+        pc.seed = args.seed
+    d = pc.driver
+    cycle = load_cycle(args.cycle or d.cycle, d.speed_scale, d.min_speed_mps)
+    if args.duration is not None and not args.duration > 0:
+        print("vvdyno-rt sim: --duration must be > 0", file=sys.stderr)
+        return 2
+    db = None if args.no_db else (args.db or sim.default_db_path("sim"))
+    res = sim.run(cfg, pc, duration_s=args.duration, cycle=cycle, db_path=db)
+    m = res.metrics
+    if args.json:
+        print_json(m)
+    else:
+        print(f"sim: {cycle.name} x{d.speed_scale:g} (min {d.min_speed_mps:g} m/s), {m['steps']} steps, structure {cfg.controller.feedback.structure}")
+        print_table(m, KEYS)
+    return 0
