@@ -1,0 +1,180 @@
+"""The safety state machine (DESIGN §6). Pure: time comes in as an argument, events go out as a list.
+
+    WAIT_SENSORS -> READY -> RUNNING -> FAULT (latched until reset) ;  STOPPING on SIGTERM (final)
+
+WAIT_SENSORS  until the torque cell is fresh (and the dyno status, when required) for `fresh_ticks` ticks
+READY         sensors fresh, dyno held at the safe command; enable (ControlRequest or --autostart) -> RUNNING
+RUNNING       the controller's command goes out; enable dropped -> READY
+FAULT         any fault: stale torque cell, E2E errors above the limit, overspeed, torque out of range,
+              non-finite values, saturation held too long, bus error / interface down, repeated overruns,
+              dyno drive fault bits. The command goes to the safe value (at once, or ramped). Latched:
+              only a reset request (rising edge) leaves it, back to WAIT_SENSORS.
+STOPPING      shutdown: safe command, nothing leaves it.
+"""
+
+from __future__ import annotations
+
+import math
+from enum import IntEnum
+
+from .config import SupervisorConfig
+from .units import RPM_RAD_S
+
+
+class State(IntEnum):
+    WAIT_SENSORS = 0
+    READY = 1
+    RUNNING = 2
+    FAULT = 3
+    STOPPING = 4
+
+
+class Fault(IntEnum):
+    NONE = 0
+    STALE_SENSOR = 1
+    E2E = 2
+    OVERSPEED = 3
+    TORQUE_RANGE = 4
+    NONFINITE = 5
+    SATURATION = 6
+    BUS = 7
+    OVERRUN = 8
+    DYNO_FAULT = 9
+
+
+class Supervisor:
+    def __init__(self, cfg: SupervisorConfig, dt: float, safe_u: float = 0.0, fresh_ticks: int = 10):
+        self.cfg = cfg
+        self.dt = dt
+        self.safe_u = safe_u
+        self.stale_s = cfg.stale_ms / 1000.0
+        self.overspeed = cfg.overspeed_rpm * RPM_RAD_S
+        self.torque_limit = cfg.torque_limit_nm
+        self.fresh_ticks = fresh_ticks
+        self.autostart = cfg.autostart
+        self.state = State.WAIT_SENSORS
+        self.fault = Fault.NONE
+        self.fault_detail: dict = {}
+        self.events: list[tuple[float, str, str, dict]] = []
+        self._fresh = 0
+        self._sat_s = 0.0
+        self._e2e_bucket = 0.0
+        self._e2e_leak = cfg.e2e_error_limit / cfg.e2e_window_s * dt
+        self._e2e_seen = 0
+        self._reset_prev = False
+        self._u_out = safe_u
+        self._ramp = (cfg.safe_ramp_per_s * dt) if cfg.safe_ramp_per_s else math.inf
+        self.started = False  # True on the tick RUNNING is entered (the loop resets the controller bumplessly)
+
+    # ------------------------------------------------------------------ transitions
+    def _to(self, now: float, state: State, level: str = "info", **detail) -> None:
+        if state != self.state:
+            self.events.append((now, level, "state", {"from": self.state.name, "to": state.name, **detail}))
+            self.state = state
+
+    def trip(self, now: float, fault: Fault, **detail) -> None:
+        """Enter FAULT (latched). The first fault is kept; later ones are logged as events only."""
+        if self.state == State.STOPPING:
+            return
+        if self.state != State.FAULT:
+            self.fault = fault
+            self.fault_detail = detail
+            self.events.append((now, "error", "fault", {"fault": fault.name, **detail}))
+            self._to(now, State.FAULT, "error", fault=fault.name)
+        elif fault != self.fault:
+            self.events.append((now, "warning", "fault_also", {"fault": fault.name, **detail}))
+
+    def stop(self, now: float, reason: str = "SIGTERM") -> None:
+        self._to(now, State.STOPPING, reason=reason)
+
+    # ------------------------------------------------------------------ the tick
+    def update(
+        self,
+        now: float,
+        *,
+        sensor_age_s: float,
+        w: float,
+        t_meas: float,
+        e2e_errors_total: int = 0,
+        bus_ok: bool = True,
+        consecutive_overruns: int = 0,
+        saturated: bool = False,
+        dyno_fault_bits: int = 0,
+        enable: bool = False,
+        reset: bool = False,
+    ) -> State:
+        self.started = False
+        st = self.state
+        reset_edge = reset and not self._reset_prev
+        self._reset_prev = reset
+        if st == State.STOPPING:
+            return st
+        # E2E errors: a leaky bucket of e2e_error_limit within e2e_window_s
+        new_e2e = e2e_errors_total - self._e2e_seen
+        self._e2e_seen = e2e_errors_total
+        self._e2e_bucket = max(0.0, self._e2e_bucket + max(new_e2e, 0) - self._e2e_leak)
+        fresh = sensor_age_s <= self.stale_s
+        if st == State.FAULT:
+            if reset_edge:
+                self.events.append((now, "info", "reset", {"fault": self.fault.name}))
+                self.fault = Fault.NONE
+                self.fault_detail = {}
+                self._fresh = 0
+                self._sat_s = 0.0
+                self._e2e_bucket = 0.0
+                self._to(now, State.WAIT_SENSORS)
+            return self.state
+        # faults that apply in every active state
+        if not bus_ok:
+            self.trip(now, Fault.BUS)
+        elif consecutive_overruns >= self.cfg.max_consecutive_overruns:
+            self.trip(now, Fault.OVERRUN, consecutive=consecutive_overruns)
+        elif self._e2e_bucket > self.cfg.e2e_error_limit:
+            self.trip(now, Fault.E2E, errors_total=e2e_errors_total)
+        elif st != State.WAIT_SENSORS and not fresh:
+            self.trip(now, Fault.STALE_SENSOR, age_ms=round(sensor_age_s * 1000.0, 3))
+        elif fresh and not (math.isfinite(w) and math.isfinite(t_meas)):
+            self.trip(now, Fault.NONFINITE)
+        elif fresh and abs(w) > self.overspeed:
+            self.trip(now, Fault.OVERSPEED, w_rpm=round(w / RPM_RAD_S, 1))
+        elif fresh and abs(t_meas) > self.torque_limit:
+            self.trip(now, Fault.TORQUE_RANGE, t_meas_nm=round(t_meas, 2))
+        elif dyno_fault_bits and st != State.WAIT_SENSORS:
+            self.trip(now, Fault.DYNO_FAULT, bits=int(dyno_fault_bits))
+        if self.state == State.FAULT:
+            return self.state
+        if st == State.RUNNING:
+            self._sat_s = self._sat_s + self.dt if saturated else 0.0
+            if self._sat_s > self.cfg.saturation_hold_s:
+                self.trip(now, Fault.SATURATION, held_s=round(self._sat_s, 3))
+                return self.state
+            if not (enable or self.autostart):
+                self._to(now, State.READY, reason="disabled")
+        elif st == State.WAIT_SENSORS:
+            self._fresh = self._fresh + 1 if fresh else 0
+            if self._fresh >= self.fresh_ticks:
+                self._to(now, State.READY)
+        elif st == State.READY:
+            if enable or self.autostart:
+                self._sat_s = 0.0
+                self._to(now, State.RUNNING)
+                self.started = True
+        return self.state
+
+    def command(self, u_controller: float) -> float:
+        """The U to send: the controller's while RUNNING, else the safe value (stepped or ramped)."""
+        if self.state == State.RUNNING and math.isfinite(u_controller):
+            self._u_out = u_controller
+            return u_controller
+        target = self.safe_u
+        u = self._u_out
+        if not math.isfinite(u) or abs(u - target) <= self._ramp:
+            u = target
+        else:
+            u = u - self._ramp if u > target else u + self._ramp
+        self._u_out = u
+        return u
+
+    def drain_events(self) -> list[tuple[float, str, str, dict]]:
+        ev, self.events = self.events, []
+        return ev
