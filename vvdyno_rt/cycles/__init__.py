@@ -24,6 +24,11 @@ class Cycle:
     name: str
     t: tuple[float, ...]
     v: tuple[float, ...]  # m/s, after scale and floor
+    uniform: bool = False  # 1 Hz from t = 0: direct indexing
+
+    def __post_init__(self) -> None:
+        t = self.t
+        object.__setattr__(self, "uniform", len(t) > 1 and all(t[i] == float(i) for i in range(len(t))))
 
     @property
     def duration_s(self) -> float:
@@ -37,15 +42,13 @@ class Cycle:
         if t >= ts[-1]:
             return self.v[-1]
         # 1 Hz traces: direct index; general traces: bisect
-        i = int(t - ts[0]) if self._uniform else _bisect(ts, t)
-        if ts[i + 1] < t:
-            i = _bisect(ts, t)
+        v = self.v
+        if self.uniform:
+            i = int(t)
+            return v[i] + (v[i + 1] - v[i]) * (t - i)
+        i = _bisect(ts, t)
         t0, t1 = ts[i], ts[i + 1]
-        return self.v[i] + (self.v[i + 1] - self.v[i]) * (t - t0) / (t1 - t0)
-
-    @property
-    def _uniform(self) -> bool:
-        return len(self.t) > 1 and self.t[1] - self.t[0] == 1.0 and self.t[-1] - self.t[0] == len(self.t) - 1
+        return v[i] + (v[i + 1] - v[i]) * (t - t0) / (t1 - t0)
 
 
 def _bisect(ts: tuple[float, ...], t: float) -> int:

@@ -60,11 +60,11 @@ class Plant:
         act = self.actuator
         w = shaft.w
         t_veh = self.powertrain.step(self.driver.demand(self.t, w, dt))
-        t_dyno = act.torque(w)
+        t_dyno = self.t_dyno  # the dyno torque at w with the displacement of the last step
         act.step(u, w)
         shaft.step(t_veh, t_dyno, dt)
         self.k += 1
         self.t = self.k * dt
         self.t_veh = t_veh
-        self.t_dyno = t_dyno
-        self.meas = self.cell.sample(shaft.w, t_veh, act.torque(shaft.w))
+        self.t_dyno = act.torque(shaft.w)
+        self.meas = self.cell.sample(shaft.w, t_veh, self.t_dyno)
