@@ -19,6 +19,7 @@ from typing import Annotated, Any, Literal, Union
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from .bus.config import CanConfig
 from .units import LBF_N, MPH_MPS, PSI_PA
 
 PosFloat = Annotated[float, Field(gt=0, allow_inf_nan=False)]
@@ -249,7 +250,7 @@ class Config(_Model):
     loop: LoopConfig = Field(default_factory=LoopConfig)
     supervisor: SupervisorConfig = Field(default_factory=SupervisorConfig)
     metrics: MetricsConfig = Field(default_factory=MetricsConfig)
-    can: dict[str, Any] = Field(default_factory=dict)  # validated by vvdyno_rt.bus.config.CanConfig
+    can: CanConfig = Field(default_factory=CanConfig)
 
 
 # --------------------------------------------------------------------------------------------------

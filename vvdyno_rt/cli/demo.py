@@ -1,0 +1,182 @@
+"""The main job on embedded defaults: the plant emulator and the daemon as two OS processes on the default
+bus (vcan0 when it exists, else a python-can-remote hub on 127.0.0.1), in real time; both stopped cleanly
+(SIGTERM); prints the tracking metrics (the keys of `sim --json`) plus loop timing, and writes the run
+database (the emulator's truth merged into it)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .. import metrics as M
+from ..config import load_config
+from ..emulator import merge_truth
+from ..rundb import read_meta, read_samples
+from ..sim import default_db_path
+from .common import add_config_options, load_both, print_json, print_table
+from .common_bus import vcan0_exists
+
+HELP = "emulator + daemon as two processes on the default bus, in real time (no CAN hardware needed)"
+
+# the loopback hub is a websocket server, not a real-time transport: its delivery jitter reaches ms
+HUB_SETS = ["supervisor.stale_ms=50"]
+
+
+def add_arguments(p) -> None:
+    add_config_options(p, plant=True)
+    p.add_argument("--duration", type=float, default=30.0, metavar="S", help="seconds of closed loop (default 30)")
+    p.add_argument("--cycle", help="udds, hwfet, us06, wltc3 or a CSV path (default: the plant config's)")
+    p.add_argument("--interface", help="bus interface (default: socketcan on vcan0 when it exists, else the loopback hub)")
+    p.add_argument("--channel")
+    p.add_argument("--mode", choices=["realtime", "lockstep"], default="realtime",
+                   help="lockstep: the emulator advances one period per DynoCommand and the daemon steps per frame")
+    p.add_argument("--db", metavar="PATH", help="run database (default runs/demo-<utc>.sqlite)")
+    p.add_argument("--raw-log", metavar="PATH", help="raw CAN log of the daemon (.blf / .asc)")
+    p.add_argument("--json", action="store_true", help="print exactly one JSON object on stdout")
+    p.add_argument("--keep-truth", action="store_true", help="keep the emulator's truth file next to the run database")
+
+
+def _boost(pid: int | None, priority: int) -> None:
+    """Best effort: the hub forwards every frame, so give it SCHED_FIFO (its handler threads inherit it)."""
+    if not pid:
+        return
+    try:
+        os.sched_setscheduler(pid, os.SCHED_FIFO, os.sched_param(priority))
+    except (OSError, AttributeError):
+        pass
+
+
+def _spawn(argv: list[str], log_path: Path) -> subprocess.Popen:
+    env = dict(os.environ)
+    for k in ("NOTIFY_SOCKET", "WATCHDOG_USEC", "WATCHDOG_PID"):
+        env.pop(k, None)
+    return subprocess.Popen([sys.executable, "-m", "vvdyno_rt", *argv], stdout=subprocess.PIPE,
+                            stderr=open(log_path, "wb"), stdin=subprocess.DEVNULL, env=env)  # noqa: SIM115
+
+
+def _stop(proc: subprocess.Popen, timeout: float = 10.0) -> tuple[int, str]:
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGTERM)
+    try:
+        out, _ = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, _ = proc.communicate()
+    return proc.returncode, (out or b"").decode(errors="replace")
+
+
+def run(args) -> int:
+    cfg, pc = load_both(args)  # validate everything before starting anything
+    if not args.duration > 0:
+        print("vvdyno-rt demo: --duration must be > 0", file=sys.stderr)
+        return 2
+    db = Path(args.db or default_db_path("demo"))
+    db.parent.mkdir(parents=True, exist_ok=True)
+    work = Path(tempfile.mkdtemp(prefix="vvdyno-demo-"))
+    truth = db.with_suffix(".truth.sqlite") if args.keep_truth else work / "truth.sqlite"
+    hub = None
+    iface, chan = args.interface, args.channel
+    extra_sets: list[str] = []
+    if iface is None:
+        if vcan0_exists():
+            iface, chan = "socketcan", "vcan0"
+        else:
+            from ..bus.hub import CanHub
+
+            hub = CanHub("vvdyno-demo", log_path=work / "hub.log")
+            chan = hub.start()
+            iface = "remote"
+            _boost(hub.pid, 60)
+    if iface == "remote":
+        extra_sets += HUB_SETS
+    if args.mode == "lockstep":
+        extra_sets += ["supervisor.stale_ms=500", "can.rate_check_factor=null", "loop.trigger=frame"]
+    common = [a for c in args.config for a in ("-c", c)] + [a for s in args.sets for a in ("--set", s)]
+    common += [a for s in extra_sets for a in ("--set", s)]
+    bus = ["--interface", iface, "--channel", chan]
+    plant_opts = [a for f in getattr(args, "plant", []) for a in ("--plant", f)]
+    cyc = ["--cycle", args.cycle] if args.cycle else []
+    t_start = time.time()
+    emu = _spawn(["emulate", *common, *plant_opts, *bus, *cyc, "--mode", args.mode, "--truth", str(truth), "--json"],
+                 work / "emulator.log")
+    daemon = None
+    rc = 1
+    try:
+        time.sleep(0.5)
+        run_argv = ["run", *common, *bus, "--autostart", "--db", str(db), "--json", "--duration", str(args.duration)]
+        if args.raw_log:
+            run_argv += ["--raw-log", args.raw_log]
+        daemon = _spawn(run_argv, work / "daemon.log")
+        # the daemon runs its loop for the duration and stops by itself (same path as SIGTERM); then the
+        # emulator gets SIGTERM. A daemon that does not finish in time is stopped with SIGTERM.
+        deadline = time.monotonic() + args.duration + 60.0
+        while time.monotonic() < deadline and daemon.poll() is None and emu.poll() is None:
+            time.sleep(0.05)
+        d_rc, d_out = _stop(daemon, 20.0)
+        e_rc, e_out = _stop(emu, 10.0)
+        if d_rc != 0 or e_rc != 0:
+            tail = (work / "daemon.log").read_text(errors="replace")[-3000:] + (work / "emulator.log").read_text(errors="replace")[-2000:]
+            print(f"vvdyno-rt demo: daemon exit {d_rc}, emulator exit {e_rc}\n{tail}", file=sys.stderr)
+            return 1
+        summary = json.loads(d_out.strip().splitlines()[-1])
+        emu_summary = json.loads(e_out.strip().splitlines()[-1])
+        meta = read_meta(db)
+        merged = merge_truth(db, truth, int(meta["t0_monotonic_ns"]))
+        rc = 0
+    finally:
+        for p in (daemon, emu):
+            if p is not None and p.poll() is None:
+                p.kill()
+        if hub is not None:
+            hub.stop()
+    # metrics over the RUNNING part, same keys as sim --json
+    run_cfg = load_config(args.config, [s for s in args.sets if not s.startswith("plant.")] + extra_sets)
+    s = read_samples(db)
+    running = s["state"] == 2
+    dt = run_cfg.loop.dt_s
+    sr = {k: v[running] for k, v in s.items()}
+    truth_ok = {k: sr[k] for k in ("w_true_rad_s", "t_veh_true_nm", "t_dyno_true_nm", "v_cycle_mps")}
+    if not all(np.all(np.isfinite(v)) for v in truth_ok.values()):
+        for k in truth_ok:
+            sr[k] = np.where(np.isfinite(sr[k]), sr[k], np.nan)
+    m = M.compute(run_cfg, sr, dt) if running.sum() > 100 else {"steps": int(running.sum())}
+    ticks = int(summary.get("ticks", 0))
+    wall = time.time() - t_start
+    m.update({
+        "realtime_factor": 1.0,
+        "steps": int(len(s["t_s"])),
+        "running_steps": int(running.sum()),
+        "db": str(db),
+        "bus": f"{iface}:{chan}",
+        "mode": args.mode,
+        "period_jitter_p50_us": summary.get("period_jitter_p50_us"),
+        "period_jitter_p99_us": summary.get("period_jitter_p99_us"),
+        "period_jitter_p999_us": summary.get("period_jitter_p999_us"),
+        "overruns": summary.get("overruns"),
+        "overrun_fraction": (summary.get("overruns", 0) / ticks) if ticks else None,
+        "compute_p99_us": summary.get("compute_p99_us"),
+        "frames_missed": int(summary["rx"].get("lost_frames", 0)) + int(summary["rx"].get("rejected", 0)),
+        "ticks_without_new_cell": summary.get("ticks_without_cell"),
+        "missing_ticks": int(s["tick"][-1] + 1 - len(s["tick"])) if len(s["tick"]) else None,
+        "final_state": summary.get("final_state"),
+        "fault": summary.get("fault"),
+        "truth_rows_merged": merged,
+        "emulator_timeout_steps": emu_summary.get("timeout_steps"),
+        "wall_s": wall,
+    })
+    if args.json:
+        print_json(m)
+    else:
+        print(f"demo: {m['bus']} {args.mode}, {m['steps']} ticks ({m['running_steps']} RUNNING), db {db}")
+        print_table(m, ["speed_track_rms_rpm", "torque_err_std_nm", "torque_err_true_std_nm", "road_fidelity_rms_rpm",
+                        "driver_err_std_rpm", "period_jitter_p50_us", "period_jitter_p99_us", "period_jitter_p999_us",
+                        "overruns", "compute_p99_us", "frames_missed", "fault"])
+    return rc

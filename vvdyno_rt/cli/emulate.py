@@ -1,0 +1,65 @@
+"""The plant emulator as its own process on the bus: torque cell + dyno drive + the vehicle under test.
+Publishes TorqueCell at the loop rate and DynoStatus every 10 periods; applies DynoCommand with the drive's
+own timeout (no command for command_timeout_ms -> U = 0)."""
+
+from __future__ import annotations
+
+import json
+import signal
+import sys
+
+from ..bus.codec import Codec
+from ..bus.factory import BusOpenError, close_bus, open_bus
+from ..emulator import Emulator, default_cycle
+from .common import add_config_options, load_both, print_json
+from .common_bus import add_bus_options, bus_overrides
+
+HELP = "run the plant emulator on the CAN bus (stands in for the dyno hardware)"
+
+
+def add_arguments(p) -> None:
+    add_config_options(p, plant=True)
+    add_bus_options(p)
+    p.add_argument("--mode", choices=["realtime", "lockstep"], default="realtime")
+    p.add_argument("--cycle", help="udds, hwfet, us06, wltc3 or a CSV path")
+    p.add_argument("--duration", type=float, metavar="S")
+    p.add_argument("--seed", type=int)
+    p.add_argument("--truth", metavar="PATH", help="write the emulator's truth (SQLite) here")
+    p.add_argument("--lockstep-timeout", type=float, default=0.05, metavar="S",
+                   help="lockstep: advance at U = 0 when no DynoCommand arrives within S")
+    p.add_argument("--rt-priority", type=int, default=70, metavar="N",
+                   help="best-effort SCHED_FIFO priority for the emulator (below the daemon's); 0 = none")
+    p.add_argument("--json", action="store_true")
+
+
+def run(args) -> int:
+    args.sets = list(args.sets) + bus_overrides(args)
+    cfg, pc = load_both(args)
+    if args.seed is not None:
+        pc.seed = args.seed
+    cycle = default_cycle(pc, args.cycle)
+    codec = Codec(cfg.can)
+    try:
+        bus = open_bus(cfg.can)
+    except BusOpenError as e:
+        print(f"vvdyno-rt emulate: {e}", file=sys.stderr)
+        return 1
+    emu = Emulator(cfg, pc, bus, codec, mode=args.mode, cycle=cycle, truth_path=args.truth,
+                   lockstep_timeout_s=args.lockstep_timeout)
+    rt = None
+    if args.rt_priority > 0:
+        from ..rt import rtsetup
+
+        rt = rtsetup.apply(priority=args.rt_priority, cpus=None, lock_memory=False, dma_latency=False, gc_freeze=True)
+    signal.signal(signal.SIGTERM, emu.request_stop)
+    signal.signal(signal.SIGINT, emu.request_stop)
+    print(json.dumps({"event": "emulator_started", "mode": args.mode, "cycle": cycle.name}), file=sys.stderr, flush=True)
+    try:
+        summary = emu.run(args.duration)
+    finally:
+        close_bus(bus)
+        if rt is not None:
+            rt.close()
+    if args.json:
+        print_json(summary)
+    return 0

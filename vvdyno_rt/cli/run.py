@@ -1,0 +1,107 @@
+"""The daemon: the controller at a fixed rate on the CAN bus, supervised, with telemetry to a run database.
+
+SIGTERM/SIGINT: one last safe DynoCommand, the logger drained and closed, exit 0. A bad config exits 2
+before the bus is opened (nothing is sent); a bus that cannot be opened exits 1."""
+
+from __future__ import annotations
+
+import datetime as _dt
+import signal
+import sys
+
+from .. import __version__
+from ..bus.codec import Codec
+from ..bus.factory import BusOpenError, close_bus, open_bus
+from ..config import dump_yaml
+from ..logs import setup as log_setup
+from ..rt import rtsetup
+from ..rt.loop import Daemon
+from ..rt.sdnotify import SdNotifier
+from ..rundb import RunDB
+from ..sim import default_db_path
+from .common import add_config_options, load_controller, print_json, split_sets
+from .common_bus import add_bus_options, bus_overrides
+
+HELP = "run the real-time controller daemon on the CAN bus"
+
+
+def add_arguments(p) -> None:
+    add_config_options(p)
+    add_bus_options(p)
+    p.add_argument("--autostart", action="store_true", help="enter RUNNING once sensors are fresh (no ControlRequest needed)")
+    p.add_argument("--trigger", choices=["timer", "frame"], help="timer: fixed rate; frame: step on each TorqueCell frame")
+    p.add_argument("--duration", type=float, metavar="S", help="stop by itself after S seconds")
+    p.add_argument("--db", metavar="PATH", help="run database (default runs/run-<utc>.sqlite)")
+    p.add_argument("--no-db", action="store_true", help="no run database (no logger process)")
+    p.add_argument("--raw-log", metavar="PATH", help="raw CAN log through python-can's writers (.blf, .asc, ...)")
+    p.add_argument("--no-rt", action="store_true", help="skip SCHED_FIFO / mlockall / affinity / cpu_dma_latency")
+    p.add_argument("--json", action="store_true", help="print the run summary as one JSON object at the end")
+
+
+def run(args) -> int:
+    log = log_setup()
+    args.sets = list(args.sets) + bus_overrides(args)
+    cfg = load_controller(args)  # ConfigError -> exit 2, nothing opened
+    codec = Codec(cfg.can)
+    try:
+        bus = open_bus(cfg.can)
+    except BusOpenError as e:
+        print(f"vvdyno-rt run: {e}", file=sys.stderr)
+        return 1
+    db_path = None if args.no_db else str(args.db or default_db_path("run"))
+    logger = None
+    if db_path:
+        from ..telemetry.logger import LoggerProcess
+
+        meta = {"config_yaml": dump_yaml(cfg), "plant_yaml": "", "version": __version__,
+                "started_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(), "mode": "daemon",
+                "dt_s": repr(cfg.loop.dt_s), "bus": f"{cfg.can.interface}:{cfg.can.channel}"}
+        logger = LoggerProcess(db_path, meta, args.raw_log, cpus=None)
+        logger.start()
+    notifier = SdNotifier()
+    rt = None
+    daemon = None
+    summary: dict = {}
+    try:
+        daemon = Daemon(
+            cfg, bus, codec,
+            push_sample=logger.push_sample if logger else None,
+            push_frame=logger.push_frame if (logger and args.raw_log) else None,
+            push_event=logger.event if logger else None,
+            notifier=notifier,
+            autostart=True if args.autostart else None,
+            trigger=args.trigger,
+        )
+        signal.signal(signal.SIGTERM, lambda *_: daemon.request_stop("SIGTERM"))
+        signal.signal(signal.SIGINT, lambda *_: daemon.request_stop("SIGINT"))
+        if not args.no_rt:
+            lp = cfg.loop
+            rt = rtsetup.apply(priority=lp.rt_priority, cpus=lp.cpu_affinity, lock_memory=lp.lock_memory,
+                               dma_latency=lp.cpu_dma_latency)
+            log.info("rt_setup", granted=rt.report.granted, refused=rt.report.refused)
+            if logger:
+                logger.event(0.0, "info", "rt_setup", rt.report.as_dict())
+        log.info("start", bus=f"{cfg.can.interface}:{cfg.can.channel}", rate_hz=cfg.loop.rate_hz,
+                 trigger=daemon.trigger, db=db_path, autostart=daemon.sup.autostart)
+        notifier.status("starting")
+        summary = daemon.run(args.duration)
+    finally:
+        notifier.stopping()
+        close_bus(bus)
+        if rt is not None:
+            rt.close()
+        logsum = logger.stop() if logger else None
+        if db_path and daemon is not None:
+            with RunDB(db_path) as db:
+                db.set_meta("t0_monotonic_ns", str(daemon.t0_ns))
+                db.set_meta("outcome", f"stopped: {daemon.stop_reason or 'error'}")
+                db.set_meta("daemon_summary", summary)
+                if logsum is not None:
+                    db.set_meta("logger_summary", logsum)
+    summary["db"] = db_path
+    summary["stop_reason"] = daemon.stop_reason
+    log.info("stop", reason=daemon.stop_reason, ticks=summary.get("ticks"), overruns=summary.get("overruns"),
+             final_state=summary.get("final_state"), fault=summary.get("fault"))
+    if args.json:
+        print_json(summary)
+    return 0

@@ -1,0 +1,227 @@
+"""The plant emulator as its own process on the bus: it stands in for the dyno drive and the torque cell.
+
+It steps the truth model (vvdyno_rt.plant) once per period, publishes TorqueCell every period and
+DynoStatus every 10, and applies the newest valid DynoCommand -- with the drive's own watchdog: no valid
+DynoCommand for `command_timeout_ms`, or enable off, and the swashplate command drops to U = 0.
+
+Modes
+  realtime  fixed-rate loop on absolute deadlines (the plant's own clock)
+  lockstep  the plant advances one period per DynoCommand it receives (deterministic on slow machines;
+            the daemon runs with the frame trigger); without commands it still advances, at U = 0, every
+            `lockstep_timeout_s`, so a dead controller shows as a dyno at rest, not a frozen one.
+Truth (w, T_veh, T_dyno, cycle speed, applied U) is kept per step and written at the end (and every
+`flush_every_s`) to a small SQLite file for the demo and the tests to merge with the daemon's run database.
+"""
+
+from __future__ import annotations
+
+import math
+import sqlite3
+import time
+from pathlib import Path
+
+import can
+
+from .bus.codec import Codec, DrainStats, RxState, drain
+from .config import Config, PlantConfig
+from .cycles import Cycle, load_cycle
+from .plant.emulator import Plant
+from .rt.clock import PeriodicSchedule
+
+TRUTH_COLUMNS = ("k", "t_mono_ns", "t_s", "w_true_rad_s", "t_veh_true_nm", "t_dyno_true_nm", "v_cycle_mps", "u_applied", "dp_pa")
+
+
+class Emulator:
+    def __init__(
+        self,
+        cfg: Config,
+        plant_cfg: PlantConfig,
+        bus: can.BusABC,
+        codec: Codec,
+        *,
+        mode: str = "realtime",
+        cycle: Cycle | None = None,
+        truth_path: str | Path | None = None,
+        lockstep_timeout_s: float = 0.05,
+        flush_every_s: float = 10.0,
+    ):
+        self.dt = cfg.loop.dt_s
+        self.plant = Plant(plant_cfg, cfg.vehicle, self.dt, cycle)
+        self.bus = bus
+        self.codec = codec
+        self.mode = mode
+        self.rx = RxState(codec)
+        self.drain_stats = DrainStats()
+        self.timeout_ns = int(plant_cfg.actuator.command_timeout_ms * 1e6)
+        self.lockstep_timeout_s = lockstep_timeout_s
+        self.truth_path = Path(truth_path) if truth_path else None
+        self.flush_every = max(1, int(flush_every_s / self.dt))
+        self._truth: list[tuple] = []
+        self._con: sqlite3.Connection | None = None
+        self.stop_requested = False
+        self.u_applied = 0.0
+        self.commands = 0
+        self.timeouts = 0  # steps run at U = 0 because commands had stopped
+        self.send_errors = 0
+        self.steps = 0
+
+    def request_stop(self, *_: object) -> None:
+        self.stop_requested = True
+
+    def _send(self, msg: can.Message) -> None:
+        try:
+            self.bus.send(msg)
+        except (can.CanError, OSError, ValueError):
+            self.send_errors += 1
+
+    def _publish(self) -> None:
+        w, t, dp = self.plant.measure()
+        for m in self.codec.encode_cell(w, t):
+            self._send(m)
+        if self.steps % 10 == 0:
+            self._send(self.codec.encode_dyno_status(dp, self.plant.actuator.d, 0))
+
+    def _record(self, now_ns: int) -> None:
+        p = self.plant
+        self._truth.append((p.k, now_ns, p.t, p.shaft.w, p.t_veh, p.t_dyno, p.driver.v_ref, self.u_applied, p.actuator.dp))
+        if len(self._truth) >= self.flush_every:
+            self.flush()
+
+    def flush(self) -> None:
+        if not self.truth_path or not self._truth:
+            self._truth.clear()
+            return
+        if self._con is None:
+            self.truth_path.parent.mkdir(parents=True, exist_ok=True)
+            self._con = sqlite3.connect(str(self.truth_path))
+            self._con.execute("PRAGMA journal_mode=WAL")
+            self._con.execute(f"CREATE TABLE IF NOT EXISTS truth ({', '.join(TRUTH_COLUMNS)})")
+        self._con.executemany(f"INSERT INTO truth VALUES ({', '.join('?' * len(TRUTH_COLUMNS))})", self._truth)
+        self._con.commit()
+        self._truth.clear()
+
+    def close(self) -> None:
+        self.flush()
+        if self._con is not None:
+            self._con.close()
+            self._con = None
+
+    def _newest_command(self, now_ns: int, last_cmd_ns: int) -> tuple[float, int]:
+        seq0 = self.rx.dyno_command_seq
+        try:
+            drain(self.bus, self.rx, 64, stats=self.drain_stats)
+        except (can.CanError, OSError, ValueError):
+            pass
+        if self.rx.dyno_command_seq != seq0:
+            self.commands += self.rx.dyno_command_seq - seq0
+            last_cmd_ns = now_ns
+        cmd = self.rx.dyno_command
+        if cmd is None or now_ns - last_cmd_ns > self.timeout_ns or not cmd.enable:
+            if cmd is not None and now_ns - last_cmd_ns > self.timeout_ns:
+                self.timeouts += 1
+            return 0.0, last_cmd_ns
+        return cmd.u, last_cmd_ns
+
+    def run(self, duration_s: float | None = None) -> dict:
+        n_max = int(round(duration_s / self.dt)) if duration_s else None
+        clock = time.monotonic_ns
+        last_cmd_ns = -(1 << 62)
+        if self.mode == "lockstep":
+            self._publish()
+            while not self.stop_requested and (n_max is None or self.steps < n_max):
+                seq0 = self.rx.dyno_command_seq
+                deadline = time.monotonic() + self.lockstep_timeout_s
+                while self.rx.dyno_command_seq == seq0 and not self.stop_requested:
+                    left = deadline - time.monotonic()
+                    if left <= 0:
+                        break
+                    try:
+                        msg = self.bus.recv(left)
+                    except (can.CanError, OSError, ValueError):
+                        msg = None
+                        time.sleep(0.001)
+                    if msg is not None:
+                        self.rx(msg)
+                now = clock()
+                if self.rx.dyno_command_seq != seq0:
+                    self.commands += self.rx.dyno_command_seq - seq0
+                    cmd = self.rx.dyno_command
+                    self.u_applied = cmd.u if cmd.enable else 0.0
+                else:
+                    self.timeouts += 1
+                    self.u_applied = 0.0
+                self.plant.step(self.u_applied)
+                self.steps += 1
+                self._record(now)
+                self._publish()
+        else:
+            sched = PeriodicSchedule(int(round(self.dt * 1e9)))
+            sched.start()
+            while not self.stop_requested and (n_max is None or self.steps < n_max):
+                sched.wait()
+                now = clock()
+                self.u_applied, last_cmd_ns = self._newest_command(now, last_cmd_ns)
+                self.plant.step(self.u_applied)
+                self.steps += 1
+                self._record(now)
+                self._publish()
+        # the drive stops on its own: no torque when the emulator goes away
+        self.u_applied = 0.0
+        self.close()
+        return {
+            "steps": self.steps,
+            "commands": self.commands,
+            "timeout_steps": self.timeouts,
+            "send_errors": self.send_errors,
+            "rx": self.codec.rx_stats().as_dict(),
+            "final_u": self.u_applied,
+            "w_rad_s": self.plant.shaft.w,
+        }
+
+
+def read_truth(path: str | Path) -> dict:
+    import numpy as np
+
+    con = sqlite3.connect(f"file:{path}?mode=ro", uri=True)
+    try:
+        rows = con.execute(f"SELECT {', '.join(TRUTH_COLUMNS)} FROM truth ORDER BY k").fetchall()
+    finally:
+        con.close()
+    arr = np.array(rows, dtype=float) if rows else np.zeros((0, len(TRUTH_COLUMNS)))
+    return {c: arr[:, i] for i, c in enumerate(TRUTH_COLUMNS)}
+
+
+def merge_truth(db_path: str | Path, truth_path: str | Path, t0_monotonic_ns: int) -> int:
+    """Fill the truth columns of a daemon's run database from the emulator's truth, matched on the
+    shared CLOCK_MONOTONIC (both processes on one machine). Returns the number of rows updated."""
+    import numpy as np
+
+    tr = read_truth(truth_path)
+    if len(tr["k"]) < 2:
+        return 0
+    con = sqlite3.connect(str(db_path))
+    try:
+        rows = con.execute("SELECT rowid, t_s FROM samples").fetchall()
+        if not rows:
+            return 0
+        rowid = [r[0] for r in rows]
+        t_mono = np.array([r[1] for r in rows]) + t0_monotonic_ns * 1e-9
+        tt = tr["t_mono_ns"] * 1e-9
+        cols = ("w_true_rad_s", "t_veh_true_nm", "t_dyno_true_nm", "v_cycle_mps")
+        vals = [np.interp(t_mono, tt, tr[c]) for c in cols]
+        inside = (t_mono >= tt[0]) & (t_mono <= tt[-1])
+        upd = [tuple(float(v[i]) if inside[i] else None for v in vals) + (rowid[i],) for i in range(len(rowid))]
+        con.executemany(f"UPDATE samples SET {', '.join(c + ' = ?' for c in cols)} WHERE rowid = ?", upd)
+        con.commit()
+        return int(inside.sum())
+    finally:
+        con.close()
+
+
+def finite(x: float) -> bool:
+    return isinstance(x, float) and math.isfinite(x)
+
+
+def default_cycle(plant_cfg: PlantConfig, name: str | None = None) -> Cycle:
+    d = plant_cfg.driver
+    return load_cycle(name or d.cycle, d.speed_scale, d.min_speed_mps)

@@ -1,0 +1,293 @@
+"""The RT executive: the daemon's fixed-rate read -> update -> write loop (DESIGN §5).
+
+Each tick:  wait for the deadline (timer) or the next TorqueCell frame (frame trigger)
+            -> drain RX without blocking (newest of each message kept, every frame checked and counted)
+            -> supervise -> step the controller (RUNNING only) -> send DynoCommand
+            -> push one telemetry record; every N ticks ControllerStatus, events, systemd watchdog.
+One thread; nothing here touches the disk (the logger process does) or logs per tick.
+Overruns are counted by the schedule and never caught up in a burst.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import can
+import numpy as np
+
+from ..bus.codec import Codec, DrainStats, RxState, drain
+from ..config import Config
+from ..control.core import FLAG_SAT_HIGH, FLAG_SAT_LOW, Controller
+from ..supervisor import State, Supervisor
+from .clock import PeriodicSchedule
+
+FLAG_NO_NEW_CELL = 1 << 8  # this tick ran on a held (not new) torque-cell sample
+FLAG_OVERRUN = 1 << 9  # the schedule skipped deadlines before this tick
+FLAG_BUS_ERROR = 1 << 10  # send or receive raised this tick
+
+_NAN = math.nan
+
+
+@dataclass
+class LoopStats:
+    ticks: int = 0
+    cells: int = 0
+    ticks_without_cell: int = 0
+    bus_errors: int = 0
+    telemetry_drops: int = 0
+    last_bus_error: str = ""
+    lateness_us: list[float] = field(default_factory=list, repr=False)
+    compute_us: list[float] = field(default_factory=list, repr=False)
+
+    def timing(self) -> dict:
+        late = np.asarray(self.lateness_us) if self.lateness_us else np.zeros(1)
+        comp = np.asarray(self.compute_us) if self.compute_us else np.zeros(1)
+        return {
+            "period_jitter_p50_us": float(np.percentile(late, 50)),
+            "period_jitter_p99_us": float(np.percentile(late, 99)),
+            "period_jitter_p999_us": float(np.percentile(late, 99.9)),
+            "period_jitter_max_us": float(late.max()),
+            "compute_p50_us": float(np.percentile(comp, 50)),
+            "compute_p99_us": float(np.percentile(comp, 99)),
+            "compute_max_us": float(comp.max()),
+        }
+
+
+class Daemon:
+    """Runs the controller on a bus. The bus, codec, telemetry sink and notifier are handed in."""
+
+    def __init__(
+        self,
+        cfg: Config,
+        bus: can.BusABC,
+        codec: Codec,
+        *,
+        push_sample=None,  # callable(tuple) -> bool, e.g. LoggerProcess.push_sample
+        push_frame=None,  # callable(can.Message, is_rx) -> bool, for the raw CAN log
+        push_event=None,  # callable(t_s, level, event, detail) -> bool
+        notifier=None,  # rt.sdnotify.SdNotifier or None
+        autostart: bool | None = None,
+        trigger: str | None = None,
+        max_lateness_samples: int = 2_000_000,
+    ):
+        self.cfg = cfg
+        self.bus = bus
+        self.codec = codec
+        self.dt = cfg.loop.dt_s
+        self.period_ns = int(round(self.dt * 1e9))
+        self.trigger = trigger or cfg.loop.trigger
+        self.ctl = Controller(cfg)
+        sup_cfg = cfg.supervisor.model_copy()
+        if autostart is not None:
+            sup_cfg.autostart = autostart
+        self.sup = Supervisor(sup_cfg, self.dt, safe_u=cfg.controller.limits.safe_u)
+        self.rx = RxState(codec)
+        self.drain_stats = DrainStats()
+        self.push_sample = push_sample
+        self.push_frame = push_frame
+        self.push_event = push_event
+        self.notifier = notifier
+        self.stats = LoopStats()
+        self._max_samples = max_lateness_samples
+        self.stop_requested = False
+        self.stop_reason = ""
+        self.ready_sent = False
+        self.last_command: can.Message | None = None
+        self.t0_ns = 0
+
+    # signal handlers call this; the loop finishes its tick and stops
+    def request_stop(self, reason: str = "SIGTERM") -> None:
+        self.stop_requested = True
+        self.stop_reason = reason
+
+    def _event(self, t: float, level: str, event: str, detail: dict) -> None:
+        if self.push_event is not None:
+            self.push_event(t, level, event, detail)
+
+    def _send(self, msg: can.Message) -> bool:
+        try:
+            self.bus.send(msg)
+        except (can.CanError, OSError, ValueError) as e:
+            self.stats.bus_errors += 1
+            self.stats.last_bus_error = f"{type(e).__name__}: {e}"
+            return False
+        if self.push_frame is not None:
+            self.push_frame(msg, False)
+        return True
+
+    def run(self, duration_s: float | None = None) -> dict:
+        cfg = self.cfg
+        dt = self.dt
+        ctl, sup, rx, codec, bus = self.ctl, self.sup, self.rx, self.codec, self.bus
+        stats = self.stats
+        safe_u = cfg.controller.limits.safe_u
+        dp_nominal = cfg.rig.dp_nominal_pa
+        status_every = cfg.loop.status_every_n
+        push_sample = self.push_sample
+        push_frame = self.push_frame
+        lateness, compute = stats.lateness_us, stats.compute_us
+        max_samples = self._max_samples
+        frame_trigger = self.trigger == "frame"
+        period_ns = self.period_ns
+        stale_ns = int(cfg.supervisor.stale_ms * 1e6)
+        handler = rx
+        if push_frame is not None:
+            def handler(msg, _rx=rx, _pf=push_frame):  # noqa: ANN001 - raw log sees every received frame
+                _pf(msg, True)
+                _rx(msg)
+        sched = PeriodicSchedule(period_ns, int(cfg.loop.spin_us * 1000))
+        clock = time.monotonic_ns
+        self.t0_ns = t0 = clock()
+        end_ns = t0 + int(duration_s * 1e9) if duration_s else None
+        sched.start(t0)
+        w = t_meas = 0.0
+        last_cell_ns = -(1 << 62)
+        tick = -1
+        prev_wake = t0
+        last_status_ns = 0
+        watchdog_every = 0
+        if self.notifier is not None and self.notifier.watchdog_interval_s():
+            watchdog_every = max(1, int(self.notifier.watchdog_interval_s() / 2 / dt))
+        cell_seq_seen = 0
+        while True:
+            # ------------------------------------------------------------ wait
+            if frame_trigger:
+                wake = clock()
+                msg = None
+                try:
+                    msg = bus.recv(cfg.supervisor.stale_ms / 1000.0)
+                except (can.CanError, OSError, ValueError) as e:
+                    stats.bus_errors += 1
+                    stats.last_bus_error = f"{type(e).__name__}: {e}"
+                    time.sleep(self.dt)
+                if msg is not None:
+                    handler(msg)
+                now = clock()
+                late = 0
+                skipped = 0
+                tick += 1
+            else:
+                late = sched.wait()
+                now = clock()
+                skipped = sched.last_skipped
+                tick += 1 + skipped
+            t_s = (now - t0) * 1e-9
+            bus_ok = True
+            # ------------------------------------------------------------ read
+            try:
+                drain(bus, handler, 64, stats=self.drain_stats)
+            except (can.CanError, OSError, ValueError) as e:
+                bus_ok = False
+                stats.bus_errors += 1
+                stats.last_bus_error = f"{type(e).__name__}: {e}"
+            flags = FLAG_OVERRUN if skipped else 0
+            if rx.cell_seq != cell_seq_seen:
+                cell_seq_seen = rx.cell_seq
+                w, t_meas = rx.cell
+                last_cell_ns = now
+                stats.cells += 1
+            else:
+                flags |= FLAG_NO_NEW_CELL
+                stats.ticks_without_cell += 1
+            ds = rx.dyno_status
+            dp = ds.dp_pa if ds is not None else dp_nominal
+            dyno_fault = ds.fault_bits if ds is not None else 0
+            cr = rx.control_request
+            enable = bool(cr.enable) if cr is not None else False
+            reset = rx.take_reset()
+            # ------------------------------------------------------------ update
+            if self.stop_requested and sup.state != State.STOPPING:
+                sup.stop(t_s, self.stop_reason or "stop")
+            e2e_total = 0
+            for chk in codec.checkers.values():
+                s = chk.stats
+                e2e_total += s.bad_crc + s.repeated_counter + s.second_sender + s.bad_dlc
+            state = sup.update(
+                t_s,
+                sensor_age_s=(now - last_cell_ns) * 1e-9,
+                w=w,
+                t_meas=t_meas,
+                e2e_errors_total=e2e_total,
+                bus_ok=bus_ok and not self._bus_error_this_tick,
+                consecutive_overruns=sched.consecutive_overruns,
+                saturated=bool(ctl.flags & (FLAG_SAT_HIGH | FLAG_SAT_LOW)),
+                dyno_fault_bits=dyno_fault,
+                enable=enable,
+                reset=reset,
+            )
+            self._bus_error_this_tick = False
+            if sup.started:
+                ctl.reset(w, t_meas, dp)
+            if state == State.RUNNING:
+                u_ctl = ctl.step(w, t_meas, dp)
+                flags |= ctl.flags
+            else:
+                u_ctl = safe_u
+            u = sup.command(u_ctl)
+            # ------------------------------------------------------------ write
+            cmd = codec.encode_dyno_command(u, state == State.RUNNING)
+            if not self._send(cmd):
+                flags |= FLAG_BUS_ERROR
+                self._bus_error_this_tick = True
+            self.last_command = cmd
+            if tick % status_every == 0 or (state != State.RUNNING and now - last_status_ns > 10_000_000):
+                last_status_ns = now
+                self._send(codec.encode_controller_status(ctl.w_v, ctl.t_veh_hat, int(state), int(sup.fault)))
+                for ev in sup.drain_events():
+                    self._event(*ev)
+                if not self.ready_sent and state in (State.READY, State.RUNNING) and self.notifier is not None:
+                    self.notifier.ready(f"state {state.name}")
+                    self.ready_sent = True
+            if watchdog_every and tick % watchdog_every == 0 and sched.consecutive_overruns == 0 and bus_ok:
+                self.notifier.watchdog()
+            done = clock()
+            comp_us = (done - now) * 1e-3
+            period_us = (now - prev_wake) * 1e-3
+            prev_wake = now
+            if len(lateness) < max_samples:
+                lateness.append(late * 1e-3)
+                compute.append(comp_us)
+            stats.ticks += 1
+            if push_sample is not None:
+                running = state == State.RUNNING
+                if not push_sample((
+                    tick, t_s, w, ctl.w_v if running else w, t_meas, ctl.t_veh_hat, ctl.t_ff if running else 0.0,
+                    ctl.u_ff if running else 0.0, ctl.u_fb if running else 0.0, u, dp, int(state), flags,
+                    period_us, comp_us, _NAN, _NAN, _NAN, _NAN,
+                )):
+                    stats.telemetry_drops += 1
+            if state == State.STOPPING:
+                break
+            if end_ns is not None and now >= end_ns:
+                self.request_stop("duration")
+        # one last safe command (the supervisor is STOPPING: safe U, enable off)
+        last = codec.encode_dyno_command(sup.command(safe_u), False)
+        self._send(last)
+        self.last_command = last
+        for ev in sup.drain_events():
+            self._event(*ev)
+        return self.summary(sched)
+
+    _bus_error_this_tick = False
+
+    def summary(self, sched: PeriodicSchedule | None = None) -> dict:
+        st = self.stats
+        out = {
+            "ticks": st.ticks,
+            "cells": st.cells,
+            "ticks_without_cell": st.ticks_without_cell,
+            "bus_errors": st.bus_errors,
+            "last_bus_error": st.last_bus_error,
+            "telemetry_drops": st.telemetry_drops,
+            "final_state": self.sup.state.name,
+            "fault": self.sup.fault.name,
+            "rx": self.codec.rx_stats().as_dict(),
+            "drain": self.drain_stats.as_dict(),
+            **st.timing(),
+        }
+        if sched is not None:
+            out.update({f"schedule_{k}": v for k, v in sched.stats().items()})
+            out["overruns"] = sched.overruns
+        return out
