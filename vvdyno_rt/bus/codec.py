@@ -270,7 +270,13 @@ class _Tx:
                 self.values[s.name] = int(self.values[s.name])
         self.counter = 0
         self.data_ids = data_ids
-        self.counter_name = _e2e_signal_names(message)[1] if data_ids is not None else None
+        if data_ids is not None:
+            self.counter_name = _e2e_signal_names(message)[1]
+        else:  # no E2E: still roll a Profile-2-style counter if the message has one
+            try:
+                self.counter_name = _e2e_signal_names(message)[1]
+            except ValueError:
+                self.counter_name = None
         self.frame_id = message.frame_id
         self.is_extended = message.is_extended_frame
         self.length = message.length
@@ -279,8 +285,8 @@ class _Tx:
     def frame(self) -> can.Message:
         values = self.values
         ids = self.data_ids
-        if ids is not None:
-            c = self.counter
+        c = self.counter
+        if self.counter_name is not None:
             values[self.counter_name] = c
             self.counter = (c + 1) & 0x0F
         payload = bytearray(self.encode(values, True, False, False))
@@ -565,7 +571,11 @@ class Codec:
         v["CS_WVirtual"] = _clamp(_mul(w_v_rad_s, RAD_S_TO_RPM), self._lim_wv, st)
         v["CS_TVehHat"] = _clamp(t_veh_hat_nm, self._lim_tveh, st)
         if isinstance(state, str):
-            state = CONTROLLER_STATES.get(state, CONTROLLER_STATES["FAULT"])
+            s = CONTROLLER_STATES.get(state)
+            if s is None:
+                st.nonfinite += 1
+                s = CONTROLLER_STATES["FAULT"]
+            state = s
         v["CS_State"] = int(_clamp(state, self._lim_state, st))
         v["CS_FaultCode"] = int(_clamp(fault_code, self._lim_fault, st))
         return tx.frame()
@@ -797,12 +807,14 @@ def drain(bus: can.BusABC, handler: Callable[[can.Message], Any], max_frames: in
     recv = bus.recv
     seen: set[int] = set()
     n = 0
-    empties = 0
+    empties = 0  # consecutive
+    nones = 0  # total
     superseded = 0
     try:
         while n < max_frames:
             msg = recv(0)
             if msg is None:
+                nones += 1
                 if empties >= extra_polls:
                     break
                 empties += 1
@@ -821,7 +833,7 @@ def drain(bus: can.BusABC, handler: Callable[[can.Message], Any], max_frames: in
             stats.drains += 1
             stats.frames += n
             stats.superseded += superseded
-            stats.empty_polls += empties
+            stats.empty_polls += nones
             if n >= max_frames:
                 stats.truncated += 1
     return n

@@ -81,7 +81,7 @@ class CanConfig(_Model):
         description="arrival rate above this multiple of the DBC cycle time = second sender; None disables "
         "(lockstep / replay faster than real time)",
     )
-    rate_window_periods: int = Field(32, ge=4, description="rate-check window, in nominal periods")
+    rate_window_periods: int = Field(50, ge=4, description="rate-check window, in nominal periods")
 
     # --- torque-cell signal mapping ---
     signals: CellSignals = CellSignals()

@@ -64,6 +64,7 @@ def open_bus(can_cfg: CanConfig | None = None, *, interface: str | None = None, 
             url = chan if "://" in chan else "ws://" + chan
             # the keywords travel to the server and configure this client's virtual bus there
             bus = can.Bus(interface="remote", channel=url, receive_own_messages=own, ignore_config=True)
+            _remote_errors_as_can_errors(bus, url)
         else:
             kwargs: dict = {"receive_own_messages": own}
             if cfg.kernel_filters:
@@ -89,6 +90,24 @@ def open_bus(can_cfg: CanConfig | None = None, *, interface: str | None = None, 
         except (AttributeError, OSError) as exc:
             log.warning("could not set SO_RCVBUF=%d on %s: %s", cfg.rx_buffer_bytes, chan, exc)
     return bus
+
+
+def _remote_errors_as_can_errors(bus: can.BusABC, url: str) -> None:
+    """python-can-remote raises ``WebsocketClosed`` (a bare Exception) from ``recv`` once the
+    server is gone; re-raise it as ``can.CanOperationError`` like any interface going down."""
+    try:
+        from can_remote.websocket import WebsocketClosed
+    except ImportError:  # pragma: no cover
+        return
+    recv = bus.recv
+
+    def recv_checked(timeout: float | None = None):
+        try:
+            return recv(timeout)
+        except WebsocketClosed as exc:
+            raise can.CanOperationError(f"remote CAN server {url} closed the connection: {exc}") from exc
+
+    bus.recv = recv_checked  # type: ignore[method-assign]
 
 
 def close_bus(bus: can.BusABC | None) -> None:

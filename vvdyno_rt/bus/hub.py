@@ -56,7 +56,7 @@ class CanHub:
     """
 
     def __init__(self, channel: str = "vvdyno", *, host: str = "127.0.0.1", port: int = 0,
-                 startup_timeout_s: float = 15.0, log_path: str | Path | None = None) -> None:
+                 startup_timeout_s: float = 15.0, log_path: str | Path | None = None, rt_priority: int = 0) -> None:
         if host not in _LOOPBACK:
             raise ValueError(f"CanHub only serves on loopback (127.0.0.1), not {host!r}")
         self.channel = channel
@@ -64,6 +64,7 @@ class CanHub:
         self.port = port
         self.startup_timeout_s = startup_timeout_s
         self.log_path = Path(log_path) if log_path is not None else None
+        self.rt_priority = rt_priority
         self._proc: subprocess.Popen | None = None
         self._log = None
 
@@ -92,7 +93,7 @@ class CanHub:
         pkg_root = str(Path(__file__).resolve().parents[2])
         env["PYTHONPATH"] = pkg_root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
         cmd = [sys.executable, "-m", "vvdyno_rt.bus.hub", "--channel", self.channel, "--host", self.host,
-               "--port", str(self.port), "--parent-pid", str(os.getpid())]
+               "--port", str(self.port), "--parent-pid", str(os.getpid()), "--rt-priority", str(self.rt_priority)]
         self._proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=self._log, stdin=subprocess.DEVNULL,
                                       env=env)
         try:
@@ -186,8 +187,18 @@ def can_hub(channel: str = "vvdyno", **kwargs) -> Iterator[str]:
 # --------------------------------------------------------------------------- server process
 
 
-def _serve(channel: str, host: str, port: int, parent_pid: int | None) -> int:
+def _serve(channel: str, host: str, port: int, parent_pid: int | None, rt_priority: int = 0) -> int:
     import logging
+
+    # The relay runs several Python threads per client at ~2 kHz of frames: with the default 5 ms GIL
+    # switch interval a frame can wait 5-15 ms behind another thread (measured). Switch fast, and take
+    # SCHED_FIFO (best effort) before any thread exists, so every handler thread inherits it.
+    sys.setswitchinterval(0.0001)
+    if rt_priority > 0:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(rt_priority))
+        except (OSError, AttributeError):
+            pass
 
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s %(levelname)s %(message)s")
     from can_remote.server import RemoteServer
@@ -216,8 +227,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--host", default="127.0.0.1")
     ap.add_argument("--port", type=int, default=0, help="0 = any free port (printed as 'VVDYNO_HUB_PORT n')")
     ap.add_argument("--parent-pid", type=int, default=None, help="exit when this process is no longer the parent")
+    ap.add_argument("--rt-priority", type=int, default=0, help="SCHED_FIFO priority for the relay (best effort); 0 = none")
     a = ap.parse_args(argv)
-    return _serve(a.channel, a.host, a.port, a.parent_pid)
+    return _serve(a.channel, a.host, a.port, a.parent_pid, a.rt_priority)
 
 
 if __name__ == "__main__":

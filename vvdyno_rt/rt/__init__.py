@@ -1,1 +1,18 @@
+"""Real-time primitives: deadline clock and fixed-rate schedule, best-effort RT setup, systemd notify.
 
+``clock`` and ``sdnotify`` are imported eagerly (light, stdlib only); ``rtsetup`` on first access
+(it is also run as ``python -m vvdyno_rt.rt.rtsetup`` by ``probe()``).
+"""
+
+from .clock import HAVE_CLOCK_NANOSLEEP, PeriodicSchedule, monotonic_ns, sleep_until_ns
+from .sdnotify import SdNotifier
+
+__all__ = ["HAVE_CLOCK_NANOSLEEP", "PeriodicSchedule", "SdNotifier", "monotonic_ns", "rtsetup", "sleep_until_ns"]
+
+
+def __getattr__(name: str):
+    if name == "rtsetup":
+        import importlib
+
+        return importlib.import_module(".rtsetup", __name__)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

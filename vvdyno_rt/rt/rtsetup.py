@@ -261,6 +261,18 @@ def _step_switchinterval(seconds: float | None) -> StepResult:
     return StepResult("switch_interval", GRANTED, f"{sys.getswitchinterval()} s", None, sys.getswitchinterval())
 
 
+def _step_thread_stack(nbytes: int | None) -> StepResult:
+    if nbytes is None:
+        return StepResult("thread_stack", SKIPPED)
+    import threading
+
+    try:
+        threading.stack_size(int(nbytes))
+    except (ValueError, RuntimeError) as ex:
+        return StepResult("thread_stack", REFUSED, str(ex), None, nbytes)
+    return StepResult("thread_stack", GRANTED, f"new threads get {threading.stack_size()} byte stacks", None, nbytes)
+
+
 def apply(
     *,
     priority: int | None = 80,
@@ -270,6 +282,7 @@ def apply(
     gc_freeze: bool = True,
     dma_latency: bool = True,
     switch_interval_s: float | None = None,
+    thread_stack_bytes: int | None = None,
     dma_latency_path: str = DMA_LATENCY_PATH,
 ) -> RTSetup:
     """Apply every requested step to the calling process/thread; never raises for a refused step.
@@ -277,6 +290,8 @@ def apply(
     ``priority=None``/``cpus=None``/``lock_memory=False``/... skip a step. Order: timer slack,
     affinity, SCHED_FIFO (with SCHED_RESET_ON_FORK), gc collect/freeze/disable, mlockall (after the
     GC so freed garbage is not locked), /dev/cpu_dma_latency, switch interval.
+    ``thread_stack_bytes`` (e.g. 256 KiB) shrinks the stacks of threads created later: with
+    MCL_FUTURE each new thread's stack (8 MiB default) is locked in RAM.
     Allocate the process's big buffers (rings, numpy arrays) before calling it."""
     libc = _libc()
     rep = RTReport()
@@ -297,6 +312,7 @@ def apply(
         dma, fd = StepResult("cpu_dma_latency", REFUSED, f"unexpected {type(ex).__name__}: {ex}"), None
     rep.add(dma)
     rep.add(_step_switchinterval(switch_interval_s))
+    rep.add(_step_thread_stack(thread_stack_bytes))
     return RTSetup(rep, fd)
 
 

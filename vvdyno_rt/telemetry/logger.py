@@ -212,6 +212,10 @@ def run_logger(
 # ------------------------------------------------------------------------------ the process
 
 
+def _dropped(values) -> bool:
+    return False
+
+
 def _package_root() -> str:
     return str(Path(__file__).resolve().parents[2])
 
@@ -263,9 +267,15 @@ class LoggerProcess:
 
     # RT-side producers ------------------------------------------------------------------
     def push_frame(self, msg, is_rx: bool | None = None) -> bool:
-        return self.frames.push_message(msg, is_rx) if self.frames is not None else False
+        """Raw CAN log entry; give TX frames a ``timestamp`` (time.time(), like SocketCAN's RX stamps)."""
+        if self.frames is None or self._closed:
+            return False
+        return self.frames.push_message(msg, is_rx)
 
     def event(self, t_s: float, level: str, event: str, detail: dict | None = None) -> bool:
+        """Queue an event row (t_s, level, event, detail) for the events table; never blocks."""
+        if self._closed:
+            return False
         return self.events.push(t_s, level, event, detail)
 
     # lifecycle ---------------------------------------------------------------------------
@@ -299,6 +309,8 @@ class LoggerProcess:
         env["PYTHONPATH"] = os.pathsep.join(p for p in (_package_root(), env.get("PYTHONPATH")) if p)
         for k in ("NOTIFY_SOCKET", "WATCHDOG_USEC", "WATCHDOG_PID"):  # only the RT process talks to systemd
             env.pop(k, None)
+        for k in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):  # no idle BLAS pools
+            env.setdefault(k, "1")
         self._proc = subprocess.Popen(
             [self.python, "-m", "vvdyno_rt.telemetry.logger", "--config-stdin"],
             stdin=subprocess.PIPE,
@@ -341,7 +353,7 @@ class LoggerProcess:
                 except ValueError:
                     continue
         self._closed = True
-        self.push_sample = None
+        self.push_sample = _dropped  # late pushes after stop are harmless no-ops
         for r in (self.samples, self.frames, self.events):
             if r is not None:
                 r.close()

@@ -128,6 +128,12 @@ class _Ring:
             name = f"vvd{os.getpid()}_{cls.KIND}_{secrets.token_hex(4)}"
         size = _HDR_BYTES + cap * record_size
         shm = SharedMemory(name=name, create=True, size=size)  # tracked: unlinked if we die
+        # fault every page in now (and let mlockall lock them): the RT producer must not take a
+        # page fault on its first lap around the ring
+        chunk = bytes(min(size, 1 << 20))
+        for off in range(0, size, len(chunk)):
+            n = min(len(chunk), size - off)
+            shm.buf[off : off + n] = chunk[:n]
         hdr = shm.buf[:_HDR_BYTES].cast("Q")
         try:
             for i in range(len(hdr)):
@@ -153,6 +159,11 @@ class _Ring:
             except FileNotFoundError:
                 if time.monotonic() >= deadline:
                     raise
+                time.sleep(0.005)
+                continue
+            except ValueError:  # exists but not sized yet (creator between shm_open and ftruncate)
+                if time.monotonic() >= deadline:
+                    raise RingError(f"ring {name!r} exists but is empty") from None
                 time.sleep(0.005)
                 continue
             if shm.size >= _HDR_BYTES:
@@ -376,14 +387,15 @@ class FrameRing(_Ring):
         return True
 
     def push_message(self, msg, is_rx: bool | None = None) -> bool:
-        """Producer: a python-can ``Message`` (``is_rx`` overrides ``msg.is_rx``)."""
+        """Producer: a python-can ``Message`` (``is_rx`` overrides ``msg.is_rx``). A frame built for
+        sending has timestamp 0.0: it is stamped with ``time.time()`` (the clock SocketCAN RX stamps use)."""
         flags = (
             (FLAG_EXTENDED if msg.is_extended_id else 0)
             | (FLAG_ERROR if msg.is_error_frame else 0)
             | (FLAG_REMOTE if msg.is_remote_frame else 0)
             | (FLAG_RX if (msg.is_rx if is_rx is None else is_rx) else 0)
         )
-        return self.push(msg.timestamp, msg.arbitration_id, flags, msg.dlc, bytes(msg.data or b""))
+        return self.push(msg.timestamp or time.time(), msg.arbitration_id, flags, msg.dlc, bytes(msg.data or b""))
 
     def pop_batch(self, max_n: int = 4096) -> list[tuple[float, int, int, int, bytes]]:
         """Consumer: up to ``max_n`` frames as (timestamp, arbitration_id, flags, dlc, data[:dlc])."""
