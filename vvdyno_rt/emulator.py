@@ -59,6 +59,8 @@ class Emulator:
         self._truth: list[tuple] = []
         self._con: sqlite3.Connection | None = None
         self.stop_requested = False
+        self.mute_cell = False  # fault injection (SIGUSR1 toggles): the torque cell goes silent
+        self.cell_mutes = 0
         self.u_applied = 0.0
         self.commands = 0
         self.timeouts = 0  # steps run at U = 0 because commands had stopped
@@ -68,6 +70,10 @@ class Emulator:
     def request_stop(self, *_: object) -> None:
         self.stop_requested = True
 
+    def toggle_mute(self, *_: object) -> None:
+        self.mute_cell = not self.mute_cell
+        self.cell_mutes += 1
+
     def _send(self, msg: can.Message) -> None:
         try:
             self.bus.send(msg)
@@ -76,8 +82,9 @@ class Emulator:
 
     def _publish(self) -> None:
         w, t, dp = self.plant.measure()
-        for m in self.codec.encode_cell(w, t):
-            self._send(m)
+        if not self.mute_cell:
+            for m in self.codec.encode_cell(w, t):
+                self._send(m)
         if self.steps % 10 == 0:
             self._send(self.codec.encode_dyno_status(dp, self.plant.actuator.d, 0))
 
@@ -175,6 +182,7 @@ class Emulator:
             "send_errors": self.send_errors,
             "rx": self.codec.rx_stats().as_dict(),
             "final_u": self.u_applied,
+            "cell_mutes": self.cell_mutes,
             "w_rad_s": self.plant.shaft.w,
         }
 

@@ -44,16 +44,6 @@ def add_arguments(p) -> None:
     p.add_argument("--keep-truth", action="store_true", help="keep the emulator's truth file next to the run database")
 
 
-def _boost(pid: int | None, priority: int) -> None:
-    """Best effort: the hub forwards every frame, so give it SCHED_FIFO (its handler threads inherit it)."""
-    if not pid:
-        return
-    try:
-        os.sched_setscheduler(pid, os.SCHED_FIFO, os.sched_param(priority))
-    except (OSError, AttributeError):
-        pass
-
-
 def _spawn(argv: list[str], log_path: Path) -> subprocess.Popen:
     env = dict(os.environ)
     for k in ("NOTIFY_SOCKET", "WATCHDOG_USEC", "WATCHDOG_PID"):
@@ -91,10 +81,9 @@ def run(args) -> int:
         else:
             from ..bus.hub import CanHub
 
-            hub = CanHub("vvdyno-demo", log_path=work / "hub.log")
+            hub = CanHub("vvdyno-demo", log_path=work / "hub.log", rt_priority=60)
             chan = hub.start()
             iface = "remote"
-            _boost(hub.pid, 60)
     if iface == "remote":
         extra_sets += HUB_SETS
     if args.mode == "lockstep":

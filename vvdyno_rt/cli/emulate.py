@@ -1,4 +1,5 @@
 """The plant emulator as its own process on the bus: torque cell + dyno drive + the vehicle under test.
+SIGUSR1 toggles a silent torque cell (fault injection for tests and bench checks).
 Publishes TorqueCell at the loop rate and DynoStatus every 10 periods; applies DynoCommand with the drive's
 own timeout (no command for command_timeout_ms -> U = 0)."""
 
@@ -53,6 +54,7 @@ def run(args) -> int:
         rt = rtsetup.apply(priority=args.rt_priority, cpus=None, lock_memory=False, dma_latency=False, gc_freeze=True)
     signal.signal(signal.SIGTERM, emu.request_stop)
     signal.signal(signal.SIGINT, emu.request_stop)
+    signal.signal(signal.SIGUSR1, emu.toggle_mute)  # fault injection: torque cell silent / back
     print(json.dumps({"event": "emulator_started", "mode": args.mode, "cycle": cycle.name}), file=sys.stderr, flush=True)
     try:
         summary = emu.run(args.duration)

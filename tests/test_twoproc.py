@@ -1,0 +1,229 @@
+"""Emulator + daemon as two real OS processes over a real transport: the loopback hub (python-can-remote on
+127.0.0.1) everywhere, and real SocketCAN vcan0 (tests marked vcan: natively, or in the QEMU guest, where
+Python is ~18x slower, so the loop runs at 100 Hz and every threshold scales with the period)."""
+
+from __future__ import annotations
+
+import math
+import signal
+import sqlite3
+import time
+
+import can
+import numpy as np
+import pytest
+
+from twoproc import IN_GUEST, Probe, Rig, finish, kill_spawned, vvdyno
+from vvdyno_rt.emulator import read_truth
+from vvdyno_rt.rundb import read_events, read_meta, read_samples
+from vvdyno_rt.supervisor import State
+
+FAULT = int(State.FAULT)
+RUNNING = int(State.RUNNING)
+
+
+@pytest.fixture(autouse=True)
+def _no_leftovers():
+    yield
+    kill_spawned()
+
+
+@pytest.fixture(params=["hub", pytest.param("vcan", marks=pytest.mark.vcan)])
+def rig(request, tmp_path):
+    if request.param == "hub":
+        from vvdyno_rt.bus.hub import CanHub
+
+        hub = CanHub("twoproc", log_path=tmp_path / "hub.log", rt_priority=60)
+        url = hub.start()
+        # the hub is a websocket relay, not a real-time transport: its delivery gaps reach ~17 ms under load,
+        # so it runs with a 25 ms staleness limit; the literal "5 periods" is checked on SocketCAN (vcan)
+        yield Rig("remote", url, stale_ms=25.0)
+        hub.stop()
+    else:
+        rate = 100.0 if IN_GUEST else 1000.0
+        yield Rig("socketcan", request.getfixturevalue("vcan_channel"), rate_hz=rate, stale_ms=4.0 * 1000.0 / rate)
+
+
+def start_pair(rig: Rig, tmp_path, *, daemon_args=(), emu_args=(), cycle="us06"):
+    probe = Probe(rig)
+    truth = tmp_path / "truth.sqlite"
+    emu = vvdyno("emulate", *rig.sets(), *rig.bus_args(), "--cycle", cycle, "--truth", str(truth), "--json", *emu_args,
+                 log=tmp_path / "emulator.log")
+    db = tmp_path / "run.sqlite"
+    dmn = vvdyno("run", *rig.sets(), *rig.bus_args(), "--db", str(db), "--json", *daemon_args, log=tmp_path / "daemon.log")
+    return probe, emu, dmn, db, truth
+
+
+def logs(tmp_path) -> str:
+    out = []
+    for name in ("daemon.log", "emulator.log"):
+        p = tmp_path / name
+        if p.exists():
+            out.append(f"--- {name}\n" + p.read_text(errors="replace")[-3000:])
+    return "\n".join(out)
+
+
+def test_closed_loop_and_sigterm_last_command_safe(rig, tmp_path):
+    """Closed loop on a US06 segment; tracking close to the offline sim; SIGTERM -> the last DynoCommand is safe."""
+    probe, emu, dmn, db, truth = start_pair(rig, tmp_path, daemon_args=["--autostart"])
+    try:
+        assert probe.wait_state(RUNNING, 60), logs(tmp_path)
+        t_run = 12.0 if not IN_GUEST else 20.0
+        time.sleep(t_run)
+        assert probe.controller_state() == RUNNING, logs(tmp_path)
+        rc, summary = finish(dmn, signal.SIGTERM)
+        assert rc == 0, logs(tmp_path)
+        time.sleep(0.3)
+        cmds = probe.decoded("DynoCommand")
+        # the daemon's last frame: U = 0, enable off; before it, enabled commands while RUNNING
+        assert cmds[-1][1]["DC_U"] == 0.0 and cmds[-1][1]["DC_Enable"] == 0
+        assert sum(1 for _, d in cmds if d["DC_Enable"] == 1) > 0.8 * t_run * rig.rate_hz
+        erc, esum = finish(emu, signal.SIGTERM)
+        assert erc == 0
+    finally:
+        probe.close()
+    assert summary["final_state"] == "STOPPING" and summary["fault"] == "NONE", summary
+    # one samples row per tick, missing ticks only where overruns skipped deadlines
+    s = read_samples(db)
+    ticks = s["tick"].astype(int)
+    assert len(ticks) == summary["ticks"]
+    missing = int(ticks[-1] + 1 - len(ticks))
+    assert missing == summary["schedule_missed_deadlines"]
+    assert summary["overruns"] <= 0.001 * summary["ticks"] + 5
+    # tracking metrics against the offline sim of the same cycle (truth merged by the monotonic clock)
+    from vvdyno_rt import metrics as M
+    from vvdyno_rt.config import PlantConfig, load_config
+    from vvdyno_rt.emulator import merge_truth
+    from vvdyno_rt.sim import run as sim_run
+    from vvdyno_rt.cycles import load_cycle
+
+    meta = read_meta(db)
+    assert merge_truth(db, truth, int(meta["t0_monotonic_ns"])) > 0
+    s = read_samples(db)
+    run_ = s["state"] == RUNNING
+    cfg = load_config(sets=[f"loop.rate_hz={rig.rate_hz}", f"supervisor.stale_ms={rig.stale_ms}"])
+    m = M.compute(cfg, {k: v[run_] for k, v in s.items()}, rig.dt)
+    tr = read_truth(truth)
+    t_cyc0 = float(np.interp(s["t_s"][run_][0] + int(meta["t0_monotonic_ns"]) * 1e-9, tr["t_mono_ns"] * 1e-9, tr["t_s"]))
+    pc = PlantConfig()
+    cyc = load_cycle("us06", pc.driver.speed_scale, pc.driver.min_speed_mps)
+    from vvdyno_rt.cycles import Cycle
+
+    seg = Cycle("us06-seg", tuple(x - t_cyc0 for x in cyc.t if x >= t_cyc0), tuple(v for x, v in zip(cyc.t, cyc.v) if x >= t_cyc0))
+    ref = sim_run(cfg, pc, duration_s=float(run_.sum()) * rig.dt, cycle=seg).metrics
+    for k in ("speed_track_rms_rpm", "torque_err_true_std_nm"):
+        assert m[k] <= 1.5 * ref[k] + (0.2 if k.startswith("speed") else 0.3), (k, m[k], ref[k])
+
+
+def test_sensor_stop_faults_within_5_periods_and_reset_recovers(rig, tmp_path):
+    probe, emu, dmn, db, truth = start_pair(rig, tmp_path, daemon_args=["--autostart"])
+    try:
+        assert probe.wait_state(RUNNING, 60), logs(tmp_path)
+        time.sleep(1.0)
+        emu.send_signal(signal.SIGUSR1)  # the torque cell goes silent
+        assert probe.wait_state(FAULT, 10), logs(tmp_path)
+        time.sleep(0.5)
+        cmds = probe.decoded("DynoCommand")
+        assert cmds[-1][1]["DC_U"] == 0.0 and cmds[-1][1]["DC_Enable"] == 0
+        # latched: the cell comes back, the fault stays
+        emu.send_signal(signal.SIGUSR1)
+        time.sleep(1.0)
+        assert probe.controller_state() == FAULT
+        # ControlRequest reset (edge) with enable -> WAIT_SENSORS -> READY -> RUNNING
+        probe.send(probe.codec.encode_control_request(True, True))
+        time.sleep(0.05)
+        probe.send(probe.codec.encode_control_request(True, False))
+        assert probe.wait_state(RUNNING, 20), logs(tmp_path)
+        rc, summary = finish(dmn)
+        assert rc == 0
+        finish(emu)
+    finally:
+        probe.close()
+    s = read_samples(db)
+    # periods from the last new torque-cell sample to the first tick that commanded the safe U in FAULT
+    flags = s["flags"].astype(int)
+    state = s["state"].astype(int)
+    i_fault = int(np.argmax(state == FAULT))
+    new_cell = np.where((flags[:i_fault] & (1 << 8)) == 0)[0]
+    last_cell = int(new_cell[-1])
+    periods = int(s["tick"][i_fault] - s["tick"][last_cell])
+    stale_periods = math.ceil(rig.stale_ms / (rig.dt * 1000.0))
+    assert periods <= max(5, stale_periods + 1), (periods, stale_periods)
+    assert s["u"][i_fault] == 0.0
+    ev = read_events(db)
+    names = [(e[2], e[3].get("fault"), e[3].get("to")) for e in ev]
+    assert ("fault", "STALE_SENSOR", None) in names
+    assert any(e[2] == "reset" for e in ev)
+    assert names.index(("fault", "STALE_SENSOR", None)) < [n[0] for n in names].index("reset")
+
+
+def test_sigkill_daemon_emulator_goes_to_zero_within_timeout(rig, tmp_path):
+    probe, emu, dmn, db, truth = start_pair(rig, tmp_path, daemon_args=["--autostart"])
+    try:
+        assert probe.wait_state(RUNNING, 60), logs(tmp_path)
+        time.sleep(3.0)
+        dmn.kill()  # SIGKILL: no last frame from the daemon
+        dmn.wait()
+        t_kill = time.monotonic()
+        time.sleep(1.0)
+        finish(emu)
+    finally:
+        probe.close()
+    cmds = probe.of("DynoCommand")
+    t_last_cmd = cmds[-1][0]
+    assert t_last_cmd <= t_kill
+    tr = read_truth(truth)
+    t = tr["t_mono_ns"] * 1e-9
+    u = tr["u_applied"]
+    after = t > t_last_cmd
+    assert np.any(u[~after][-200:] != 0.0)  # it was really being driven
+    # the drive's own timeout: 10 ms (+ one period of the emulator + arrival jitter on the probe's clock)
+    i0 = int(np.argmax(after & (u == 0.0)))
+    assert np.all(u[i0:] == 0.0)
+    assert t[i0] - t_last_cmd <= 0.010 + 2 * rig.dt + 0.005, t[i0] - t_last_cmd
+
+
+def test_bad_frames_are_counted_never_crash(rig, tmp_path):
+    probe, emu, dmn, db, truth = start_pair(rig, tmp_path, daemon_args=["--autostart"],
+                                            emu_args=[])
+    try:
+        assert probe.wait_state(RUNNING, 60), logs(tmp_path)
+        cod = probe.codec
+        tc = cod.messages["TorqueCell"]
+        good = cod.encode_torque_cell(10.0, 5.0)
+        for _ in range(5):
+            bad_crc = can.Message(arbitration_id=tc.frame_id, data=bytes([good.data[0] ^ 0xFF]) + bytes(good.data[1:]),
+                                  is_extended_id=False)
+            probe.send(bad_crc)
+            time.sleep(0.03)
+            probe.send(can.Message(arbitration_id=tc.frame_id, data=bytes(good.data[:3]), is_extended_id=False))  # DLC 3
+            time.sleep(0.03)
+            for aid in (0x7FF, 0x123, 0x555):
+                probe.send(can.Message(arbitration_id=aid, data=b"\x00" * 8, is_extended_id=False))
+            probe.send(can.Message(arbitration_id=0x1ABCDEF, data=b"\x01", is_extended_id=True))
+            time.sleep(0.03)
+        rc, summary = finish(dmn)
+        finish(emu)
+    finally:
+        probe.close()
+    assert rc == 0, logs(tmp_path)
+    rx = summary["rx"]
+    assert rx["bad_crc"] >= 5 and rx["bad_dlc"] >= 5, rx
+    # unknown IDs: the hub delivers them (software), SocketCAN's kernel filters drop them before us
+    if rig.interface == "remote":
+        assert rx["unknown_id"] >= 20, rx
+    assert summary["fault"] in ("NONE", "E2E"), summary
+
+
+def test_bad_config_exits_2_and_sends_nothing(rig, tmp_path):
+    probe = Probe(rig)
+    try:
+        p = vvdyno("run", *rig.bus_args(), "--set", "vehicle.mass_kg=-1", "--autostart", log=tmp_path / "daemon.log")
+        rc, _ = finish(p, sig=None, timeout=60)
+        time.sleep(0.3)
+        assert rc == 2
+        err = (tmp_path / "daemon.log").read_text()
+        assert "vehicle.mass_kg" in err
+        assert probe.of("DynoCommand") == [] and probe.of("ControllerStatus") == []
+    finally:
+        probe.close()

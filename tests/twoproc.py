@@ -1,0 +1,157 @@
+"""Helpers for the two-process tests: a transport (loopback hub, or real SocketCAN vcan0), the emulator and
+the daemon as real OS processes, and a probe on the same bus that watches and injects frames."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import can
+
+from vvdyno_rt.bus.codec import Codec
+from vvdyno_rt.bus.config import CanConfig
+
+IN_GUEST = os.environ.get("VVDYNO_IN_GUEST") == "1"
+
+
+@dataclass
+class Rig:
+    interface: str
+    channel: str
+    rate_hz: float = 1000.0
+    stale_ms: float = 4.0
+    extra: list[str] = field(default_factory=list)
+
+    @property
+    def dt(self) -> float:
+        return 1.0 / self.rate_hz
+
+    def sets(self) -> list[str]:
+        s = [f"loop.rate_hz={self.rate_hz}", f"supervisor.stale_ms={self.stale_ms}", *self.extra]
+        return [a for x in s for a in ("--set", x)]
+
+    def bus_args(self) -> list[str]:
+        return ["--interface", self.interface, "--channel", self.channel]
+
+    def can_config(self) -> CanConfig:
+        return CanConfig(interface=self.interface, channel=self.channel)
+
+    def open_bus(self) -> can.BusABC:
+        if self.interface == "remote":
+            return can.Bus(interface="remote", channel=self.channel, ignore_config=True)
+        return can.Bus(interface=self.interface, channel=self.channel, ignore_config=True)
+
+
+_SPAWNED: list[subprocess.Popen] = []
+
+
+def vvdyno(*argv: str, log: Path) -> subprocess.Popen:
+    env = dict(os.environ)
+    p = subprocess.Popen([sys.executable, "-m", "vvdyno_rt", *argv], stdout=subprocess.PIPE,
+                         stderr=open(log, "wb"), stdin=subprocess.DEVNULL, env=env)  # noqa: SIM115
+    _SPAWNED.append(p)
+    return p
+
+
+def kill_spawned() -> None:
+    """Teardown: nothing a test started may outlive it (a FIFO daemon left running starves the next test)."""
+    while _SPAWNED:
+        p = _SPAWNED.pop()
+        if p.poll() is None:
+            p.kill()
+            try:
+                p.wait(5)
+            except subprocess.TimeoutExpired:
+                pass
+
+
+def finish(proc: subprocess.Popen, sig: int | None = signal.SIGTERM, timeout: float = 30.0) -> tuple[int, dict | None]:
+    if sig is not None and proc.poll() is None:
+        proc.send_signal(sig)
+    try:
+        out, _ = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, _ = proc.communicate()
+    js = None
+    for line in reversed((out or b"").decode(errors="replace").splitlines()):
+        try:
+            js = json.loads(line)
+            break
+        except ValueError:
+            continue
+    return proc.returncode, js
+
+
+class Probe:
+    """A third node on the bus: records every frame (with the monotonic time it arrived) and sends frames."""
+
+    def __init__(self, rig: Rig):
+        self.bus = rig.open_bus()
+        self.codec = Codec(rig.can_config())
+        self.frames: list[tuple[float, can.Message]] = []
+        self._stop = False
+        self._lock = threading.Lock()
+        self._t = threading.Thread(target=self._run, daemon=True)
+        self._t.start()
+
+    def _run(self) -> None:
+        # a starved reader backs the relay up for everyone: give this thread (only) RT priority, best effort
+        try:
+            os.sched_setscheduler(threading.get_native_id(), os.SCHED_FIFO, os.sched_param(50))
+        except (OSError, AttributeError):
+            pass
+        while not self._stop:
+            try:
+                m = self.bus.recv(0.05)
+            except Exception:  # noqa: BLE001 - bus gone at teardown
+                time.sleep(0.01)
+                continue
+            if m is not None:
+                with self._lock:
+                    self.frames.append((time.monotonic(), m))
+
+    def send(self, msg: can.Message) -> None:
+        self.bus.send(msg)
+
+    def of(self, name: str) -> list[tuple[float, can.Message]]:
+        fid = self.codec.messages[name].frame_id
+        with self._lock:
+            return [(t, m) for t, m in self.frames if m.arbitration_id == fid and not m.is_error_frame]
+
+    def decoded(self, name: str) -> list[tuple[float, dict]]:
+        msg = self.codec.messages[name]
+        out = []
+        for t, m in self.of(name):
+            try:
+                out.append((t, msg.decode(m.data, decode_choices=False)))
+            except Exception:  # noqa: BLE001 - injected garbage
+                continue
+        return out
+
+    def controller_state(self) -> int | None:
+        d = self.decoded("ControllerStatus")
+        return int(d[-1][1]["CS_State"]) if d else None
+
+    def wait_state(self, state: int, timeout: float) -> bool:
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            if self.controller_state() == state:
+                return True
+            time.sleep(0.02)
+        return False
+
+    def close(self) -> None:
+        self._stop = True
+        self._t.join(2.0)
+        try:
+            self.bus.shutdown()
+        except Exception:  # noqa: BLE001
+            pass
