@@ -7,6 +7,7 @@ import importlib
 import sys
 
 from ..config import ConfigError
+from ..control.design import DesignError
 
 COMMANDS = ["design", "sim", "run", "emulate", "demo", "check", "replay", "verify", "report", "export"]
 
@@ -40,6 +41,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(modules[args.command].run(args) or 0)
     except ConfigError as e:
+        print(f"vvdyno-rt {args.command}: {e}", file=sys.stderr)
+        return 2
+    except DesignError as e:
         print(f"vvdyno-rt {args.command}: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 
 from ..config import Config
-from .design import FeedbackDesign, synthesize
+from .design import DesignError, FeedbackDesign, synthesize
 from .feedback import Feedback
 from .feedforward import Feedforward
 from .observer import TorqueObserver
@@ -39,7 +39,9 @@ class Controller:
         self.dt = dt = cfg.loop.dt_s
         self.design = design or synthesize(cfg)
         if not self.design.checks["discrete"]["stable"]:
-            raise ValueError("feedback design gives an unstable discrete closed loop")
+            raise DesignError(
+                f"the feedback design gives an unstable discrete closed loop (max |z| = "
+                f"{self.design.checks['discrete']['max_pole_radius']:.4f}); see `vvdyno-rt design`")
         self.observer = TorqueObserver(cfg.rig.j_trans_kgm2, c.observer.pole_rad_s, dt, c.observer.order)
         self.vehicle = VirtualVehicle(cfg.vehicle, dt)
         k, a, b = actuator_params(cfg)

@@ -158,6 +158,12 @@ def synthesize(cfg: Config, *, delay_samples: int = 1) -> FeedbackDesign:
     c_tf = Tf([g, g * d1, g * d0], [1.0, c_pole, 0.0])
     target = Tf([wn * wn], [1.0, c_pole, wn * wn])
     prewarp = fb.prewarp_rad_s or wn
+    nyquist = math.pi / dt
+    if not prewarp < nyquist:
+        raise DesignError(
+            f"controller.feedback: the Tustin pre-warp frequency {prewarp:g} rad/s (omega_n unless prewarp_rad_s is set) "
+            f"must be below the Nyquist frequency {nyquist:.4g} rad/s of loop.rate_hz={1 / dt:g}; "
+            "lower omega_n_rad_s or raise loop.rate_hz")
     k_t = prewarp / math.tan(prewarp * dt / 2.0)
     des = FeedbackDesign(
         structure=fb.structure, model=model, plant_ol=plant_ol, target=target, c=c_tf, gain=g,

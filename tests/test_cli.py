@@ -1,0 +1,67 @@
+"""design and check: what they print, and that a bad design or config exits 2."""
+
+import json
+
+import pytest
+
+from vvdyno_rt.cli import main
+
+
+def run_json(capsys, argv):
+    rc = main(argv)
+    out = capsys.readouterr().out
+    return rc, json.loads(out)
+
+
+def test_design_json_reports_the_checks(capsys):
+    rc, d = run_json(capsys, ["design", "--json"])
+    assert rc == 0
+    assert d["structure"] == "series"
+    assert d["checks"]["closed_loop_vs_T0_max_rel_err"] < 1e-6
+    assert d["checks"]["c_discrete_vs_continuous_max_rel_err_below_100_rad_s"] < 0.01
+    assert d["checks"]["discrete"]["stable"] and d["checks"]["discrete"]["max_pole_radius"] < 1
+    assert d["checks"]["discrete"]["phase_margin_deg"] > 45
+    assert len(d["C_discrete"]["num"]) == 3
+
+
+def test_design_paper_literal_prints_eq19(capsys, tmp_path):
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    rc = main(["design", "-c", str(root / "config/paper-rig.yaml"), "-c", str(root / "config/paper-literal.yaml")])
+    out = capsys.readouterr().out
+    assert rc == 0
+    assert "158.7 * (s^2 + 5.9 s + 4.5) / (s^2 + 20 s)" in out
+    assert "overrides the synthesized 35.27" in out
+
+
+def test_design_unstable_exits_2(capsys):
+    rc = main(["design", "--set", "controller.feedback.omega_n_rad_s=3000", "--set", "controller.feedback.zeta=0.1"])
+    assert rc == 2
+    assert "unstable" in capsys.readouterr().err
+
+
+def test_design_prewarp_beyond_nyquist_exits_2(capsys):
+    rc = main(["design", "--set", "loop.rate_hz=100", "--set", "controller.feedback.omega_n_rad_s=400"])
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert "Nyquist" in err and "loop.rate_hz=100" in err
+
+
+def test_check_bus_load_and_rt(capsys):
+    rc, d = run_json(capsys, ["check", "--json"])
+    assert rc == 0
+    bl = d["bus_load"]
+    # two 1 ms frames + two 10 ms frames at 1 Mbit/s: 24.4 % nominal, 29.7 % worst case (111 / 135 bits a frame)
+    assert bl["total_nominal"] == pytest.approx(0.2442, abs=1e-3)
+    assert bl["total_worst"] == pytest.approx(0.297, abs=1e-3)
+    assert not bl["warning"]
+    assert "sched_fifo" in d["rt"]["steps"]
+    rc, d = run_json(capsys, ["check", "--json", "--no-rt-probe", "--set", "can.bitrate=500000"])
+    assert rc == 0 and d["bus_load"]["warning"]
+    assert any("bus load" in w for w in d["warnings"])
+
+
+def test_check_bad_config_exits_2(capsys):
+    assert main(["check", "--set", "can.interface=nonsense"]) == 2
+    assert "can.interface" in capsys.readouterr().err
