@@ -52,6 +52,7 @@ def test_autostart():
         (dict(bus_ok=False), Fault.BUS),
         (dict(consecutive_overruns=20), Fault.OVERRUN),
         (dict(dyno_fault_bits=4), Fault.DYNO_FAULT),
+        (dict(foreign_commands=1), Fault.SECOND_CONTROLLER),
     ],
 )
 def test_each_fault_latches_and_commands_safe(kwargs, fault):

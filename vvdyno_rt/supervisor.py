@@ -7,7 +7,7 @@ READY         sensors fresh, dyno held at the safe command; enable (ControlReque
 RUNNING       the controller's command goes out; enable dropped -> READY
 FAULT         any fault: stale torque cell, E2E errors above the limit, overspeed, torque out of range,
               non-finite values, saturation held too long, bus error / interface down, repeated overruns,
-              dyno drive fault bits. The command goes to the safe value (at once, or ramped). Latched:
+              dyno drive fault bits, a second controller sending DynoCommand. The command goes to the safe value (at once, or ramped). Latched:
               only a reset request (rising edge) leaves it, back to WAIT_SENSORS.
 STOPPING      shutdown: safe command, nothing leaves it.
 """
@@ -40,6 +40,7 @@ class Fault(IntEnum):
     BUS = 7
     OVERRUN = 8
     DYNO_FAULT = 9
+    SECOND_CONTROLLER = 10  # another node sends DynoCommand on our bus
 
 
 class Supervisor:
@@ -61,6 +62,7 @@ class Supervisor:
         self._e2e_bucket = 0.0
         self._e2e_leak = cfg.e2e_error_limit / cfg.e2e_window_s * dt
         self._e2e_seen = 0
+        self._foreign_seen = 0
         self._reset_prev = False
         self._u_out = safe_u
         self._ramp = (cfg.safe_ramp_per_s * dt) if cfg.safe_ramp_per_s else math.inf
@@ -100,6 +102,7 @@ class Supervisor:
         consecutive_overruns: int = 0,
         saturated: bool = False,
         dyno_fault_bits: int = 0,
+        foreign_commands: int = 0,
         enable: bool = False,
         reset: bool = False,
     ) -> State:
@@ -141,6 +144,9 @@ class Supervisor:
             self.trip(now, Fault.TORQUE_RANGE, t_meas_nm=round(t_meas, 2))
         elif dyno_fault_bits and st != State.WAIT_SENSORS:
             self.trip(now, Fault.DYNO_FAULT, bits=int(dyno_fault_bits))
+        elif foreign_commands > self._foreign_seen:
+            self.trip(now, Fault.SECOND_CONTROLLER, frames=int(foreign_commands))
+        self._foreign_seen = foreign_commands
         if self.state == State.FAULT:
             return self.state
         if st == State.RUNNING:

@@ -214,6 +214,7 @@ class Daemon:
                 consecutive_overruns=sched.consecutive_overruns,
                 saturated=bool(ctl.flags & (FLAG_SAT_HIGH | FLAG_SAT_LOW)),
                 dyno_fault_bits=dyno_fault,
+                foreign_commands=rx.dyno_command_seq,  # we never receive our own: any is a second controller
                 enable=enable,
                 reset=reset,
             )
