@@ -1,0 +1,55 @@
+"""Golden replay of a recorded demo run (emulator + daemon over the loopback hub, raw CAN log from the logger):
+bit-exact with the recorded config, a nonzero what-if with another; BLF and ASC."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from vvdyno_rt.cli import main
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    d = tmp_path_factory.mktemp("rec")
+    out = {}
+    for ext in ("blf", "asc"):
+        db = d / f"run-{ext}.sqlite"
+        log = d / f"run.{ext}"
+        cp = subprocess.run([sys.executable, "-m", "vvdyno_rt", "demo", "--duration", "4", "--cycle", "us06",
+                             "--db", str(db), "--raw-log", str(log), "--json"], capture_output=True, text=True, timeout=180)
+        assert cp.returncode == 0, cp.stderr[-3000:]
+        out[ext] = (db, log, json.loads(cp.stdout))
+    return out
+
+
+@pytest.mark.parametrize("ext", ["blf", "asc"])
+def test_replay_is_bit_exact_with_the_recorded_config(recorded, ext, capsys):
+    db, log, demo = recorded[ext]
+    rc = main(["replay", str(log), "--from-run", str(db), "--json"])
+    res = json.loads(capsys.readouterr().out)
+    assert rc == 0, res
+    assert res["bit_exact"] and res["payload_exact"] and res["mismatches"] == 0
+    assert res["running_ticks"] > 2000  # it really replayed a closed loop
+    assert res["compared"] >= demo["running_steps"]
+
+
+def test_changed_config_reports_the_difference(recorded, capsys):
+    db, log, _ = recorded["blf"]
+    rc = main(["replay", str(log), "--from-run", str(db), "--set", "controller.feedback.omega_n_rad_s=40", "--json"])
+    res = json.loads(capsys.readouterr().out)
+    assert rc == 1
+    assert not res["bit_exact"] and res["max_abs_du"] > 1e-3 and res["rms_du"] > 0
+    assert res["first_divergence_s"] is not None and res["first_divergence_s"] >= 0
+
+
+def test_missing_or_foreign_log_exits_2(tmp_path, capsys):
+    assert main(["replay", str(tmp_path / "nope.blf")]) == 2
+    assert "no such CAN log" in capsys.readouterr().err
+    import can
+
+    foreign = tmp_path / "foreign.asc"
+    with can.Logger(str(foreign)) as w:
+        w.on_message_received(can.Message(arbitration_id=0x123, data=b"\x01\x02", timestamp=1.0))
+    assert main(["replay", str(foreign)]) == 2
