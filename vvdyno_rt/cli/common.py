@@ -59,7 +59,8 @@ def print_json(obj) -> None:
     sys.stdout.flush()
 
 
-def print_table(d: dict, keys: list[str] | None = None, out=sys.stdout) -> None:
+def print_table(d: dict, keys: list[str] | None = None, out=None) -> None:
+    out = out or sys.stdout
     keys = keys or list(d)
     width = max(len(k) for k in keys) if keys else 0
     for k in keys:
