@@ -117,161 +117,172 @@ class Daemon:
             self.push_frame(msg, False)
         return True
 
-    def run(self, duration_s: float | None = None) -> dict:
-        cfg = self.cfg
-        dt = self.dt
-        ctl, sup, rx, codec, bus = self.ctl, self.sup, self.rx, self.codec, self.bus
-        stats = self.stats
-        safe_u = cfg.controller.limits.safe_u
-        dp_nominal = cfg.rig.dp_nominal_pa
-        status_every = cfg.loop.status_every_n
-        push_sample = self.push_sample
-        push_frame = self.push_frame
-        lateness, compute = stats.lateness_us, stats.compute_us
-        max_samples = self._max_samples
-        frame_trigger = self.trigger == "frame"
-        period_ns = self.period_ns
-        stale_ns = int(cfg.supervisor.stale_ms * 1e6)
-        handler = rx
-        if push_frame is not None:
-            def handler(msg, _rx=rx, _pf=push_frame):  # noqa: ANN001 - raw log sees every received frame
+    # ------------------------------------------------------------------ one tick (clock injected)
+    def start(self, t0_ns: int) -> None:
+        """Reset the per-run state; t0_ns is the run's time zero (CLOCK_MONOTONIC on the rig)."""
+        self.t0_ns = t0_ns
+        self._w = self._t_meas = 0.0
+        self._last_cell_ns = -(1 << 62)
+        self._tick = -1
+        self._prev_wake = t0_ns
+        self._last_status_ns = 0
+        self._cell_seq_seen = 0
+        self._bus_error_this_tick = False
+        self._watchdog_every = 0
+        n = self.notifier
+        if n is not None and n.watchdog_interval_s():
+            self._watchdog_every = max(1, int(n.watchdog_interval_s() / 2 / self.dt))
+        handler = self.rx
+        if self.push_frame is not None:
+            pf, rx = self.push_frame, self.rx
+
+            def handler(msg, _rx=rx, _pf=pf):  # noqa: ANN001 - the raw log sees every received frame
                 _pf(msg, True)
                 _rx(msg)
-        sched = PeriodicSchedule(period_ns, int(cfg.loop.spin_us * 1000))
+        self.handler = handler
+
+    def tick(self, now: int, skipped: int = 0, late_ns: int = 0, consecutive_overruns: int = 0) -> State:
+        """Read -> update -> write for one period that started at `now` (ns). Pure of clocks: time comes in."""
+        cfg = self.cfg
+        ctl, sup, rx, codec, stats = self.ctl, self.sup, self.rx, self.codec, self.stats
+        self._tick += 1 + skipped
+        tick = self._tick
+        t_s = (now - self.t0_ns) * 1e-9
+        bus_ok = True
+        # ------------------------------------------------------------ read
+        try:
+            drain(self.bus, self.handler, cfg.can.drain_max_frames, stats=self.drain_stats)
+        except (can.CanError, OSError, ValueError) as e:
+            bus_ok = False
+            stats.bus_errors += 1
+            stats.last_bus_error = f"{type(e).__name__}: {e}"
+        flags = FLAG_OVERRUN if skipped else 0
+        if rx.cell_seq != self._cell_seq_seen:
+            self._cell_seq_seen = rx.cell_seq
+            self._w, self._t_meas = rx.cell
+            self._last_cell_ns = now
+            stats.cells += 1
+        else:
+            flags |= FLAG_NO_NEW_CELL
+            stats.ticks_without_cell += 1
+        w, t_meas = self._w, self._t_meas
+        ds = rx.dyno_status
+        dp = ds.dp_pa if ds is not None else cfg.rig.dp_nominal_pa
+        cr = rx.control_request
+        # ------------------------------------------------------------ update
+        if self.stop_requested and sup.state != State.STOPPING:
+            sup.stop(t_s, self.stop_reason or "stop")
+        e2e_total = 0
+        for chk in codec.checkers.values():
+            st_ = chk.stats
+            e2e_total += st_.bad_crc + st_.repeated_counter + st_.second_sender + st_.bad_dlc
+        state = sup.update(
+            t_s,
+            sensor_age_s=(now - self._last_cell_ns) * 1e-9,
+            w=w,
+            t_meas=t_meas,
+            e2e_errors_total=e2e_total,
+            bus_ok=bus_ok and not self._bus_error_this_tick,
+            consecutive_overruns=consecutive_overruns,
+            saturated=bool(ctl.flags & (FLAG_SAT_HIGH | FLAG_SAT_LOW)),
+            dyno_fault_bits=ds.fault_bits if ds is not None else 0,
+            foreign_commands=rx.dyno_command_seq,  # we never receive our own: any is a second controller
+            enable=bool(cr.enable) if cr is not None else False,
+            reset=rx.take_reset(),
+        )
+        self._bus_error_this_tick = False
+        if sup.started:
+            ctl.reset(w, t_meas, dp)
+        running = state == State.RUNNING
+        if running:
+            u_ctl = ctl.step(w, t_meas, dp)
+            flags |= ctl.flags
+        else:
+            u_ctl = cfg.controller.limits.safe_u
+        u = sup.command(u_ctl)
+        # ------------------------------------------------------------ write
+        cmd = codec.encode_dyno_command(u, running)
+        if not self._send(cmd):
+            flags |= FLAG_BUS_ERROR
+            self._bus_error_this_tick = True
+        self.last_command = cmd
+        if tick % cfg.loop.status_every_n == 0 or (not running and now - self._last_status_ns > 10_000_000):
+            self._last_status_ns = now
+            self._send(codec.encode_controller_status(ctl.w_v, ctl.t_veh_hat, int(state), int(sup.fault)))
+            for ev in sup.drain_events():
+                self._event(*ev)
+            if not self.ready_sent and state in (State.READY, State.RUNNING) and self.notifier is not None:
+                self.notifier.ready(f"state {state.name}")
+                self.ready_sent = True
+        if self._watchdog_every and tick % self._watchdog_every == 0 and consecutive_overruns == 0 and bus_ok:
+            self.notifier.watchdog()
+        comp_us = (time.monotonic_ns() - now) * 1e-3 if self._measure_compute else 0.0
+        period_us = (now - self._prev_wake) * 1e-3
+        self._prev_wake = now
+        if len(stats.lateness_us) < self._max_samples:
+            stats.lateness_us.append(late_ns * 1e-3)
+            stats.compute_us.append(comp_us)
+        stats.ticks += 1
+        ps = self.push_sample
+        if ps is not None and not ps((
+            tick, t_s, w, ctl.w_v if running else w, t_meas, ctl.t_veh_hat, ctl.t_ff if running else 0.0,
+            ctl.u_ff if running else 0.0, ctl.u_fb if running else 0.0, u, dp, int(state), flags,
+            period_us, comp_us, _NAN, _NAN, _NAN, _NAN,
+        )):
+            stats.telemetry_drops += 1
+        return state
+
+    _measure_compute = True
+
+    # ------------------------------------------------------------------ the loop
+    def run(self, duration_s: float | None = None) -> dict:
+        cfg = self.cfg
+        bus, stats = self.bus, self.stats
+        sched = PeriodicSchedule(self.period_ns, int(cfg.loop.spin_us * 1000))
         clock = time.monotonic_ns
-        self.t0_ns = t0 = clock()
+        t0 = clock()
+        self.start(t0)
         end_ns = t0 + int(duration_s * 1e9) if duration_s else None
         sched.start(t0)
-        w = t_meas = 0.0
-        last_cell_ns = -(1 << 62)
-        tick = -1
-        prev_wake = t0
-        last_status_ns = 0
-        watchdog_every = 0
-        if self.notifier is not None and self.notifier.watchdog_interval_s():
-            watchdog_every = max(1, int(self.notifier.watchdog_interval_s() / 2 / dt))
-        cell_seq_seen = 0
+        frame_trigger = self.trigger == "frame"
+        recv_timeout = cfg.supervisor.stale_ms / 1000.0
+        handler = self.handler
+        tick = self.tick
         while True:
-            # ------------------------------------------------------------ wait
-            if frame_trigger:
-                wake = clock()
-                msg = None
+            if frame_trigger:  # the torque cell is the clock: step on each frame (or on staleness)
                 try:
-                    msg = bus.recv(cfg.supervisor.stale_ms / 1000.0)
+                    msg = bus.recv(recv_timeout)
                 except (can.CanError, OSError, ValueError) as e:
+                    msg = None
                     stats.bus_errors += 1
                     stats.last_bus_error = f"{type(e).__name__}: {e}"
+                    self._bus_error_this_tick = True
                     time.sleep(self.dt)
                 if msg is not None:
                     handler(msg)
                 now = clock()
-                late = 0
-                skipped = 0
-                tick += 1
+                state = tick(now)
             else:
                 late = sched.wait()
                 now = clock()
-                skipped = sched.last_skipped
-                tick += 1 + skipped
-            t_s = (now - t0) * 1e-9
-            bus_ok = True
-            # ------------------------------------------------------------ read
-            try:
-                drain(bus, handler, 64, stats=self.drain_stats)
-            except (can.CanError, OSError, ValueError) as e:
-                bus_ok = False
-                stats.bus_errors += 1
-                stats.last_bus_error = f"{type(e).__name__}: {e}"
-            flags = FLAG_OVERRUN if skipped else 0
-            if rx.cell_seq != cell_seq_seen:
-                cell_seq_seen = rx.cell_seq
-                w, t_meas = rx.cell
-                last_cell_ns = now
-                stats.cells += 1
-            else:
-                flags |= FLAG_NO_NEW_CELL
-                stats.ticks_without_cell += 1
-            ds = rx.dyno_status
-            dp = ds.dp_pa if ds is not None else dp_nominal
-            dyno_fault = ds.fault_bits if ds is not None else 0
-            cr = rx.control_request
-            enable = bool(cr.enable) if cr is not None else False
-            reset = rx.take_reset()
-            # ------------------------------------------------------------ update
-            if self.stop_requested and sup.state != State.STOPPING:
-                sup.stop(t_s, self.stop_reason or "stop")
-            e2e_total = 0
-            for chk in codec.checkers.values():
-                s = chk.stats
-                e2e_total += s.bad_crc + s.repeated_counter + s.second_sender + s.bad_dlc
-            state = sup.update(
-                t_s,
-                sensor_age_s=(now - last_cell_ns) * 1e-9,
-                w=w,
-                t_meas=t_meas,
-                e2e_errors_total=e2e_total,
-                bus_ok=bus_ok and not self._bus_error_this_tick,
-                consecutive_overruns=sched.consecutive_overruns,
-                saturated=bool(ctl.flags & (FLAG_SAT_HIGH | FLAG_SAT_LOW)),
-                dyno_fault_bits=dyno_fault,
-                foreign_commands=rx.dyno_command_seq,  # we never receive our own: any is a second controller
-                enable=enable,
-                reset=reset,
-            )
-            self._bus_error_this_tick = False
-            if sup.started:
-                ctl.reset(w, t_meas, dp)
-            if state == State.RUNNING:
-                u_ctl = ctl.step(w, t_meas, dp)
-                flags |= ctl.flags
-            else:
-                u_ctl = safe_u
-            u = sup.command(u_ctl)
-            # ------------------------------------------------------------ write
-            cmd = codec.encode_dyno_command(u, state == State.RUNNING)
-            if not self._send(cmd):
-                flags |= FLAG_BUS_ERROR
-                self._bus_error_this_tick = True
-            self.last_command = cmd
-            if tick % status_every == 0 or (state != State.RUNNING and now - last_status_ns > 10_000_000):
-                last_status_ns = now
-                self._send(codec.encode_controller_status(ctl.w_v, ctl.t_veh_hat, int(state), int(sup.fault)))
-                for ev in sup.drain_events():
-                    self._event(*ev)
-                if not self.ready_sent and state in (State.READY, State.RUNNING) and self.notifier is not None:
-                    self.notifier.ready(f"state {state.name}")
-                    self.ready_sent = True
-            if watchdog_every and tick % watchdog_every == 0 and sched.consecutive_overruns == 0 and bus_ok:
-                self.notifier.watchdog()
-            done = clock()
-            comp_us = (done - now) * 1e-3
-            period_us = (now - prev_wake) * 1e-3
-            prev_wake = now
-            if len(lateness) < max_samples:
-                lateness.append(late * 1e-3)
-                compute.append(comp_us)
-            stats.ticks += 1
-            if push_sample is not None:
-                running = state == State.RUNNING
-                if not push_sample((
-                    tick, t_s, w, ctl.w_v if running else w, t_meas, ctl.t_veh_hat, ctl.t_ff if running else 0.0,
-                    ctl.u_ff if running else 0.0, ctl.u_fb if running else 0.0, u, dp, int(state), flags,
-                    period_us, comp_us, _NAN, _NAN, _NAN, _NAN,
-                )):
-                    stats.telemetry_drops += 1
+                state = tick(now, sched.last_skipped, late, sched.consecutive_overruns)
             if state == State.STOPPING:
                 break
             if end_ns is not None and now >= end_ns:
                 self.request_stop("duration")
-        # one last safe command (the supervisor is STOPPING: safe U, enable off)
-        last = codec.encode_dyno_command(sup.command(safe_u), False)
+        return self.finish(sched)
+
+    def finish(self, sched: PeriodicSchedule | None = None) -> dict:
+        """One last safe command (the supervisor is STOPPING: safe U, enable off); the summary."""
+        sup = self.sup
+        if sup.state != State.STOPPING:
+            sup.stop((time.monotonic_ns() - self.t0_ns) * 1e-9, self.stop_reason or "stop")
+        last = self.codec.encode_dyno_command(sup.command(self.cfg.controller.limits.safe_u), False)
         self._send(last)
         self.last_command = last
         for ev in sup.drain_events():
             self._event(*ev)
         return self.summary(sched)
-
-    _bus_error_this_tick = False
 
     def summary(self, sched: PeriodicSchedule | None = None) -> dict:
         st = self.stats
