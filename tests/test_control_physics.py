@@ -236,3 +236,22 @@ def test_sign_convention_flipped_cell_gives_same_run():
     # and NOT undoing it is caught by physics: the estimate flips sign and tracking collapses
     c = sim.run(Config(), pc, duration_s=20.0).metrics
     assert c["speed_track_rms_rpm"] > 10 * sim.run(Config(), PlantConfig(), duration_s=20.0).metrics["speed_track_rms_rpm"]
+
+
+@pytest.mark.parametrize("prewarp", [None, 10.0, 100.0])
+def test_discretization_helpers_equal_scipy_signal(prewarp):
+    """design.zoh_tf / tustin_tf (written on scipy.linalg to keep scipy.signal out of the daemon) = scipy.signal."""
+    from vvdyno_rt.control.design import tustin_tf, zoh_tf
+
+    dt = 1e-3
+    cases = [Tf([2835.0], [1.0, 5.9, 1.665]), Tf([0.03527, 0.2081, 0.05874], [1.0, 20.0, 0.0]),
+             Tf([3.0, 1.0], [1.0, 4.0, 3.0]), Tf([300.0 / 5.6, 300.0], [1.0, 300.0])]
+    for t in cases:
+        n, d, _ = signal.cont2discrete((t.num, t.den), dt, method="zoh")
+        z = zoh_tf(t, dt)
+        assert np.allclose(np.trim_zeros(np.atleast_2d(n)[0], "f"), z.num, rtol=1e-7, atol=1e-12)
+        assert np.allclose(d, z.den, rtol=1e-9)
+        fs = 1 / dt if prewarp is None else prewarp / (2 * math.tan(prewarp * dt / 2))
+        bn, bd = signal.bilinear(t.num, t.den, fs=fs)
+        tt = tustin_tf(t, dt, prewarp)
+        assert np.allclose(bn, tt.num, rtol=1e-9, atol=1e-15) and np.allclose(bd, tt.den, rtol=1e-9)

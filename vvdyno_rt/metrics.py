@@ -14,7 +14,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy import signal
 
 from .config import Config
 from .control.vehicle import RoadLoad
@@ -24,6 +23,8 @@ from .units import MPH_MPS, RPM_RAD_S
 def _lowpass(x: np.ndarray, fc: float, fs: float) -> np.ndarray:
     if len(x) < 20:
         return x
+    from scipy import signal  # offline only (1 s to import): never in the RT process
+
     sos = signal.butter(2, fc, fs=fs, output="sos")
     return signal.sosfiltfilt(sos, x)
 

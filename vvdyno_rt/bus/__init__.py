@@ -1,52 +1,34 @@
-"""CAN I/O: DBC codec with AUTOSAR E2E Profile 2, bus factory, RX drain, bus load.
+"""CAN I/O: DBC codec with AUTOSAR E2E Profile 2, bus factory, RX drain, bus load, loopback hub.
 
-``hub`` (a python-can-remote server for two processes without kernel CAN) is imported
-lazily so ``python -m vvdyno_rt.bus.hub`` runs cleanly.
+The names below are imported lazily (PEP 562), so `vvdyno_rt.bus.config` (the pydantic model the main
+config embeds) does not pull cantools and python-can into every process that only reads a config.
 """
 
-from .busload import BusLoad, MessageLoad, bus_load, bus_load_for_config, bus_load_from_dbc, frame_bits
-from .codec import (
-    CONTROLLER_STATES,
-    KIND_CELL,
-    KIND_CONTROL_REQUEST,
-    KIND_CONTROLLER_STATUS,
-    KIND_DYNO_COMMAND,
-    KIND_DYNO_STATUS,
-    REJECT_CATEGORIES,
-    CellRx,
-    Codec,
-    ControllerStatusRx,
-    ControlRequestRx,
-    DrainStats,
-    DynoCommandRx,
-    DynoStatusRx,
-    RxChecker,
-    RxFrame,
-    RxState,
-    RxStats,
-    TxStats,
-    default_dbc_path,
-    drain,
-    load_dbc,
-)
-from .config import CanConfig, CellSignals, SpeedSignalMap, TorqueSignalMap
-from .factory import BusOpenError, close_bus, open_bus
+from __future__ import annotations
 
-__all__ = [
-    "BusLoad", "MessageLoad", "bus_load", "bus_load_for_config", "bus_load_from_dbc", "frame_bits",
-    "CONTROLLER_STATES", "KIND_CELL", "KIND_CONTROL_REQUEST", "KIND_CONTROLLER_STATUS", "KIND_DYNO_COMMAND",
-    "KIND_DYNO_STATUS", "REJECT_CATEGORIES", "CellRx", "Codec", "ControllerStatusRx", "ControlRequestRx",
-    "DrainStats", "DynoCommandRx", "DynoStatusRx", "RxChecker", "RxFrame", "RxState", "RxStats", "TxStats",
-    "default_dbc_path", "drain", "load_dbc",
-    "CanConfig", "CellSignals", "SpeedSignalMap", "TorqueSignalMap",
-    "BusOpenError", "close_bus", "open_bus",
-    "CanHub", "HubError", "can_hub",
-]
+import importlib
+
+_WHERE = {
+    **{n: "busload" for n in ("BusLoad", "MessageLoad", "bus_load", "bus_load_for_config", "bus_load_from_dbc", "frame_bits")},
+    **{n: "codec" for n in (
+        "CONTROLLER_STATES", "KIND_CELL", "KIND_CONTROL_REQUEST", "KIND_CONTROLLER_STATUS", "KIND_DYNO_COMMAND",
+        "KIND_DYNO_STATUS", "REJECT_CATEGORIES", "CellRx", "Codec", "ControllerStatusRx", "ControlRequestRx",
+        "DrainStats", "DynoCommandRx", "DynoStatusRx", "RxChecker", "RxFrame", "RxState", "RxStats", "TxStats",
+        "default_dbc_path", "drain", "load_dbc")},
+    **{n: "config" for n in ("CanConfig", "CellSignals", "SpeedSignalMap", "TorqueSignalMap")},
+    **{n: "factory" for n in ("BusOpenError", "close_bus", "open_bus")},
+    **{n: "hub" for n in ("CanHub", "HubError", "can_hub")},
+}
+
+__all__ = sorted(_WHERE)
 
 
 def __getattr__(name: str):
-    if name in ("CanHub", "HubError", "can_hub"):
-        from . import hub
+    mod = _WHERE.get(name)
+    if mod is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    return getattr(importlib.import_module(f"{__name__}.{mod}"), name)
 
-        return getattr(hub, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+
+def __dir__() -> list[str]:
+    return __all__

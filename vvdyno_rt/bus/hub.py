@@ -24,6 +24,12 @@ Behaviour worth knowing (python-can-remote 0.3.0, checked by the tests):
 
 from __future__ import annotations
 
+
+if __name__ == "__main__":  # a process of its own: keep python-can from importing asammdf (~1 s, threads)
+    import sys as _sys
+
+    _sys.modules.setdefault("asammdf", None)
+
 import argparse
 import contextlib
 import os

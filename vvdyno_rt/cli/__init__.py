@@ -32,7 +32,19 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict]:
     return parser, modules
 
 
+# python-can imports asammdf (for MF4 logs) as soon as `can` is imported: ~1 s and native threads in every
+# process. Only export/report write MF4; everywhere else, and above all in the RT process, keep it out.
+_NEED_ASAMMDF = {"export", "report"}
+
+
+def _keep_asammdf_out(argv: list[str]) -> None:
+    cmd = next((a for a in argv if not a.startswith("-")), None)
+    if cmd not in _NEED_ASAMMDF and "asammdf" not in sys.modules:
+        sys.modules["asammdf"] = None  # type: ignore[assignment]  # import fails fast -> python-can skips MF4
+
+
 def main(argv: list[str] | None = None) -> int:
+    _keep_asammdf_out(sys.argv[1:] if argv is None else argv)
     parser, modules = build_parser()
     args = parser.parse_args(argv)
     if not args.command:

@@ -18,7 +18,7 @@ import math
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
-from scipy import signal
+from scipy.linalg import expm
 
 from ..config import Config
 
@@ -82,18 +82,73 @@ def tf_str(t: Tf, var: str = "s") -> str:
     return f"({poly(t.num)}) / ({poly(t.den)})"
 
 
+# The two conversions below are scipy.signal's cont2discrete(method="zoh") and bilinear(), written on
+# scipy.linalg: importing scipy.signal costs ~1.2 s (measured) in every daemon start (~20 s in the QEMU guest),
+# for two calls at start-up. tests/test_control_physics.py checks both against scipy.signal.
+def _tf2ss(num: list[float], den: list[float]) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """Controllable canonical form of a proper SISO transfer function."""
+    den = np.asarray(den, float)
+    num = np.asarray(num, float)
+    a0 = den[0]
+    den = den / a0
+    num = np.concatenate([np.zeros(len(den) - len(num)), num]) / a0
+    n = len(den) - 1
+    d = float(num[0])
+    b = num[1:] - d * den[1:]  # strictly proper remainder
+    A = np.zeros((n, n))
+    A[0, :] = -den[1:]
+    A[1:, :-1] = np.eye(n - 1)
+    B = np.zeros((n, 1))
+    B[0, 0] = 1.0
+    C = b.reshape(1, n)
+    return A, B, C, d
+
+
+def _ss2tf(A: np.ndarray, B: np.ndarray, C: np.ndarray, d: float) -> tuple[np.ndarray, np.ndarray]:
+    den = np.poly(A)
+    num = np.poly(A - B @ C) + (d - 1.0) * den
+    return num, den
+
+
 def zoh_tf(t: Tf, dt: float) -> Tf:
-    num, den, _ = signal.cont2discrete((t.num, t.den), dt, method="zoh")
-    num = np.atleast_2d(num)[0]
+    A, B, C, d = _tf2ss(t.num, t.den)
+    n = A.shape[0]
+    M = np.zeros((n + 1, n + 1))
+    M[:n, :n] = A
+    M[:n, n:] = B
+    E = expm(M * dt)
+    num, den = _ss2tf(E[:n, :n], E[:n, n:], C, d)
+    num = np.where(np.abs(num) < 1e-14 * max(1.0, float(np.max(np.abs(num)))), 0.0, num)
     num = np.trim_zeros(num, "f") if np.any(num) else num
     return Tf(list(num), list(den), dt)
 
 
+def _bilinear(num: list[float], den: list[float], k: float) -> tuple[np.ndarray, np.ndarray]:
+    """Substitute s = k (z - 1) / (z + 1) and normalize: num(z) / den(z), den[0] = 1."""
+    n = max(len(num), len(den)) - 1
+    zm1 = np.poly1d([1.0, -1.0])
+    zp1 = np.poly1d([1.0, 1.0])
+
+    def sub(c: list[float]) -> np.ndarray:
+        c = list(c)
+        m = len(c) - 1
+        out = np.poly1d([0.0])
+        for i, ci in enumerate(c):
+            p = m - i  # power of s
+            out = out + ci * (k**p) * (zm1**p) * (zp1 ** (n - p))
+        return np.atleast_1d(out.coeffs).astype(float)
+
+    bz, az = sub(num), sub(den)
+    bz = np.concatenate([np.zeros(n + 1 - len(bz)), bz])
+    az = np.concatenate([np.zeros(n + 1 - len(az)), az])
+    return bz / az[0], az / az[0]
+
+
 def tustin_tf(t: Tf, dt: float, prewarp: float | None) -> Tf:
-    fs = 1.0 / dt
+    k = 2.0 / dt
     if prewarp:
-        fs = prewarp / (2.0 * math.tan(prewarp * dt / 2.0))
-    num, den = signal.bilinear(t.num, t.den, fs=fs)
+        k = prewarp / math.tan(prewarp * dt / 2.0)
+    num, den = _bilinear(t.num, t.den, k)
     return Tf(list(num), list(den), dt)
 
 

@@ -23,6 +23,12 @@ child's original stdout; anything the child prints goes to stderr.
 
 from __future__ import annotations
 
+
+if __name__ == "__main__":  # a process of its own: keep python-can from importing asammdf (~1 s, threads)
+    import sys as _sys
+
+    _sys.modules.setdefault("asammdf", None)
+
 import json
 import os
 import select
