@@ -1,0 +1,31 @@
+"""Shared pytest setup for vvdyno-rt tests.
+
+The vcan harness (tests/harness/vcan_guest.py) gives tests marked ``@pytest.mark.vcan`` a real SocketCAN
+``vcan0``: on the host when its kernel has vcan, else inside a QEMU guest booted once per session, else
+they are skipped with the reason. ``python -m tests.harness.vcan_guest status`` says which and why.
+"""
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import pytest
+
+_TESTS = str(Path(__file__).resolve().parent)
+if _TESTS not in sys.path:  # also works with --import-mode=importlib
+    sys.path.insert(0, _TESTS)
+
+from harness.vcan_guest import VcanGuestPlugin  # noqa: E402
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    if not config.pluginmanager.has_plugin("vvdyno-vcan-guest"):
+        config.pluginmanager.register(VcanGuestPlugin(config), "vvdyno-vcan-guest")
+
+
+@pytest.fixture
+def vcan_channel(request: pytest.FixtureRequest) -> str:
+    """SocketCAN channel for tests marked ``vcan`` (up natively, or inside the QEMU guest)."""
+    if request.node.get_closest_marker("vcan") is None:
+        pytest.fail("the vcan_channel fixture is only for tests marked @pytest.mark.vcan")
+    return "vcan0"
