@@ -1,0 +1,186 @@
+"""Vehicle presets and the verification procedures (§1066.265 inertia, §1066.270 coastdown, §1066.245 response).
+
+Short windows and single runs keep this fast; the CLI defaults run the full procedures."""
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from vvdyno_rt import verify
+from vvdyno_rt.cli import main
+from vvdyno_rt.config import Config, ConfigError, PlantConfig, load_config, si_to_lbf
+from vvdyno_rt.control.vehicle import RoadLoad
+from vvdyno_rt.rundb import read_meta, read_samples
+
+ROOT = Path(__file__).resolve().parents[1]
+PICKUP = ROOT / "config/vehicles/pickup.yaml"
+CAR = ROOT / "config/vehicles/default-car.yaml"
+RIG = ROOT / "config/paper-rig.yaml"
+
+
+# --------------------------------------------------------------------------------------------------
+# presets
+# --------------------------------------------------------------------------------------------------
+def test_pickup_preset_lbf_to_si_matches_hand_values():
+    veh = load_config([PICKUP]).vehicle
+    a, b, c = veh.road_load.si()
+    # by hand: 1 lbf = 4.4482216152605 N, 1 mph = 0.44704 m/s
+    assert a == pytest.approx(45.0 * 4.4482216152605, rel=1e-12)  # 200.170 N
+    assert a == pytest.approx(200.16997, abs=1e-5)
+    assert b == pytest.approx(0.5 * 4.4482216152605 / 0.44704, rel=1e-12)  # 4.97519 N/(m/s)
+    assert b == pytest.approx(4.975194, abs=1e-6)
+    assert c == pytest.approx(0.035 * 4.4482216152605 / 0.44704**2, rel=1e-12)  # 0.779043 N/(m/s)^2
+    assert c == pytest.approx(0.779043, abs=1e-6)
+    assert si_to_lbf(a, b, c) == pytest.approx((45.0, 0.5, 0.035), rel=1e-12)
+    # the road load at 50 mph in lbf: 45 + 0.5*50 + 0.035*2500 = 157.5 lbf
+    assert RoadLoad(veh).force(50 * 0.44704) / 4.4482216152605 == pytest.approx(157.5, rel=1e-9)
+    assert veh.mass_kg == 2600 and veh.wheel_radius_m == 0.39
+    assert veh.j_veh_kgm2 == pytest.approx(2600 * (0.39 / veh.final_drive_ratio) ** 2)
+
+
+def test_default_car_preset_is_the_embedded_default():
+    assert load_config([RIG, CAR]) == Config()
+    assert load_config([CAR]).vehicle == Config().vehicle
+
+
+def test_pickup_layers_on_the_paper_rig():
+    cfg = load_config([RIG, PICKUP])
+    assert cfg.vehicle == load_config([PICKUP]).vehicle
+
+
+def test_envelope_pickup_at_its_real_axle_is_beyond_the_rig_and_the_preset_is_not():
+    real = load_config([PICKUP], ["vehicle.final_drive_ratio=3.73"])
+    env = verify.envelope(real)
+    assert env["max_accel_mph_s"] < 1.0  # 1 mph/s at 40 mph needs ~1.4 U of the paper rig
+    assert verify.rates_up_to(env["max_accel_mph_s"]) == [0.25]
+    preset = verify.envelope(load_config([PICKUP]))
+    assert preset["max_accel_mph_s"] >= 1.0 and preset["max_decel_mph_s"] >= 1.0
+    assert preset["overspeed_mph"] > 85.0  # the coastdown from 80 mph (+5 mph run-in) fits under overspeed
+    car = verify.envelope(Config())
+    assert verify.rates_up_to(car["max_accel_mph_s"]) == [1.0]
+    assert verify.rates_up_to(car["max_decel_mph_s"]) == [1.0, 2.0]
+    assert verify.rates_up_to(0.1) == []
+
+
+# --------------------------------------------------------------------------------------------------
+# procedures
+# --------------------------------------------------------------------------------------------------
+def test_inertia_short_window_within_goal_both_directions():
+    res = verify.inertia(Config(), PlantConfig(), rates=[1.0], runs=1, v_lo_mph=10, v_hi_mph=20)
+    assert [(x["direction"], x["rate_mph_s"]) for x in res["results"]] == [("accel", 1.0), ("decel", 1.0)]
+    for x in res["results"]:
+        run = x["runs"][0]
+        assert run["a_target_mph_s"] == pytest.approx(1.0 if x["direction"] == "accel" else -1.0, rel=0.05)
+        assert abs(run["error_pct"]) < verify.INERTIA_TOL_PCT[1]
+        assert x["pass"] and x["goal_met"]
+        assert run["window_s"] == pytest.approx(10.0, rel=0.06)
+    assert res["pass"] and res["tolerance"]["regulation_pct"] == 1.0 and res["tolerance"]["goal_pct"] == 0.25
+
+
+def test_inertia_and_coastdown_catch_an_uncalibrated_torque_cell_offset():
+    # a 2 N m offset the controller does not know makes the observer see 2 N m of phantom vehicle torque
+    pc = PlantConfig()
+    pc.torque_cell.offset_nm = 2.0
+    res = verify.inertia(Config(), pc, rates=[1.0], decel_rates=[], runs=1, v_lo_mph=10, v_hi_mph=20)
+    err = res["results"][0]["runs"][0]["error_pct"]
+    # expected about +offset / (J_veh dw/dt) = 2 / (8.44 * 5.96) = +4 %
+    assert 2.5 < err < 5.5
+    assert not res["pass"]
+    cd = verify.coastdown(Config(), pc, v_top_mph=20.0, v_end_mph=10.0)
+    (band,) = cd["results"]
+    # the phantom torque pushes: the measured road force is lower by ~2 N m / ratio = 27 N
+    assert band["error_n"] == pytest.approx(-2.0 / Config().vehicle.ratio_m_per_rad, rel=0.15)
+    assert not cd["pass"]
+
+
+def test_coastdown_bands_and_band_mean_target():
+    cfg = Config()
+    res = verify.coastdown(cfg, PlantConfig(), v_top_mph=30.0, v_end_mph=10.0)
+    assert [x["band_mph"] for x in res["results"]] == [[30.0, 20.0], [20.0, 10.0]]
+    road = RoadLoad(cfg.vehicle)
+    for x in res["results"]:
+        hi, lo = (v * 0.44704 for v in x["band_mph"])
+        # the band mean is between F(lo) and F(hi) and the harmonic mean over v
+        assert road.force(lo) < x["f_target_n"] < road.force(hi)
+        v = np.linspace(lo, hi, 20001)
+        harmonic = (hi - lo) / np.trapezoid(1.0 / np.array([road.force(u) for u in v]), v)
+        assert x["f_target_n"] == pytest.approx(harmonic, rel=1e-6)
+        assert abs(x["error_pct"]) < 1.0 and x["pass"] and x["goal_met"]
+        assert x["tolerance_n"] == pytest.approx(max(9.0, 0.01 * x["f_target_n"]))
+    assert res["pass"]
+
+
+def test_coastdown_start_limited_by_overspeed():
+    cfg = load_config([], ["supervisor.overspeed_rpm=3000"])  # 3000 rpm = 52.7 mph for the default car
+    res = verify.coastdown(cfg, PlantConfig(), v_top_mph=80.0, v_end_mph=20.0)
+    assert res["bands_from_mph"] == 40.0 and res["start_mph"] == 45.0
+    assert res["start_mph"] * 0.44704 / cfg.vehicle.ratio_m_per_rad * 60 / (2 * math.pi) < 0.95 * 3000
+    assert any("overspeed" in n for n in res["notes"])
+
+
+def test_settling_measurement_on_a_first_order_step():
+    dt, tau = 0.001, 0.02
+    t = np.arange(0.0, 3.0, dt)
+    on = t >= 1.0
+    tv = np.where(on, 10.0, 0.0)
+    # a dyno torque that follows -T_veh with a first-order lag tau: settles into +-10 % after tau ln 10
+    td = np.where(on, -10.0 * (1.0 - np.exp(-(t - 1.0) / tau)), 0.0)
+    s = {"t_s": t, "t_veh_true_nm": tv, "t_dyno_true_nm": td, "w_true_rad_s": np.full_like(t, 1e-6),
+         "w_v_rad_s": np.full_like(t, 1e-6), "flags": np.zeros_like(t)}
+    cfg = load_config([], ["vehicle.road_load={kind: physical, crr: 0, cd_a_m2: 0}"])
+    x = verify._settling(cfg, s, RoadLoad(cfg.vehicle), 1.0, 10.0, 0.10, (1.0, 1.8))
+    assert x["t_dyno_step_nm"] == pytest.approx(-10.0, abs=1e-6)
+    assert x["settling_s"] == pytest.approx(tau * math.log(10), abs=dt)
+    assert x["rise_10_90_s"] == pytest.approx(tau * math.log(9), abs=dt)
+    # ideal T_dyno = -(1 - J_shaft/J_veh) T_veh: the steady-state error is J_shaft/J_veh of the step
+    j = cfg.rig.j_shaft_kgm2 / cfg.vehicle.j_veh_kgm2
+    assert x["steady_state_error_nm"] == pytest.approx(-10.0 * j, rel=1e-3)
+
+
+def test_response_small_step_settles_and_reports_both_edges():
+    res = verify.response(Config(), PlantConfig(), rates=[0.2], pre_s=1.5, hold_s=1.0, final_window_s=(0.5, 0.9))
+    assert [x["edge"] for x in res["results"]] == ["rise", "fall"]
+    for x in res["results"]:
+        assert x["t_dyno_step_nm"] == pytest.approx(-x["t_veh_step_nm"] * (1 - res["j_shaft_over_j_veh"]), rel=0.05)
+        assert 0.0 < x["settling_s"] < 0.9
+        assert abs(x["steady_state_error_pct_of_step"]) < 2.0
+        assert x["pass"] == (x["settling_s"] < 0.1)
+
+
+# --------------------------------------------------------------------------------------------------
+# CLI
+# --------------------------------------------------------------------------------------------------
+def test_cli_verify_coastdown_json_and_run_database(tmp_path, capsys):
+    db = tmp_path / "cd.sqlite"
+    rc = main(["verify", "coastdown", "--speed", "20", "--db", str(db), "--json"])
+    out = capsys.readouterr().out.strip().splitlines()
+    assert rc == 0 and len(out) == 1
+    res = json.loads(out[0])
+    assert res["kind"] == "coastdown" and res["pass"] and res["db"] == str(db)
+    meta = read_meta(db)
+    assert meta["mode"] == "verify-coastdown" and meta["outcome"] == "pass"
+    assert json.loads(meta["verify_json"])["results"] == res["results"]
+    seg = json.loads(meta["segments_json"])
+    s = read_samples(db)
+    assert len(s["t_s"]) == seg[-1]["tick1"] and np.all(np.diff(s["tick"]) == 1)
+
+
+def test_cli_verify_text_shows_tolerances_and_exit_1_on_fail(tmp_path, capsys):
+    rc = main(["verify", "coastdown", "--speed", "20", "--no-db", "--set", "plant.torque_cell.offset_nm=2"])
+    out = capsys.readouterr().out
+    assert rc == 1
+    assert "tolerance +-9.0 N, goal +-1 %" in out and "FAIL" in out and "result: FAIL" in out
+
+
+def test_cli_verify_bad_input_exit_2(capsys):
+    assert main(["verify", "inertia", "--interface", "socketcan", "--channel", "vcan0"]) == 2
+    assert "offline only for now" in capsys.readouterr().err
+    assert main(["verify", "inertia", "--rates", "1,x", "--no-db"]) == 2
+    assert main(["verify", "response", "--rates", "-1", "--no-db"]) == 2
+    assert main(["verify", "coastdown", "--set", "vehicle.mass_kg=-5", "--no-db"]) == 2
+    with pytest.raises(SystemExit) as e:
+        main(["verify", "bogus"])
+    assert e.value.code == 2

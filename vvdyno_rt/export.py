@@ -1,0 +1,147 @@
+"""Export a run database's samples to CSV or ASAM MDF 4 (MF4).
+
+CSV: one header row of the column names (they carry their units: t_s, w_rad_s, t_meas_nm ...), one row per
+sample, NULL as an empty field, floats at full precision (repr, so the numbers round-trip exactly); the
+`meta` table (and the units and events) in a sidecar `<file>.meta.json`.
+MF4 (asammdf, an optional extra: pip install 'vvdyno-rt[mf4]'): one channel group, the master channel t_s,
+one channel per other samples column with its unit; the meta JSON embedded as an attachment and in the
+header comment.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from .rundb import SAMPLE_COLUMNS, read_events, read_meta, read_samples
+
+INT_COLUMNS = ("tick", "state", "flags")
+_SUFFIX_UNITS = (("_rad_s", "rad/s"), ("_mps", "m/s"), ("_nm", "N*m"), ("_pa", "Pa"), ("_us", "us"), ("_s", "s"))
+_UNITS = {"u_ff": "1", "u_fb": "1", "u": "1", "tick": "", "state": "", "flags": ""}
+_COMMENTS = {
+    "tick": "control tick number", "t_s": "time since the run's start", "w_rad_s": "shaft speed (measured)",
+    "w_v_rad_s": "virtual-vehicle speed", "t_meas_nm": "torque cell (raw)", "t_veh_hat_nm": "observer's vehicle torque",
+    "t_ff_nm": "feedforward torque (eq. 15)", "u_ff": "feedforward displacement command", "u_fb": "feedback command",
+    "u": "displacement command sent", "dp_pa": "supply pressure (measured)", "state": "supervisor state (2 RUNNING)",
+    "flags": "controller flags (1 sat high, 2 sat low, 4 rate limited, 8 non-finite)", "period_us": "loop period",
+    "compute_us": "compute time of the tick", "w_true_rad_s": "emulator truth: shaft speed",
+    "t_veh_true_nm": "emulator truth: vehicle torque", "t_dyno_true_nm": "emulator truth: dyno torque",
+    "v_cycle_mps": "cycle speed (scaled trace)",
+}
+
+
+class ExportError(Exception):
+    """The export cannot be made (missing file, empty run, missing asammdf)."""
+
+
+def unit_of(column: str) -> str:
+    if column in _UNITS:
+        return _UNITS[column]
+    for suffix, unit in _SUFFIX_UNITS:
+        if column.endswith(suffix):
+            return unit
+    return ""
+
+
+def _load(db: str | Path) -> tuple[dict, dict[str, np.ndarray], list]:
+    p = Path(db)
+    if not p.is_file():
+        raise ExportError(f"{p}: no such run database")
+    try:
+        return read_meta(p), read_samples(p), read_events(p)
+    except Exception as e:
+        raise ExportError(f"{p}: not a vvdyno-rt run database ({e})") from None
+
+
+def sidecar(meta: dict, events: list, db: str | Path) -> dict:
+    return {"source": str(db), "columns": list(SAMPLE_COLUMNS), "units": {c: unit_of(c) for c in SAMPLE_COLUMNS},
+            "meta": meta, "events": [{"t_s": t, "level": lv, "event": ev, "detail": d} for t, lv, ev, d in events]}
+
+
+def default_out(db: str | Path, fmt: str) -> Path:
+    p = Path(db)
+    return p.with_suffix(".csv" if fmt == "csv" else ".mf4")
+
+
+def to_csv(db: str | Path, out: str | Path | None = None) -> dict:
+    meta, s, events = _load(db)
+    out = Path(out) if out else default_out(db, "csv")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    n = len(s["t_s"])
+    cols = [s[c] for c in SAMPLE_COLUMNS]
+    is_int = [c in INT_COLUMNS for c in SAMPLE_COLUMNS]
+    with out.open("w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(SAMPLE_COLUMNS)
+        for i in range(n):
+            w.writerow(["" if not math.isfinite(v := float(col[i])) else (str(int(v)) if ii else repr(v))
+                        for col, ii in zip(cols, is_int)])
+    side = out.with_name(out.name + ".meta.json") if out.suffix != ".csv" else out.with_suffix(".meta.json")
+    side.write_text(json.dumps(sidecar(meta, events, db), indent=2, sort_keys=True, default=str) + "\n")
+    return {"out": str(out), "meta": str(side), "rows": n, "columns": len(SAMPLE_COLUMNS)}
+
+
+def read_csv(path: str | Path) -> dict[str, np.ndarray]:
+    """Read an exported CSV back into a samples dict (empty -> nan)."""
+    with Path(path).open(newline="") as fh:
+        r = csv.reader(fh)
+        header = next(r)
+        rows = [[float(x) if x != "" else math.nan for x in row] for row in r]
+    arr = np.array(rows, dtype=float) if rows else np.zeros((0, len(header)))
+    return {c: arr[:, i] for i, c in enumerate(header)}
+
+
+def to_mf4(db: str | Path, out: str | Path | None = None) -> dict:
+    try:
+        from asammdf import MDF, Signal
+    except ImportError:
+        raise ExportError("MF4 export needs asammdf, which is not installed: pip install 'vvdyno-rt[mf4]' "
+                          "(or pip install asammdf)") from None
+    meta, s, events = _load(db)
+    n = len(s["t_s"])
+    if n == 0:
+        raise ExportError(f"{db}: the run has no samples")
+    out = Path(out) if out else default_out(db, "mf4")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    t = np.ascontiguousarray(s["t_s"], dtype=np.float64)
+    signals = []
+    for c in SAMPLE_COLUMNS:
+        if c == "t_s":
+            continue
+        x = s[c]
+        if c in INT_COLUMNS:
+            x = np.nan_to_num(x, nan=-1).astype(np.int64)
+        signals.append(Signal(samples=np.ascontiguousarray(x), timestamps=t, name=c, unit=unit_of(c),
+                              comment=_COMMENTS.get(c, ""), master_metadata=("t_s", 1)))
+    side = sidecar(meta, events, db)
+    text = json.dumps(side, sort_keys=True, default=str)
+    mdf = MDF(version="4.10")
+    try:
+        mdf.header.comment = (f"vvdyno-rt run {Path(db).name}, mode {meta.get('mode', '?')}, "
+                              f"version {meta.get('version', '?')}; meta in the attachment meta.json")
+        mdf.append(signals, acq_name="samples", comment="vvdyno-rt samples (one row per control tick)")
+        mdf.attach(text.encode(), file_name="meta.json", comment="run database meta, units and events",
+                   mime="application/json", embedded=True)
+        mdf.save(out, overwrite=True)
+    finally:
+        mdf.close()
+    return {"out": str(out), "rows": n, "channels": len(signals), "master": "t_s"}
+
+
+def read_mf4(path: str | Path) -> dict[str, np.ndarray]:
+    """Read an exported MF4 back into a samples dict (t_s from the master channel)."""
+    from asammdf import MDF
+
+    with MDF(str(path)) as mdf:
+        out: dict[str, np.ndarray] = {}
+        for c in SAMPLE_COLUMNS:
+            if c == "t_s":
+                continue
+            sig = mdf.get(c)
+            out[c] = np.asarray(sig.samples)
+            out.setdefault("t_s", np.asarray(sig.timestamps))
+    return out

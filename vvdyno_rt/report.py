@@ -1,0 +1,478 @@
+"""Run report: the paper's figures from a run database, the metrics (metrics.json) and a one-page report.md.
+
+    fig08_speed.png         shaft speed vs virtual-vehicle speed (and the cycle), rpm        (paper fig. 8)
+    fig09_torque.png        dyno torque vs the desired torque of eq. 5, N m                 (paper fig. 9)
+    fig10_errors.png        speed error w - w_v (rpm) and torque error T_dyno - T_des (N m)  (paper fig. 10)
+    fig11_effort.png        feedforward vs feedback effort (U) with the supply pressure (psi) (paper fig. 11)
+    trace.png               vehicle speed vs the cycle with the +-2 mph / +-1 s drive-trace envelope
+    timing.png              loop period and compute time histograms (real-time runs only)
+    road_fidelity.png       emulated runs: w vs the speed the same true T_veh gives on the road
+Only RUNNING samples (state 2) are used when the run has other states. matplotlib is imported here only
+(`pip install 'vvdyno-rt[report]'`); the core install does not need it.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from . import metrics as M
+from .config import Config
+from .control.vehicle import RoadLoad
+from .rundb import read_events, read_meta, read_samples
+from .units import MPH_MPS, PSI_PA, RPM_RAD_S
+
+STATE_RUNNING = 2
+TRUTH = ("w_true_rad_s", "t_veh_true_nm", "t_dyno_true_nm")
+
+
+class ReportError(Exception):
+    """The report cannot be made (missing file, empty run, missing matplotlib)."""
+
+
+@dataclass
+class Run:
+    path: Path
+    meta: dict
+    cfg: Config
+    s: dict[str, np.ndarray]  # RUNNING samples only
+    dt: float
+    notes: list[str] = field(default_factory=list)
+    n_total: int = 0
+
+    @property
+    def emulated(self) -> bool:
+        return all(c in self.s and len(self.s[c]) and np.all(np.isfinite(self.s[c])) for c in TRUTH)
+
+    @property
+    def has_cycle(self) -> bool:
+        v = self.s.get("v_cycle_mps")
+        return v is not None and len(v) > 0 and bool(np.all(np.isfinite(v)))
+
+    @property
+    def realtime(self) -> bool:
+        c = self.s.get("compute_us")
+        return c is not None and bool(np.any(np.isfinite(c)))
+
+
+def load_run(path: str | Path) -> Run:
+    p = Path(path)
+    if not p.is_file():
+        raise ReportError(f"{p}: no such run database")
+    try:
+        meta = read_meta(p)
+        s = read_samples(p)
+    except Exception as e:  # sqlite3.DatabaseError and friends: not a run database
+        raise ReportError(f"{p}: not a vvdyno-rt run database ({e})") from None
+    notes = []
+    try:
+        cfg = Config.model_validate(yaml.safe_load(meta.get("config_yaml") or "") or {})
+    except Exception as e:
+        cfg = Config()
+        notes.append(f"config_yaml in the run database did not load ({type(e).__name__}); embedded defaults used")
+    n = len(s["t_s"])
+    if n == 0:
+        raise ReportError(f"{p}: the run has no samples")
+    states = s["state"]
+    if np.any(states != STATE_RUNNING):
+        keep = states == STATE_RUNNING
+        if keep.sum() < 20:
+            raise ReportError(f"{p}: only {int(keep.sum())} RUNNING samples of {n}")
+        notes.append(f"{n - int(keep.sum())} of {n} samples were not RUNNING (state != 2) and are left out")
+        s = {k: v[keep] for k, v in s.items()}
+    if str(meta.get("mode", "")).startswith("verify-"):
+        notes.append("a verification database: its runs are concatenated segments (meta segments_json); "
+                     "figures and metrics span the segment joins, use `vvdyno-rt verify --json` for the results")
+    try:
+        dt = float(meta["dt_s"])
+    except (KeyError, ValueError):
+        dt = float(np.median(np.diff(s["t_s"]))) if len(s["t_s"]) > 1 else cfg.loop.dt_s
+    return Run(path=p, meta=meta, cfg=cfg, s=s, dt=dt, notes=notes, n_total=n)
+
+
+# --------------------------------------------------------------------------------------------------
+# Numbers
+# --------------------------------------------------------------------------------------------------
+def road_speed_t(cfg: Config, t: np.ndarray, t_veh: np.ndarray, w0: float) -> np.ndarray:
+    """J_veh dw/dt = T_veh - T_drag(w) on the run's own time base (real-time runs have uneven steps)."""
+    road = RoadLoad(cfg.vehicle)
+    inv_j = 1.0 / cfg.vehicle.j_veh_kgm2
+    out = np.empty(len(t))
+    w = w0
+    tq = road.torque
+    dts = np.diff(t, append=t[-1]).tolist()
+    for i, (tv, h) in enumerate(zip(t_veh.tolist(), dts)):
+        out[i] = w
+        w += h * inv_j * (tv - tq(w))
+    return out
+
+
+def trace_check(run: Run, tol_mph: float = 2.0, tol_s: float = 1.0) -> dict:
+    """Drive-trace excursions of the (measured) vehicle speed beyond +-tol_mph within +-tol_s of the cycle."""
+    if not run.has_cycle:
+        return {"available": False, "reason": "no cycle speed recorded (v_cycle_mps is NULL)",
+                "tol_mph": tol_mph, "tol_s": tol_s, "count": None, "excursions": []}
+    s = run.s
+    t = s["t_s"]
+    v = s["w_rad_s"] * run.cfg.vehicle.ratio_m_per_rad
+    exc = M.excursions(t, v, t, s["v_cycle_mps"], tol_mph, tol_s)
+    return {"available": True, "tol_mph": tol_mph, "tol_s": tol_s, "count": len(exc),
+            "time_outside_s": float(sum(e["end_s"] - e["start_s"] for e in exc)),
+            "max_beyond_mph": float(max((e["max_beyond_mph"] for e in exc), default=0.0)), "excursions": exc}
+
+
+def compute_metrics(run: Run) -> dict:
+    m = M.compute(run.cfg, run.s, run.dt)
+    m.update(M.timing(run.s) if run.realtime else {})
+    if run.realtime:
+        per = run.s["period_us"]
+        per = per[np.isfinite(per)]
+        nominal = run.dt * 1e6
+        m["period_overrun_fraction"] = float(np.mean(per > 1.5 * nominal)) if len(per) else None
+        tk = run.s["tick"]
+        m["missing_ticks"] = int(tk[-1] - tk[0] + 1 - len(tk)) if len(tk) else None
+    m["trace"] = trace_check(run)
+    m["mode"] = run.meta.get("mode")
+    m["cycle"] = run.meta.get("cycle")
+    m["samples_total"] = run.n_total
+    m["samples_running"] = int(len(run.s["t_s"]))
+    m["duration_s"] = float(run.s["t_s"][-1] - run.s["t_s"][0]) if len(run.s["t_s"]) else 0.0
+    return _clean(m)
+
+
+def _clean(obj):
+    if isinstance(obj, dict):
+        return {k: _clean(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_clean(v) for v in obj]
+    if isinstance(obj, np.generic):
+        obj = obj.item()
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
+
+
+# --------------------------------------------------------------------------------------------------
+# Figures
+# --------------------------------------------------------------------------------------------------
+def _plt():
+    try:
+        import matplotlib
+    except ImportError:
+        raise ReportError("the report needs matplotlib, which is not installed: pip install 'vvdyno-rt[report]' "
+                          "(or pip install matplotlib)") from None
+    matplotlib.use("Agg", force=True)
+    import matplotlib.pyplot as plt
+
+    plt.rcParams.update({"figure.dpi": 110, "savefig.dpi": 110, "axes.grid": True, "grid.alpha": 0.35,
+                         "axes.titlesize": 12, "axes.labelsize": 11, "legend.fontsize": 9, "legend.framealpha": 0.85,
+                         "axes.titleweight": "bold"})
+    return plt
+
+
+def _dec(t: np.ndarray, *ys: np.ndarray, n_max: int = 6000):
+    """Min/max-envelope decimation for plotting long runs (keeps the peaks); returns (t, y1, y2, ...)."""
+    n = len(t)
+    if n <= n_max:
+        return (t, *ys)
+    k = int(math.ceil(n / (n_max / 2)))
+    m = n // k
+    tt = t[: m * k].reshape(m, k)
+    out_t = np.repeat(tt[:, 0], 2)
+    out = [out_t]
+    for y in ys:
+        yy = y[: m * k].reshape(m, k)
+        lo, hi = np.nanmin(yy, axis=1), np.nanmax(yy, axis=1)
+        # order each pair in time so the line does not zig-zag backwards
+        first_is_min = np.nanargmin(yy, axis=1) <= np.nanargmax(yy, axis=1)
+        pair = np.where(first_is_min[:, None], np.stack([lo, hi], 1), np.stack([hi, lo], 1))
+        out.append(pair.reshape(-1))
+    return tuple(out)
+
+
+def _movmean(x: np.ndarray, n: int) -> np.ndarray:
+    if n <= 1 or len(x) < n:
+        return x
+    c = np.cumsum(np.insert(np.nan_to_num(x), 0, 0.0))
+    y = (c[n:] - c[:-n]) / n
+    pad = n // 2
+    return np.concatenate([np.full(pad, y[0]), y, np.full(len(x) - len(y) - pad, y[-1])])
+
+
+def _save(fig, path: Path) -> None:
+    fig.tight_layout()
+    fig.savefig(path)
+    import matplotlib.pyplot as plt
+
+    plt.close(fig)
+
+
+def figures(run: Run, out: Path, m: dict) -> list[dict]:
+    """Write the PNGs; returns [{file, title, caption}] in report order (skipped ones with a note)."""
+    plt = _plt()
+    cfg, s = run.cfg, run.s
+    t = s["t_s"] - s["t_s"][0]
+    w, w_v = s["w_rad_s"], s["w_v_rad_s"]
+    rpm = 1.0 / RPM_RAD_S
+    ratio = cfg.vehicle.ratio_m_per_rad
+    figs: list[dict] = []
+    title_run = f"{run.path.name} ({run.meta.get('mode', '?')}, {cfg.vehicle.name})"
+
+    # fig. 8: speeds
+    fig, ax = plt.subplots(figsize=(11, 5))
+    if run.has_cycle:
+        tt, yc = _dec(t, s["v_cycle_mps"] / ratio * rpm)
+        ax.plot(tt, yc, color="0.6", lw=1.0, ls="--", label="cycle speed (scaled trace)")
+    tt, y1, y2 = _dec(t, w * rpm, w_v * rpm)
+    ax.plot(tt, y1, color="C0", lw=1.4, label="shaft speed w (measured)")
+    ax.plot(tt, y2, color="C1", lw=1.0, ls=(0, (4, 2)), label="virtual-vehicle speed w_v")
+    ax.set(xlabel="time [s]", ylabel="speed [rpm]", title=f"Speed tracking (paper fig. 8) - {title_run}")
+    ax.legend(loc="best")
+    _save(fig, out / "fig08_speed.png")
+    figs.append({"file": "fig08_speed.png", "title": "Speed tracking (fig. 8)",
+                 "caption": "Shaft speed w and the virtual vehicle's speed w_v (rpm, at the dyno shaft) over time; "
+                            "the lines should lie on top of each other (the cycle speed is dashed grey)."})
+
+    # fig. 9: dyno torque vs desired torque (eq. 5)
+    fc, fs = cfg.metrics.derivative_cutoff_hz, 1.0 / run.dt
+    t_des, dw = M.torque_desired(cfg, w, run.dt)
+    sens = cfg.controller.sensors
+    t_meas = s["t_meas_nm"] * sens.torque_sign - sens.torque_offset_nm
+    t_dyno = cfg.rig.j_dyno_kgm2 * dw - M._lowpass(t_meas, fc, fs)
+    # the zero-phase filter's edges (first 1 s as in metrics.compute, last 0.25 s) are not drawn
+    edge = np.ones(len(t), dtype=bool)
+    edge[: min(int(1.0 / run.dt), len(t) // 2)] = False
+    edge[max(len(t) - int(0.25 / run.dt), len(t) // 2):] = False
+    te = t[edge]
+    fig, ax = plt.subplots(figsize=(11, 5))
+    tt, a1, a2 = _dec(te, t_des[edge], t_dyno[edge])
+    ax.plot(tt, a1, color="C3", lw=1.6, label="desired T_des (eq. 5, from the measured speed)")
+    ax.plot(tt, a2, color="C0", lw=1.0, label="dyno torque J_dyno dw/dt - T_meas")
+    if run.emulated:
+        tt, a3 = _dec(te, M._lowpass(s["t_dyno_true_nm"], fc, fs)[edge])
+        ax.plot(tt, a3, color="C2", lw=0.8, ls=":", label="dyno torque (emulator truth)")
+    ax.set(xlabel="time [s]", ylabel="torque [N m] (negative = absorbing)", title="Dyno torque vs desired torque (paper fig. 9)")
+    ax.legend(loc="best")
+    _save(fig, out / "fig09_torque.png")
+    figs.append({"file": "fig09_torque.png", "title": "Dyno torque vs desired torque (fig. 9)",
+                 "caption": f"The torque the dyno applies (from the torque cell) against the torque the road would "
+                            f"apply per eq. 5 for the measured motion; both low-passed at {fc:g} Hz (zero phase; the filter's "
+                            "edges, first 1 s and last 0.25 s, are not drawn). Negative = absorbing."})
+
+    # fig. 10: errors
+    fig, (a, b) = plt.subplots(2, 1, figsize=(11, 6.5), sharex=True)
+    tt, e1 = _dec(t, (w - w_v) * rpm)
+    a.plot(tt, e1, color="C0", lw=0.8)
+    a.set(ylabel="w - w_v [rpm]", title=f"Speed error (RMS {m.get('speed_track_rms_rpm', math.nan):.2f} rpm, "
+                                         f"max {m.get('speed_track_max_rpm', math.nan):.1f} rpm)")
+    e_tq = (t_dyno - t_des)[edge]
+    tt, e2 = _dec(te, e_tq)
+    b.plot(tt, e2, color="C3", lw=0.8)
+    b.axhspan(-2.0, 2.0, color="C2", alpha=0.15, label="±2 N m (paper: 2 N m std)")
+    b.set(xlabel="time [s]", ylabel="T_dyno - T_des [N m]",
+          title=f"Torque error (std {m.get('torque_err_std_nm', math.nan):.2f} N m; max "
+                f"{np.max(np.abs(e_tq)) if len(e_tq) else math.nan:.1f} N m away from the filter edges)")
+    b.legend(loc="best")
+    fig.suptitle("Tracking errors (paper fig. 10)", fontweight="bold")
+    _save(fig, out / "fig10_errors.png")
+    figs.append({"file": "fig10_errors.png", "title": "Errors (fig. 10)",
+                 "caption": "Top: speed tracking error w - w_v (rpm). Bottom: torque fidelity T_dyno - T_des (N m), "
+                            "the shaded band is the paper's 2 N m std."})
+
+    # fig. 11: effort and pressure
+    fig, (a, b) = plt.subplots(2, 1, figsize=(11, 6.5), sharex=True, gridspec_kw={"height_ratios": [2, 1]})
+    nwin = max(1, int(round(0.05 / run.dt)))
+    uff_m, ufb_m = _movmean(s["u_ff"], nwin), _movmean(s["u_fb"], nwin)
+    tt, u2, u3 = _dec(t, s["u_ff"], s["u_fb"])
+    a.plot(tt, u2, color="C0", lw=0.6, alpha=0.25)
+    a.plot(tt, u3, color="C3", lw=0.6, alpha=0.25)
+    tt, u2m, u3m = _dec(t, uff_m, ufb_m, n_max=3000)
+    a.plot(tt, u2m, color="C0", lw=1.4, label=f"U_ff feedforward (RMS {m.get('u_ff_rms', math.nan):.3f})")
+    a.plot(tt, u3m, color="C3", lw=1.4, label=f"U_fb feedback (RMS {m.get('u_fb_rms', math.nan):.3f})")
+    a.set(ylabel="displacement command U [-]",
+          title="Feedforward vs feedback effort (paper fig. 11): 50 ms means, raw samples light")
+    a.legend(loc="best", ncol=2)
+    tt, p = _dec(t, s["dp_pa"] / PSI_PA)
+    b.plot(tt, p, color="C4", lw=1.0)
+    b.set(xlabel="time [s]", ylabel="ΔP [psi]", title="Supply pressure (measured)")
+    _save(fig, out / "fig11_effort.png")
+    figs.append({"file": "fig11_effort.png", "title": "Effort and pressure (fig. 11)",
+                 "caption": "The displacement command U split into feedforward and feedback (50 ms means over the raw "
+                            "samples; a good model leaves the feedback small), and the measured supply pressure ΔP in psi."})
+
+    # drive trace
+    tr = m.get("trace", {})
+    if run.has_cycle:
+        fig, ax = plt.subplots(figsize=(11, 5))
+        vc = s["v_cycle_mps"] / MPH_MPS
+        from scipy.ndimage import maximum_filter1d, minimum_filter1d
+
+        n = max(1, int(round(tr.get("tol_s", 1.0) / max(run.dt, 1e-9))))
+        hi = maximum_filter1d(vc, 2 * n + 1, mode="nearest") + tr.get("tol_mph", 2.0)
+        lo = minimum_filter1d(vc, 2 * n + 1, mode="nearest") - tr.get("tol_mph", 2.0)
+        tt, h, l_, v, c = _dec(t, hi, lo, w * ratio / MPH_MPS, vc)
+        ax.fill_between(tt, l_, h, color="C2", alpha=0.18, lw=0, label="±2 mph within ±1 s of the cycle")
+        ax.plot(tt, c, color="0.4", lw=0.9, ls="--", label="cycle (scaled)")
+        ax.plot(tt, v, color="C0", lw=1.1, label="vehicle speed (shaft x R_w/R_diff)")
+        t0 = s["t_s"][0]
+        for i, e in enumerate(tr.get("excursions", [])[:200]):
+            ax.axvspan(e["start_s"] - t0, e["end_s"] - t0 + run.dt, color="C3", alpha=0.22, lw=0,
+                       label="excursion" if i == 0 else None)
+        ax.set(xlabel="time [s]", ylabel="speed [mph]",
+               title=f"Drive trace: {tr.get('count', 0)} excursion(s) beyond ±{tr.get('tol_mph', 2):g} mph / ±{tr.get('tol_s', 1):g} s")
+        ax.legend(loc="best")
+        _save(fig, out / "trace.png")
+        figs.append({"file": "trace.png", "title": "Drive trace",
+                     "caption": "Vehicle speed against the scaled cycle in mph with the usual tolerance band (±2 mph "
+                                "within ±1 s); excursions are shaded red."})
+    else:
+        figs.append({"file": None, "title": "Drive trace", "caption": "skipped: no cycle speed recorded in this run."})
+
+    # timing
+    if run.realtime:
+        per = s["period_us"][np.isfinite(s["period_us"])]
+        cmp_ = s["compute_us"][np.isfinite(s["compute_us"])]
+        fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4.5))
+        nominal = run.dt * 1e6
+        a.hist(per, bins=120, color="C0", log=True)
+        a.axvline(nominal, color="C3", ls="--", lw=1, label=f"nominal {nominal:.0f} µs")
+        a.set(xlabel="loop period [µs]", ylabel="ticks (log)",
+              title=f"Loop period: p50 {np.percentile(per, 50):.0f}, p99 {np.percentile(per, 99):.0f}, max {per.max():.0f} µs")
+        a.legend()
+        b.hist(cmp_, bins=120, color="C1", log=True)
+        b.axvline(nominal, color="C3", ls="--", lw=1, label="period budget")
+        b.set(xlabel="compute time per tick [µs]", ylabel="ticks (log)",
+              title=f"Compute: p50 {np.percentile(cmp_, 50):.0f}, p99 {np.percentile(cmp_, 99):.0f} µs")
+        b.legend()
+        _save(fig, out / "timing.png")
+        figs.append({"file": "timing.png", "title": "Loop timing",
+                     "caption": "Histograms (log counts) of the measured loop period and of the compute time per "
+                                "tick; the dashed line is the nominal period."})
+    else:
+        figs.append({"file": None, "title": "Loop timing",
+                     "caption": "skipped: an offline (sim) run has no wall-clock timing (compute_us is NULL)."})
+
+    # road fidelity
+    if run.emulated:
+        w_true = s["w_true_rad_s"]
+        w_road = road_speed_t(cfg, s["t_s"], s["t_veh_true_nm"], float(w_true[0]))
+        fig, (a, b) = plt.subplots(2, 1, figsize=(11, 6.5), sharex=True, gridspec_kw={"height_ratios": [2, 1]})
+        tt, r1, r2 = _dec(t, w_true * rpm, w_road * rpm)
+        a.plot(tt, r2, color="C3", lw=2.2, alpha=0.8, label="on the road: same true T_veh, J_veh and road load")
+        a.plot(tt, r1, color="C0", lw=1.0, ls=(0, (4, 2)), label="on the dyno: true shaft speed")
+        a.set(ylabel="speed [rpm]", title="Road fidelity: dyno vs road for the same vehicle torque")
+        a.legend(loc="best")
+        tt, d = _dec(t, (w_true - w_road) * rpm)
+        b.plot(tt, d, color="C0", lw=0.8)
+        b.set(xlabel="time [s]", ylabel="dyno - road [rpm]",
+              title=f"Difference (RMS {m.get('road_fidelity_rms_rpm', math.nan):.2f} rpm, max {m.get('road_fidelity_max_rpm', math.nan):.1f} rpm)")
+        _save(fig, out / "road_fidelity.png")
+        figs.append({"file": "road_fidelity.png", "title": "Road fidelity",
+                     "caption": "The emulator's true shaft speed against the speed the same true vehicle-torque history "
+                                "gives on the road (eq. 4 integrated); the lower panel is the difference in rpm."})
+    else:
+        figs.append({"file": None, "title": "Road fidelity",
+                     "caption": "skipped: no emulator truth in this run (a real rig)."})
+    return figs
+
+
+# --------------------------------------------------------------------------------------------------
+# The report
+# --------------------------------------------------------------------------------------------------
+def default_out(db: str | Path) -> Path:
+    p = Path(db)
+    return p.parent / f"{p.stem}-report"
+
+
+def make(db: str | Path, out: str | Path | None = None) -> dict:
+    """Write figures, metrics.json and report.md into `out` (default <db dir>/<stem>-report/)."""
+    run = load_run(db)
+    _plt()  # fail early and clearly without matplotlib
+    out_dir = Path(out) if out else default_out(db)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    m = compute_metrics(run)
+    figs = figures(run, out_dir, m)
+    m["notes"] = run.notes + [f"{f['title']}: {f['caption']}" for f in figs if f["file"] is None]
+    (out_dir / "metrics.json").write_text(json.dumps(m, indent=2, sort_keys=True) + "\n")
+    (out_dir / "report.md").write_text(_markdown(run, m, figs))
+    return {"out": str(out_dir), "figures": [f["file"] for f in figs if f["file"]], "metrics": m,
+            "report": str(out_dir / "report.md")}
+
+
+def _fmt(v, unit: str = "", nd: int = 3) -> str:
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return "n/a"
+    if isinstance(v, float):
+        return f"{v:.{nd}g}{(' ' + unit) if unit else ''}"
+    return f"{v}{(' ' + unit) if unit else ''}"
+
+
+def _markdown(run: Run, m: dict, figs: list[dict]) -> str:
+    meta, cfg = run.meta, run.cfg
+    tr = m.get("trace", {})
+    rows = [
+        ("speed tracking w - w_v, RMS / max", f"{_fmt(m.get('speed_track_rms_rpm'), 'rpm')} / {_fmt(m.get('speed_track_max_rpm'), 'rpm')}", ""),
+        ("torque error T_dyno - T_des (eq. 5), std / max", f"{_fmt(m.get('torque_err_std_nm'), 'N m')} / {_fmt(m.get('torque_err_max_nm'), 'N m')}", "paper: 2 N m std"),
+        ("torque error vs the emulator's true T_dyno, std", _fmt(m.get("torque_err_true_std_nm"), "N m"), ""),
+        ("road fidelity (dyno vs road speed), RMS", _fmt(m.get("road_fidelity_rms_rpm"), "rpm"), ""),
+        ("driver error vs the cycle, std", _fmt(m.get("driver_err_std_rpm"), "rpm"), "paper: 17 rpm std"),
+        ("drive-trace excursions (±2 mph within ±1 s)",
+         ((f"{tr.get('count')} ({_fmt(tr.get('time_outside_s'), 's')} outside, worst {_fmt(tr.get('max_beyond_mph'), 'mph')} beyond)"
+           if tr.get("count") else "0") if tr.get("available") else "n/a (no cycle recorded)"), "listed below"),
+        ("effort RMS U_ff / U_fb", f"{_fmt(m.get('u_ff_rms'))} / {_fmt(m.get('u_fb_rms'))}", ""),
+        ("U saturated", _fmt(100 * m["u_saturated_fraction"] if m.get("u_saturated_fraction") is not None else None, "% of ticks"), ""),
+    ]
+    if run.realtime:
+        rows += [
+            ("loop period p50 / p99 / max", f"{_fmt(m.get('period_p50_us'), 'µs', 4)} / {_fmt(m.get('period_p99_us'), 'µs', 4)} / {_fmt(m.get('period_max_us'), 'µs', 4)}", f"nominal {run.dt * 1e6:.0f} µs"),
+            ("compute time p50 / p99", f"{_fmt(m.get('compute_p50_us'), 'µs', 4)} / {_fmt(m.get('compute_p99_us'), 'µs', 4)}", ""),
+            ("missing ticks", _fmt(m.get("missing_ticks")), ""),
+        ]
+    L = [f"# Run report: {run.path.name}", ""]
+    L.append(f"mode **{meta.get('mode', '?')}**, cycle {meta.get('cycle', 'n/a')}, vehicle **{cfg.vehicle.name}** "
+             f"(J_veh {cfg.vehicle.j_veh_kgm2:.2f} kg m², J_shaft/J_veh {100 * cfg.rig.j_shaft_kgm2 / cfg.vehicle.j_veh_kgm2:.1f} %), "
+             f"feedback {cfg.controller.feedback.structure}, {1 / run.dt:.0f} Hz; "
+             f"{m['samples_running']} RUNNING samples of {m['samples_total']} ({m['duration_s']:.1f} s); "
+             f"started {meta.get('started_utc', '?')}, version {meta.get('version', '?')}, outcome {meta.get('outcome', '?')}.")
+    L += ["", "| metric | value | reference |", "|---|---|---|"]
+    L += [f"| {a} | {b} | {c} |" for a, b, c in rows]
+    L.append("")
+    if tr.get("available") and tr.get("count"):
+        ex = tr["excursions"]
+        L.append("Drive-trace excursions: " + ", ".join(
+            f"{e['start_s']:.1f}-{e['end_s']:.1f} s (+{e['max_beyond_mph']:.2f} mph)" for e in ex[:20])
+            + (f", ... ({len(ex) - 20} more in metrics.json)" if len(ex) > 20 else "") + ".")
+        L.append("")
+    for n in run.notes:
+        L.append(f"> note: {n}")
+    if run.notes:
+        L.append("")
+    for f in figs:
+        L.append(f"## {f['title']}")
+        L.append("")
+        if f["file"]:
+            L.append(f"![{f['title']}]({f['file']})")
+            L.append("")
+        L.append(f["caption"])
+        L.append("")
+    ev = [e for e in _events(run.path) if e[1] in ("warning", "error")]
+    if ev:
+        L.append("## Warnings and errors logged")
+        L.append("")
+        for t, lv, name, d in ev[:30]:
+            L.append(f"- {t:.3f} s {lv} {name} {json.dumps(d, sort_keys=True)[:200]}")
+        L.append("")
+    L.append("Numbers: metrics.json (metrics.compute over the RUNNING samples, loop timing, drive-trace excursions).")
+    return "\n".join(L) + "\n"
+
+
+def _events(path: Path) -> list:
+    try:
+        return read_events(path)
+    except Exception:
+        return []

@@ -1,0 +1,569 @@
+"""Dynamometer verification procedures (after 40 CFR part 1066 subpart C), run on the offline closed loop.
+
+Pure functions over `sim.run`: each builds its vehicle-torque profile, runs the controller against the
+plant emulator, measures on the emulator's truth and returns a JSON-able dict with every result next to
+its tolerance (the regulation's and our tighter goal).
+
+  inertia    (§1066.265)  constant vehicle torque, 10->40 mph and 40->10 mph at 1, 2, 3 ... mph/s up to what
+                          the dyno (and the test's powertrain limit) can hold; five runs each (noise seeds).
+                          error = mean emulated acceleration over the window (true shaft speed, crossing
+                          times) against the mean of F/M_eff, F = T_veh/ratio - F_road,target(v(t)).
+  coastdown  (§1066.270)  T_veh = 0 from ~80 mph (or what the overspeed limit allows) to <= 10 mph; per
+                          10 mph band F_meas = M_eff dv/dt against the target F = A + B v + C v^2 averaged
+                          over the band the way a coastdown measures it (band mean).
+  response   (§1066.245)  a step in vehicle torque (coast -> the torque for a given acceleration, and back);
+                          settling time of the dyno's applied torque T_dyno into +-10 % (of the step) of its
+                          final equilibrium value, and its steady-state error against the ideal
+                          T_dyno* = -(1 - J_shaft/J_veh) T_veh - (J_shaft/J_veh) T_drag(w).
+
+Runs are recorded, concatenated, in one run database per invocation (`Recorder`): `meta` mode
+verify-<kind>, the configs, `segments_json` (tick ranges and labels), `verify_json` (the full result);
+`events` mark each segment.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import math
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import numpy as np
+
+from . import __version__, sim
+from .config import Config, PlantConfig, dump_yaml
+from .control.vehicle import RoadLoad
+from .cycles import Cycle
+from .rundb import SAMPLE_COLUMNS, RunDB
+from .units import MPH_MPS, RPM_RAD_S
+
+# tolerances: (regulation, goal)
+INERTIA_TOL_PCT = (1.0, 0.25)  # §1066.265: +-1.0 % of the expected acceleration
+COASTDOWN_TOL_PCT = (1.0, 1.0)  # §1066.270(d)(1): +-1.0 % of F_target or +-9.0 N (2.0 lbf), whichever is greater
+COASTDOWN_TOL_FLOOR_N = 9.0
+RESPONSE_TOL_S = (0.100, 0.050)  # §1066.245: settling time < 100 ms
+
+DEFAULT_MARGIN = 0.85  # share of the rig's nominal K * |U| the procedures plan to use (pressure band, headroom)
+
+
+class VerifyError(ValueError):
+    """The procedure cannot be run with this configuration (exit 2 at the CLI)."""
+
+
+# --------------------------------------------------------------------------------------------------
+# Rig envelope
+# --------------------------------------------------------------------------------------------------
+def envelope(cfg: Config, v_lo_mph: float = 10.0, v_hi_mph: float = 40.0, margin: float = DEFAULT_MARGIN,
+             powertrain_limit_nm: float | None = None) -> dict:
+    """Highest constant acceleration / deceleration [mph/s] the configured vehicle can be given on this dyno
+    over v_lo..v_hi, from the rig's nominal torque per unit U (config) times |U| limits times `margin`,
+    and (if given) the powertrain's torque limit. The dyno's hydraulic torque K D must supply
+    (J_veh - J_shaft) dw/dt + T_drag(w) - b w absorbing (accelerating), (J_veh - J_shaft)|dw/dt| - T_drag + b w
+    motoring (decelerating)."""
+    veh, rig = cfg.vehicle, cfg.rig
+    lim = cfg.controller.limits
+    r = veh.ratio_m_per_rad
+    j_veh, j_sh = veh.j_veh_kgm2, rig.j_shaft_kgm2
+    b = rig.damping_nms_per_rad
+    road = RoadLoad(veh)
+    k = rig.k_nm_per_u
+    cap_abs = margin * k * abs(min(lim.u_min, 0.0))  # absorbing (w > 0: D < 0)
+    cap_mot = margin * k * max(lim.u_max, 0.0)
+    vs = np.linspace(v_lo_mph, v_hi_mph, 61) * MPH_MPS
+    ws = vs / r
+    drag = np.array([road.torque(w) for w in ws])
+    j_eff = j_veh - j_sh
+    # per 1 rad/s^2: need = j_eff * aw + drag - b w (acc) <= cap_abs ; j_eff * aw - drag + b w <= cap_mot
+    aw_acc = float(np.min((cap_abs - drag + b * ws) / j_eff))
+    aw_dec = float(np.min((cap_mot + drag - b * ws) / j_eff))
+    out = {
+        "k_nm_per_u": k, "margin": margin, "capacity_absorbing_nm": cap_abs, "capacity_motoring_nm": cap_mot,
+        "j_veh_kgm2": j_veh, "j_shaft_kgm2": j_sh, "j_shaft_over_j_veh": j_sh / j_veh, "ratio_m_per_rad": r,
+        "window_mph": [v_lo_mph, v_hi_mph],
+        "dyno_max_accel_mph_s": max(aw_acc, 0.0) * r / MPH_MPS,
+        "dyno_max_decel_mph_s": max(aw_dec, 0.0) * r / MPH_MPS,
+        "steady_max_speed_mph": _steady_max_speed(cfg, cap_abs),
+        "overspeed_mph": cfg.supervisor.overspeed_rpm * RPM_RAD_S * r / MPH_MPS,
+    }
+    acc, dec = out["dyno_max_accel_mph_s"], out["dyno_max_decel_mph_s"]
+    if powertrain_limit_nm is not None:
+        # |T_veh| = J_veh |dw/dt| +- T_drag within the limit over the window
+        pt_acc = float(np.min((powertrain_limit_nm - drag) / j_veh)) * r / MPH_MPS
+        pt_dec = float(np.min((powertrain_limit_nm + drag) / j_veh)) * r / MPH_MPS
+        out["powertrain_limit_nm"] = powertrain_limit_nm
+        out["powertrain_max_accel_mph_s"] = max(pt_acc, 0.0)
+        out["powertrain_max_decel_mph_s"] = max(pt_dec, 0.0)
+        acc, dec = min(acc, pt_acc), min(dec, pt_dec)
+    out["max_accel_mph_s"] = max(acc, 0.0)
+    out["max_decel_mph_s"] = max(dec, 0.0)
+    return out
+
+
+def _steady_max_speed(cfg: Config, cap_abs: float) -> float:
+    """Highest speed [mph] at which the dyno can hold the road load steadily (T_drag - b w <= capacity)."""
+    road = RoadLoad(cfg.vehicle)
+    r = cfg.vehicle.ratio_m_per_rad
+    b = cfg.rig.damping_nms_per_rad
+    v_max = 0.0
+    for mph in np.arange(1.0, 200.0, 0.5):
+        w = mph * MPH_MPS / r
+        if road.torque(w) - b * w > cap_abs:
+            break
+        v_max = float(mph)
+    return v_max
+
+
+def rates_up_to(max_rate: float) -> list[float]:
+    """1, 2, 3 ... mph/s up to max_rate; a single fractional rate (0.25 steps) when the vehicle cannot do 1."""
+    n = int(math.floor(max_rate + 1e-9))
+    if n >= 1:
+        return [float(i) for i in range(1, n + 1)]
+    q = math.floor(max_rate * 4 + 1e-9) / 4
+    return [q] if q >= 0.25 else []
+
+
+# --------------------------------------------------------------------------------------------------
+# Running and recording
+# --------------------------------------------------------------------------------------------------
+def const_cycle(v_mps: float, duration_s: float) -> Cycle:
+    """A constant-speed trace: the sim starts the shaft at the cycle's speed at t = 0 (bumpless start)."""
+    return Cycle(name=f"constant {v_mps / MPH_MPS:.1f} mph", t=(0.0, float(duration_s) + 1.0), v=(v_mps, v_mps))
+
+
+def plant_variant(pc: PlantConfig, *, seed: int | None = None, torque_limit_nm: float | None = None,
+               time_constant_s: float | None = None) -> PlantConfig:
+    p = pc.model_copy(deep=True)
+    if seed is not None:
+        p.seed = seed
+    if torque_limit_nm is not None:
+        p.powertrain.torque_limit_nm = torque_limit_nm
+    if time_constant_s is not None:
+        p.powertrain.time_constant_s = time_constant_s
+    return p
+
+
+def _simulate(cfg: Config, pc: PlantConfig, v0_mps: float, duration_s: float,
+              profile: Callable[[float, float], float], mode: str) -> dict[str, np.ndarray]:
+    cycle = const_cycle(v0_mps, duration_s)
+    return sim.run(cfg, pc, duration_s=duration_s, cycle=cycle, t_veh_profile=profile, mode=mode).samples
+
+def _clean(obj):
+    if isinstance(obj, dict):
+        return {k: _clean(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_clean(v) for v in obj]
+    if isinstance(obj, np.generic):
+        obj = obj.item()
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
+
+
+# --------------------------------------------------------------------------------------------------
+# Helpers on traces
+# --------------------------------------------------------------------------------------------------
+def crossing(t: np.ndarray, v: np.ndarray, level: float, rising: bool, start: int = 0) -> tuple[float, int]:
+    """(interpolated time, index after) of the first crossing of `level` from index `start`; (nan, -1) if none."""
+    x = v[start:] - level
+    idx = np.nonzero(x >= 0)[0] if rising else np.nonzero(x <= 0)[0]
+    if len(idx) == 0:
+        return math.nan, -1
+    i = int(idx[0]) + start
+    if i == 0:
+        return float(t[0]), 0
+    x0, x1 = v[i - 1] - level, v[i] - level
+    f = x0 / (x0 - x1) if x1 != x0 else 1.0
+    return float(t[i - 1] + f * (t[i] - t[i - 1])), i
+
+
+def _ideal_time(road: RoadLoad, m_eff: float, f_veh: float, v0: float, v1: float, dt: float = 0.01,
+                t_max: float = 1200.0) -> float:
+    """Time for the ideal vehicle (M dv/dt = f_veh - F_road(v)) to go from v0 to v1; inf if it never does."""
+    v, t = v0, 0.0
+    up = v1 > v0
+    while t < t_max:
+        if (v >= v1) if up else (v <= v1):
+            return t
+        k1 = (f_veh - road.force(v)) / m_eff
+        k2 = (f_veh - road.force(v + dt * k1)) / m_eff
+        v += 0.5 * dt * (k1 + k2)
+        t += dt
+    return math.inf
+
+
+class Recorder:
+    """One run database per invocation: the procedure's runs concatenated (ticks renumbered, t_s continuous),
+    `segments_json` with each run's tick range and label, `verify_json` with the full result at the end."""
+
+    def __init__(self, db_path: str | Path | None, kind: str, cfg: Config, pc: PlantConfig):
+        self.db = RunDB(db_path) if db_path else None
+        self.segments: list[dict] = []
+        self.tick = 0
+        self.t = 0.0
+        if self.db:
+            self.db.set_meta("config_yaml", dump_yaml(cfg))
+            self.db.set_meta("plant_yaml", dump_yaml(pc))
+            self.db.set_meta("version", __version__)
+            self.db.set_meta("started_utc", _dt.datetime.now(_dt.timezone.utc).isoformat())
+            self.db.set_meta("mode", f"verify-{kind}")
+            self.db.set_meta("dt_s", repr(cfg.loop.dt_s))
+
+    def add(self, label: str, s: dict[str, np.ndarray], detail: dict, dt: float) -> None:
+        n = len(s["t_s"])
+        seg = {"label": label, "tick0": self.tick, "tick1": self.tick + n, "t0_s": self.t, **detail}
+        self.segments.append(seg)
+        if self.db and n:
+            cols = [s[c].copy() for c in SAMPLE_COLUMNS]
+            cols[SAMPLE_COLUMNS.index("tick")] = np.arange(self.tick, self.tick + n, dtype=float)
+            cols[SAMPLE_COLUMNS.index("t_s")] = self.t + s["t_s"]
+            ints = {SAMPLE_COLUMNS.index(c) for c in ("tick", "state", "flags")}
+            rows = (tuple(int(v) if j in ints else (None if v != v else float(v)) for j, v in enumerate(r))
+                    for r in zip(*(c.tolist() for c in cols)))
+            self.db.insert_samples(rows)
+            self.db.event(self.t, "info", "segment", seg)
+            self.db.commit()
+        self.tick += n
+        self.t += n * dt
+
+    def finish(self, result: dict) -> None:
+        if not self.db:
+            return
+        self.db.set_meta("segments_json", json.dumps(self.segments, default=float))
+        self.db.set_meta("verify_json", json.dumps(result, default=float))
+        self.db.set_meta("outcome", "pass" if result.get("pass") else "fail")
+        self.db.close()
+        self.db = None
+
+
+# --------------------------------------------------------------------------------------------------
+# §1066.265 acceleration and deceleration (inertia)
+# --------------------------------------------------------------------------------------------------
+def inertia(cfg: Config, pc: PlantConfig, *, rates: Sequence[float] | None = None,
+            decel_rates: Sequence[float] | None = None, runs: int = 5, seed0: int | None = None,
+            v_lo_mph: float = 10.0, v_hi_mph: float = 40.0, margin: float = DEFAULT_MARGIN,
+            powertrain_limit_nm: float | None = None, ramp_s: float = 1.0, settle_s: float = 2.0,
+            recorder: Recorder | None = None) -> dict:
+    """Constant vehicle torque, accelerate v_lo -> v_hi and decelerate v_hi -> v_lo at each rate, `runs` seeds.
+
+    rates / decel_rates: mph/s (default 1, 2, ... up to the envelope). powertrain_limit_nm: the powertrain
+    limit configured for the test (default: high enough that the dyno is the limit)."""
+    veh = cfg.vehicle
+    r = veh.ratio_m_per_rad
+    m_eff = veh.effective_mass_kg
+    road = RoadLoad(veh)
+    env = envelope(cfg, v_lo_mph, v_hi_mph, margin, powertrain_limit_nm)
+    acc_rates = list(rates) if rates is not None else rates_up_to(env["max_accel_mph_s"])
+    dec_rates = list(decel_rates) if decel_rates is not None else (
+        list(rates) if rates is not None else rates_up_to(env["max_decel_mph_s"]))
+    vs = np.linspace(v_lo_mph, v_hi_mph, 61) * MPH_MPS
+    f_road_mean = float(np.mean([road.force(v) for v in vs]))
+    # the powertrain limit for the test: enough for every planned rate (+25 %), unless configured
+    need = [abs((m_eff * a * MPH_MPS + f_road_mean) * r) for a in acc_rates] + \
+           [abs((-m_eff * a * MPH_MPS + f_road_mean) * r) for a in dec_rates]
+    pt_limit = powertrain_limit_nm if powertrain_limit_nm is not None else max(
+        [pc.powertrain.torque_limit_nm] + [1.25 * x + 5.0 for x in need])
+    seed0 = pc.seed if seed0 is None else seed0
+    dt = cfg.loop.dt_s
+    results = []
+    notes = []
+    if not acc_rates and not dec_rates:
+        notes.append(f"{veh.name}: the dyno cannot hold even 0.25 mph/s over {v_lo_mph:g}-{v_hi_mph:g} mph "
+                     f"(envelope {env['max_accel_mph_s']:.2f} / {env['max_decel_mph_s']:.2f} mph/s)")
+    if rates is None and (0 < len(acc_rates) and acc_rates[0] < 1 or 0 < len(dec_rates) and dec_rates[0] < 1):
+        notes.append(f"{veh.name}: the dyno cannot hold 1 mph/s over {v_lo_mph:g}-{v_hi_mph:g} mph in every direction "
+                     f"(envelope accel {env['max_accel_mph_s']:.2f}, decel {env['max_decel_mph_s']:.2f} mph/s); "
+                     "a fractional rate is tested instead")
+    if rates is not None:
+        for a in acc_rates:
+            if a > env["max_accel_mph_s"] + 1e-9:
+                notes.append(f"accel {a:g} mph/s is beyond the envelope ({env['max_accel_mph_s']:.2f} mph/s)")
+        for a in dec_rates:
+            if a > env["max_decel_mph_s"] + 1e-9:
+                notes.append(f"decel {a:g} mph/s is beyond the envelope ({env['max_decel_mph_s']:.2f} mph/s)")
+    plan = [("accel", a) for a in acc_rates] + [("decel", a) for a in dec_rates]
+    for direction, rate in plan:
+        up = direction == "accel"
+        # the torque is ramped in over ramp_s (a step at t = 0 from a standing swashplate would throw the
+        # shaft off w_v before the dyno can follow); the window starts settle_s after the ramp
+        pre_mph = max(1.0, rate * (0.5 * ramp_s + settle_s))
+        if up:
+            v0, v_from, v_to = max(v_lo_mph - pre_mph, 1.0), v_lo_mph, v_hi_mph
+            f_veh = m_eff * rate * MPH_MPS + f_road_mean
+        else:
+            v0, v_from, v_to = v_hi_mph + pre_mph, v_hi_mph, v_lo_mph
+            f_veh = -m_eff * rate * MPH_MPS + f_road_mean
+        t_veh_cmd = f_veh * r
+        t_ideal = _ideal_time(road, m_eff, f_veh, v0 * MPH_MPS, v_to * MPH_MPS)
+        if not math.isfinite(t_ideal):
+            raise VerifyError(f"{direction} {rate:g} mph/s: the vehicle never reaches {v_to:g} mph with T_veh = {t_veh_cmd:.1f} N m")
+        duration = 1.15 * t_ideal + 1.5
+        run_res = []
+        for i in range(runs):
+            seed = seed0 + i
+            p = plant_variant(pc, seed=seed, torque_limit_nm=pt_limit)
+            s = _simulate(cfg, p, v0 * MPH_MPS, duration, _ramp(t_veh_cmd, ramp_s), "verify-inertia")
+            m = _inertia_measure(cfg, s, v_from * MPH_MPS, v_to * MPH_MPS, up)
+            m["seed"] = seed
+            run_res.append(m)
+            if recorder:
+                recorder.add(f"{direction} {rate:g} mph/s seed {seed}", s,
+                             {"direction": direction, "rate_mph_s": rate, "seed": seed, "t_veh_nm": t_veh_cmd}, dt)
+        errs = np.array([x["error_pct"] for x in run_res], dtype=float)
+        worst = float(np.nanmax(np.abs(errs))) if np.any(np.isfinite(errs)) else math.nan
+        ok = bool(np.all(np.isfinite(errs)))
+        results.append({
+            "direction": direction, "rate_mph_s": rate, "t_veh_nm": t_veh_cmd, "start_mph": v0,
+            "window_mph": [v_from, v_to], "runs": run_res,
+            "mean_error_pct": float(np.mean(errs)) if ok else math.nan,
+            "max_abs_error_pct": worst,
+            "tolerance_pct": INERTIA_TOL_PCT[0], "goal_pct": INERTIA_TOL_PCT[1],
+            "pass": ok and worst <= INERTIA_TOL_PCT[0],
+            "goal_met": ok and worst <= INERTIA_TOL_PCT[1],
+        })
+    return {
+        "kind": "inertia", "procedure": "40 CFR 1066.265 (acceleration and deceleration verification)",
+        "vehicle": veh.name, "effective_mass_kg": m_eff, "envelope": env, "powertrain_limit_nm": pt_limit,
+        "powertrain_time_constant_s": pc.powertrain.time_constant_s, "runs_per_rate": runs,
+        "tolerance": {"regulation_pct": INERTIA_TOL_PCT[0], "goal_pct": INERTIA_TOL_PCT[1],
+                      "criterion": "every run's |error| (mean emulated accel vs mean F/M_eff over the window)"},
+        "results": results, "notes": notes,
+        "pass": bool(results) and all(x["pass"] for x in results),
+        "goal_met": bool(results) and all(x["goal_met"] for x in results),
+    }
+
+
+def _ramp(t1: float, ramp_s: float) -> Callable[[float, float], float]:
+    """0 -> t1 along a raised cosine over ramp_s, then constant."""
+    if ramp_s <= 0:
+        return lambda t, w: t1
+
+    def profile(t: float, w: float) -> float:
+        return t1 if t >= ramp_s else t1 * 0.5 * (1.0 - math.cos(math.pi * t / ramp_s))
+
+    return profile
+
+
+def _inertia_measure(cfg: Config, s: dict[str, np.ndarray], v_from: float, v_to: float, up: bool) -> dict:
+    veh = cfg.vehicle
+    r = veh.ratio_m_per_rad
+    road = RoadLoad(veh)
+    t = s["t_s"]
+    v = s["w_true_rad_s"] * r
+    t1, i1 = crossing(t, v, v_from, up)
+    t2, i2 = crossing(t, v, v_to, up, max(i1, 0))
+    if i1 < 0 or i2 < 0 or not t2 > t1:
+        return {"a_meas_mps2": math.nan, "a_target_mps2": math.nan, "error_pct": math.nan, "window_s": math.nan,
+                "note": "the window was not crossed"}
+    a_meas = (v_to - v_from) / (t2 - t1)
+    sel = slice(i1, i2)
+    # the force recorded at row k acted over the step before it; a_target at the sample instants
+    f_road = road.a * np.tanh(v[sel] / road.v_eps) + road.b * v[sel] + road.c * v[sel] * np.abs(v[sel]) + road.f_grade
+    a_t = (s["t_veh_true_nm"][sel] / r - f_road) / veh.effective_mass_kg
+    a_target = float(np.mean(a_t))
+    flags = s["flags"][sel].astype(np.int64)
+    return {
+        "a_meas_mps2": a_meas, "a_target_mps2": a_target,
+        "a_meas_mph_s": a_meas / MPH_MPS, "a_target_mph_s": a_target / MPH_MPS,
+        "error_pct": 100.0 * (a_meas - a_target) / a_target, "window_s": t2 - t1,
+        "u_max_abs": float(np.max(np.abs(s["u"][sel]))), "u_saturated_fraction": float(np.mean((flags & 3) != 0)),
+        "speed_track_rms_rpm": float(np.sqrt(np.mean((s["w_rad_s"][sel] - s["w_v_rad_s"][sel]) ** 2)) / RPM_RAD_S),
+    }
+
+
+# --------------------------------------------------------------------------------------------------
+# §1066.270 coastdown
+# --------------------------------------------------------------------------------------------------
+def coastdown(cfg: Config, pc: PlantConfig, *, v_top_mph: float = 80.0, v_end_mph: float = 10.0,
+              band_mph: float = 10.0, runs: int = 1, seed0: int | None = None, pre_mph: float = 5.0,
+              speed_margin: float = 0.95, recorder: Recorder | None = None) -> dict:
+    """Coast (T_veh = 0) from v_top (+pre_mph, bumpless) to below v_end; force per band vs the target."""
+    veh = cfg.vehicle
+    r = veh.ratio_m_per_rad
+    m_eff = veh.effective_mass_kg
+    road = RoadLoad(veh)
+    notes = []
+    v_lim_mph = speed_margin * cfg.supervisor.overspeed_rpm * RPM_RAD_S * r / MPH_MPS
+    top = v_top_mph
+    if top + pre_mph > v_lim_mph:
+        top = math.floor((v_lim_mph - pre_mph) / band_mph) * band_mph + (v_end_mph % band_mph)
+        top = min(top, v_top_mph)
+        notes.append(f"start limited by the overspeed limit ({cfg.supervisor.overspeed_rpm:g} rpm = "
+                     f"{v_lim_mph / speed_margin:.1f} mph; using {speed_margin:.0%} of it): bands from {top:g} mph")
+    if top - band_mph < v_end_mph - 1e-9:
+        raise VerifyError(f"coastdown: the rig's speed limit ({v_lim_mph:.1f} mph) leaves no {band_mph:g} mph band above {v_end_mph:g} mph")
+    edges = [float(x) for x in np.arange(top, v_end_mph - 1e-9, -band_mph)]
+    if edges[-1] > v_end_mph + 1e-9:
+        edges.append(v_end_mph)
+    v0 = top + pre_mph
+    t_ideal = _ideal_time(road, m_eff, 0.0, v0 * MPH_MPS, (edges[-1] - 1.0) * MPH_MPS)
+    if not math.isfinite(t_ideal):
+        raise VerifyError("coastdown: the vehicle does not slow down (no road load?)")
+    duration = 1.3 * t_ideal + 2.0  # room for a dyno that emulates too little road load
+    seed0 = pc.seed if seed0 is None else seed0
+    dt = cfg.loop.dt_s
+    bands: dict[tuple[float, float], list[dict]] = {}
+    for i in range(runs):
+        seed = seed0 + i
+        s = _simulate(cfg, plant_variant(pc, seed=seed), v0 * MPH_MPS, duration, lambda t, w: 0.0, "verify-coastdown")
+        if recorder:
+            recorder.add(f"coastdown seed {seed}", s, {"seed": seed, "start_mph": v0}, dt)
+        t = s["t_s"]
+        v = s["w_true_rad_s"] * r
+        start = 0
+        for hi, lo in zip(edges[:-1], edges[1:]):
+            t_hi, i_hi = crossing(t, v, hi * MPH_MPS, False, start)
+            t_lo, i_lo = crossing(t, v, lo * MPH_MPS, False, max(i_hi, 0))
+            if i_hi < 0 or i_lo < 0:
+                bands.setdefault((hi, lo), []).append({"seed": seed, "f_meas_n": math.nan})
+                continue
+            start = i_hi
+            f_meas = m_eff * (hi - lo) * MPH_MPS / (t_lo - t_hi)
+            sel = slice(i_hi, i_lo)
+            bands.setdefault((hi, lo), []).append({
+                "seed": seed, "f_meas_n": f_meas, "time_s": t_lo - t_hi,
+                "speed_track_rms_rpm": float(np.sqrt(np.mean((s["w_rad_s"][sel] - s["w_v_rad_s"][sel]) ** 2)) / RPM_RAD_S),
+            })
+    results = []
+    for (hi, lo), rr in bands.items():
+        f_ref = band_mean_force(road, hi * MPH_MPS, lo * MPH_MPS)
+        f_mid = road.force(0.5 * (hi + lo) * MPH_MPS)
+        fm = np.array([x["f_meas_n"] for x in rr], dtype=float)
+        f_meas = float(np.mean(fm))
+        err_n = f_meas - f_ref
+        err_pct = 100.0 * err_n / f_ref
+        tol_n = max(COASTDOWN_TOL_FLOOR_N, COASTDOWN_TOL_PCT[0] / 100.0 * f_ref)
+        ok = bool(np.all(np.isfinite(fm)))
+        worst_pct = float(np.max(np.abs(100.0 * (fm - f_ref) / f_ref))) if ok else math.nan
+        results.append({
+            "band_mph": [hi, lo], "f_target_n": f_ref, "f_target_mid_n": f_mid, "f_meas_n": f_meas,
+            "f_meas_runs_n": fm.tolist(), "time_s": float(np.mean([x.get("time_s", math.nan) for x in rr])),
+            "error_n": err_n, "error_pct": err_pct, "max_abs_error_pct": worst_pct,
+            "tolerance_n": tol_n, "goal_pct": COASTDOWN_TOL_PCT[1],
+            "error_vs_mid_pct": 100.0 * (f_meas - f_mid) / f_mid,
+            "pass": ok and abs(err_n) <= tol_n, "goal_met": ok and worst_pct <= COASTDOWN_TOL_PCT[1],
+        })
+    a, b, c = road.a, road.b, road.c
+    return {
+        "kind": "coastdown", "procedure": "40 CFR 1066.270 (unloaded coastdown verification)",
+        "vehicle": veh.name, "effective_mass_kg": m_eff, "start_mph": v0, "bands_from_mph": top,
+        "road_load_si": {"a_n": a, "b_n_per_mps": b, "c_n_per_mps2": c, "f_grade_n": road.f_grade},
+        "runs": runs,
+        "tolerance": {"regulation": f"+-max({COASTDOWN_TOL_FLOOR_N:g} N, {COASTDOWN_TOL_PCT[0]:g} % of F_target)",
+                      "goal_pct": COASTDOWN_TOL_PCT[1],
+                      "target": "band mean of A + B v + C v^2 (= dv / integral dv/F, what a coastdown measures)"},
+        "results": results, "notes": notes,
+        "pass": bool(results) and all(x["pass"] for x in results),
+        "goal_met": bool(results) and all(x["goal_met"] for x in results),
+    }
+
+
+def band_mean_force(road: RoadLoad, v_hi: float, v_lo: float, n: int = 2001) -> float:
+    """The force an ideal coastdown through [v_lo, v_hi] measures, M dv/dt = M (v_hi - v_lo)/T: the harmonic
+    mean of F over v, (v_hi - v_lo) / integral dv / F(v)."""
+    v = np.linspace(v_lo, v_hi, n)
+    f = road.a * np.tanh(v / road.v_eps) + road.b * v + road.c * v * np.abs(v) + road.f_grade
+    return float((v_hi - v_lo) / np.trapezoid(1.0 / f, v))
+
+
+# --------------------------------------------------------------------------------------------------
+# §1066.245 response time
+# --------------------------------------------------------------------------------------------------
+def response(cfg: Config, pc: PlantConfig, *, rates: Sequence[float] | None = None, v0_mph: float = 30.0,
+             pre_s: float = 2.0, hold_s: float = 2.0, final_window_s: tuple[float, float] = (1.0, 1.8),
+             band: float = 0.10, powertrain_time_constant_s: float = 1e-6, seed: int | None = None,
+             margin: float = DEFAULT_MARGIN, recorder: Recorder | None = None) -> dict:
+    """Steps in vehicle torque from steady cruise at v0: T_road(v0) -> T_road(v0) + M_eff rate R -> T_road(v0).
+
+    The powertrain lag is removed for the test (time constant `powertrain_time_constant_s`), so the step is a
+    step at the shaft and the settling time is the dyno's. Settling: time from the step until T_dyno (true)
+    stays within +-band x |step| of its final equilibrium value (mean over final_window_s after the step).
+    `settling_cfr_s` is the regulation's literal reading (+-band x |final value|), looser from cruise."""
+    veh = cfg.vehicle
+    r = veh.ratio_m_per_rad
+    m_eff = veh.effective_mass_kg
+    road = RoadLoad(veh)
+    env = envelope(cfg, max(v0_mph - 5, 1.0), v0_mph + 5, margin)
+    if rates is None:
+        hi = math.floor(env["max_accel_mph_s"] * 2 + 1e-9) / 2
+        rates = sorted({0.5, hi}) if hi >= 0.5 else ([hi] if hi > 0 else [])
+    if not rates:
+        raise VerifyError(f"response: the dyno cannot hold 0.5 mph/s at {v0_mph:g} mph for {veh.name}")
+    dt = cfg.loop.dt_s
+    seed = pc.seed if seed is None else seed
+    j_veh, j_sh = veh.j_veh_kgm2, cfg.rig.j_shaft_kgm2
+    t_base = road.force(v0_mph * MPH_MPS) * r
+    results = []
+    for rate in rates:
+        d_t = m_eff * rate * MPH_MPS * r
+        t_on, t_off = pre_s, pre_s + hold_s
+        duration = pre_s + 2 * hold_s
+
+        def profile(t, w, _b=t_base, _d=d_t, _on=t_on, _off=t_off):
+            return _b + _d if _on <= t < _off else _b
+
+        limit = max(pc.powertrain.torque_limit_nm, 1.25 * (t_base + d_t) + 5.0)
+        p = plant_variant(pc, seed=seed, time_constant_s=powertrain_time_constant_s, torque_limit_nm=limit)
+        s = _simulate(cfg, p, v0_mph * MPH_MPS, duration, profile, "verify-response")
+        if recorder:
+            recorder.add(f"response {rate:g} mph/s", s,
+                         {"rate_mph_s": rate, "t_veh_base_nm": t_base, "t_veh_step_nm": d_t, "seed": seed}, dt)
+        for edge, t_nom in (("rise", t_on), ("fall", t_off)):
+            results.append(_settling(cfg, s, road, t_nom, d_t, band, final_window_s) | {
+                "rate_mph_s": rate, "edge": edge})
+    for x in results:
+        x.update({"tolerance_s": RESPONSE_TOL_S[0], "goal_s": RESPONSE_TOL_S[1],
+                  "pass": x["settling_s"] < RESPONSE_TOL_S[0], "goal_met": x["settling_s"] < RESPONSE_TOL_S[1]})
+    return {
+        "kind": "response", "procedure": "40 CFR 1066.245 (response time verification)",
+        "vehicle": veh.name, "j_veh_kgm2": j_veh, "j_shaft_over_j_veh": j_sh / j_veh, "speed_mph": v0_mph,
+        "t_veh_base_nm": t_base, "envelope": env, "powertrain_time_constant_s": powertrain_time_constant_s,
+        "tolerance": {"regulation_s": RESPONSE_TOL_S[0], "goal_s": RESPONSE_TOL_S[1],
+                      "criterion": f"T_dyno (true) stays within +-{band:.0%} of the step around its final value"},
+        "results": results, "notes": [],
+        "pass": bool(results) and all(x["pass"] for x in results),
+        "goal_met": bool(results) and all(x["goal_met"] for x in results),
+    }
+
+
+def _settling(cfg: Config, s: dict[str, np.ndarray], road: RoadLoad, t_nom: float, d_t: float, band: float,
+              final_window_s: tuple[float, float]) -> dict:
+    veh = cfg.vehicle
+    j_veh, j_sh = veh.j_veh_kgm2, cfg.rig.j_shaft_kgm2
+    t = s["t_s"]
+    tv, td, w = s["t_veh_true_nm"], s["t_dyno_true_nm"], s["w_true_rad_s"]
+    # the step at the shaft: the first sample whose applied vehicle torque moved by half the step
+    k0 = int(np.searchsorted(t, t_nom - 0.05))
+    moved = np.nonzero(np.abs(tv[k0:] - tv[k0]) > 0.5 * abs(d_t))[0]
+    k_edge = k0 + int(moved[0])
+    t_edge = float(t[k_edge])
+    pre = (t >= t_edge - 0.2) & (t < t_edge - 0.005)
+    fin = (t >= t_edge + final_window_s[0]) & (t < t_edge + final_window_s[1])
+    initial, final = float(np.mean(td[pre])), float(np.mean(td[fin]))
+    step = final - initial
+    idx = np.nonzero((t >= t_edge) & (t < t_edge + final_window_s[1]))[0]
+    dev = np.abs(td[idx] - final)
+
+    def settle(tol: float) -> float:
+        out = np.nonzero(dev > tol)[0]
+        return float(t[idx[out[-1]] + 1] - t_edge) if len(out) else 0.0
+
+    frac = (td[idx] - initial) / step if step else np.zeros(len(idx))
+    i10, i90 = np.nonzero(frac >= 0.1)[0], np.nonzero(frac >= 0.9)[0]
+    # the ideal dyno torque for the same T_veh and speed: J_shaft dw/dt = T_veh + T_dyno with the vehicle's dw/dt
+    drag = np.array([road.torque(x) for x in w[fin]])
+    ideal = -(1.0 - j_sh / j_veh) * tv[fin] - (j_sh / j_veh) * drag
+    ss_err = final - float(np.mean(ideal))
+    return {
+        "t_veh_step_nm": float(tv[k_edge] - tv[k0]), "t_step_s": t_edge,
+        "t_dyno_initial_nm": initial, "t_dyno_final_nm": final, "t_dyno_step_nm": step, "band_nm": band * abs(step),
+        "settling_s": settle(band * abs(step)), "settling_cfr_s": settle(band * abs(final)),
+        "rise_10_90_s": float(t[idx[i90[0]]] - t[idx[i10[0]]]) if len(i10) and len(i90) else math.nan,
+        "overshoot_pct": float(100.0 * np.max((td[idx] - final) * np.sign(step)) / abs(step)) if step else math.nan,
+        "steady_state_error_nm": ss_err, "steady_state_error_pct_of_step": 100.0 * ss_err / abs(step) if step else math.nan,
+        "speed_err_max_rpm": float(np.max(np.abs(w[idx] - s["w_v_rad_s"][idx])) / RPM_RAD_S),
+        "u_saturated_s": float(np.sum((s["flags"][idx].astype(np.int64) & 3) != 0) * cfg.loop.dt_s),
+    }
+
+
+KINDS = {"inertia": inertia, "coastdown": coastdown, "response": response}
