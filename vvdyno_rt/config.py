@@ -331,7 +331,8 @@ def _deep_merge(base: dict, over: dict, origin: dict[str, str], source: str, pre
     out = dict(base)
     for k, v in over.items():
         path = f"{prefix}{k}"
-        if isinstance(v, dict) and isinstance(out.get(k), dict):
+        same_kind = not (isinstance(v, dict) and isinstance(out.get(k), dict) and "kind" in v and v.get("kind") != out[k].get("kind", v.get("kind")))
+        if isinstance(v, dict) and isinstance(out.get(k), dict) and same_kind:
             out[k] = _deep_merge(out[k], v, origin, source, path + ".")
         else:
             out[k] = v
@@ -449,7 +450,9 @@ def load(
 ) -> BaseModel:
     """Embedded defaults <- each file in order <- each --set; validate; raise ConfigError on any problem."""
     origin: dict[str, str] = {}
-    doc: dict = dict(base or {})
+    # start from the embedded defaults as a document, so a partial override of a tagged union
+    # (`--set vehicle.road_load.crr=0`) keeps its `kind`
+    doc: dict = _deep_merge(model().model_dump(mode="json"), dict(base or {}), {}, "")
     for f in files:
         p = Path(f)
         doc = _deep_merge(doc, _read_yaml(p), origin, str(p))

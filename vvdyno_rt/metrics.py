@@ -100,6 +100,8 @@ def compute(cfg: Config, s: dict[str, np.ndarray], dt: float, skip_s: float = 1.
     if n < 50:
         return out
     i0 = min(int(skip_s / dt), n // 2)
+    # the zero-phase filter's end transient: leave out the last 0.5 s of the filtered torque comparison
+    i1 = max(i0 + 1, n - int(0.5 / dt)) if n * dt > 4.0 else n
     w, w_v = s["w_rad_s"], s["w_v_rad_s"]
     fs = 1.0 / dt
     fc = cfg.metrics.derivative_cutoff_hz
@@ -108,12 +110,12 @@ def compute(cfg: Config, s: dict[str, np.ndarray], dt: float, skip_s: float = 1.
     out["speed_track_max_rpm"] = float(np.max(np.abs(e_track)))
     t_des, dw = torque_desired(cfg, w, dt)
     t_dyno_meas = cfg.rig.j_dyno_kgm2 * dw - _lowpass(s["t_meas_nm"] * cfg.controller.sensors.torque_sign - cfg.controller.sensors.torque_offset_nm, fc, fs)
-    e_tq = (t_dyno_meas - t_des)[i0:]
+    e_tq = (t_dyno_meas - t_des)[i0:i1]
     out["torque_err_std_nm"] = float(np.std(e_tq))
     out["torque_err_max_nm"] = float(np.max(np.abs(e_tq)))
     truth = "t_dyno_true_nm" in s and np.all(np.isfinite(s["t_dyno_true_nm"]))
     if truth:
-        e_true = (_lowpass(s["t_dyno_true_nm"], fc, fs) - t_des)[i0:]
+        e_true = (_lowpass(s["t_dyno_true_nm"], fc, fs) - t_des)[i0:i1]
         out["torque_err_true_std_nm"] = float(np.std(e_true))
         out["torque_err_true_max_nm"] = float(np.max(np.abs(e_true)))
         w_true = s["w_true_rad_s"]

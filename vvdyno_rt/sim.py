@@ -53,7 +53,7 @@ def run(
         cycle = load_cycle(d.cycle, d.speed_scale, d.min_speed_mps)
     plant = Plant(plant_cfg, cfg.vehicle, dt, cycle)
     if t_veh_profile is not None:
-        plant.driver.demand = lambda t, w, _dt: t_veh_profile(t, w)  # type: ignore[method-assign]
+        plant.driver = ProfileDriver(t_veh_profile, plant.driver)
     ctl = Controller(cfg)
     duration = cycle.duration_s if duration_s is None else duration_s
     n = int(round(duration / dt))
@@ -105,6 +105,21 @@ def run(
         db.event(n * dt, "info", "stop", {"steps": n})
         db.close()
     return SimResult(metrics=m, samples=samples, db=str(db_path) if db_path else None)
+
+
+class ProfileDriver:
+    """Replaces the PI driver with a torque profile (verification procedures): demand(t, w, dt) = profile(t, w)."""
+
+    __slots__ = ("profile", "cycle", "v_ref")
+
+    def __init__(self, profile, driver):
+        self.profile = profile
+        self.cycle = driver.cycle
+        self.v_ref = driver.v_ref
+
+    def demand(self, t: float, w: float, dt: float) -> float:
+        self.v_ref = self.cycle.speed_at(t)
+        return self.profile(t, w)
 
 
 def _flush(rows: list[tuple], db: RunDB | None) -> np.ndarray:
