@@ -24,12 +24,12 @@ controller:
     damping_compensation: true
     pressure_compensation: true
     k_source: model               # K, a, b from the identified model below (eq. 12): a real mismatch
-    prediction_s: 0.006           # covers 1/lambda + cell delay + compute/ZOH
+    prediction_s: 0.0             # T_veh extrapolation: 6 ms cost 0.46 N*m on full UDDS (1.54 vs 1.08)
     adapt_rate_per_s: 0.5         # per-quadrant torque-gain adaptation (pumping / motoring efficiency)
   feedback:
     structure: series
     model: {k: 2835, p1: 5.6028, p2: 0.2972}   # eq. 12
-    omega_n_rad_s: 100
+    omega_n_rad_s: 150             # PM 70 deg, GM 19.5 dB with one sample of delay (vvdyno-rt design)
     zeta: 1.0
   limits: {u_min: -1.0, u_max: 1.0, safe_u: 0.0}
 loop:

@@ -28,9 +28,11 @@ def _no_leftovers():
     kill_spawned()
 
 
-@pytest.fixture(params=["hub", pytest.param("vcan", marks=pytest.mark.vcan)])
-def rig(request, tmp_path):
-    if request.param == "hub":
+SLOW = 20.0 if IN_GUEST else 1.0  # waits scale with the QEMU guest's speed (process start ~20x slower)
+
+
+def _make_rig(kind, request, tmp_path):
+    if kind == "hub":
         from vvdyno_rt.bus.hub import CanHub
 
         hub = CanHub("twoproc", log_path=tmp_path / "hub.log", rt_priority=60)
@@ -42,6 +44,17 @@ def rig(request, tmp_path):
     else:
         rate = 100.0 if IN_GUEST else 1000.0
         yield Rig("socketcan", request.getfixturevalue("vcan_channel"), rate_hz=rate, stale_ms=4.0 * 1000.0 / rate)
+
+
+@pytest.fixture(params=["hub", pytest.param("vcan", marks=pytest.mark.vcan)])
+def rig(request, tmp_path):
+    """Both transports (the vcan scenarios of faults and can-utils interop are in test_vcan_faults.py)."""
+    yield from _make_rig(request.param, request, tmp_path)
+
+
+@pytest.fixture
+def hub_rig(request, tmp_path):
+    yield from _make_rig("hub", request, tmp_path)
 
 
 def start_pair(rig: Rig, tmp_path, *, daemon_args=(), emu_args=(), cycle="us06"):
@@ -67,18 +80,18 @@ def test_closed_loop_and_sigterm_last_command_safe(rig, tmp_path):
     """Closed loop on a US06 segment; tracking close to the offline sim; SIGTERM -> the last DynoCommand is safe."""
     probe, emu, dmn, db, truth = start_pair(rig, tmp_path, daemon_args=["--autostart"])
     try:
-        assert probe.wait_state(RUNNING, 60), logs(tmp_path)
+        assert probe.wait_state(RUNNING, 60 * SLOW), logs(tmp_path)
         t_run = 12.0 if not IN_GUEST else 20.0
         time.sleep(t_run)
         assert probe.controller_state() == RUNNING, logs(tmp_path)
-        rc, summary = finish(dmn, signal.SIGTERM)
+        rc, summary = finish(dmn, signal.SIGTERM, timeout=30 * SLOW)
         assert rc == 0, logs(tmp_path)
-        time.sleep(0.3)
+        time.sleep(0.3 * SLOW)
         cmds = probe.decoded("DynoCommand")
         # the daemon's last frame: U = 0, enable off; before it, enabled commands while RUNNING
         assert cmds[-1][1]["DC_U"] == 0.0 and cmds[-1][1]["DC_Enable"] == 0
         assert sum(1 for _, d in cmds if d["DC_Enable"] == 1) > 0.8 * t_run * rig.rate_hz
-        erc, esum = finish(emu, signal.SIGTERM)
+        erc, esum = finish(emu, signal.SIGTERM, timeout=30 * SLOW)
         assert erc == 0
     finally:
         probe.close()
@@ -115,10 +128,11 @@ def test_closed_loop_and_sigterm_last_command_safe(rig, tmp_path):
         assert m[k] <= 1.5 * ref[k] + (0.2 if k.startswith("speed") else 0.3), (k, m[k], ref[k])
 
 
-def test_sensor_stop_faults_within_5_periods_and_reset_recovers(rig, tmp_path):
+def test_sensor_stop_faults_within_5_periods_and_reset_recovers(hub_rig, tmp_path):
+    rig = hub_rig
     probe, emu, dmn, db, truth = start_pair(rig, tmp_path, daemon_args=["--autostart"])
     try:
-        assert probe.wait_state(RUNNING, 60), logs(tmp_path)
+        assert probe.wait_state(RUNNING, 60 * SLOW), logs(tmp_path)
         time.sleep(1.0)
         emu.send_signal(signal.SIGUSR1)  # the torque cell goes silent
         assert probe.wait_state(FAULT, 10), logs(tmp_path)
@@ -160,13 +174,13 @@ def test_sensor_stop_faults_within_5_periods_and_reset_recovers(rig, tmp_path):
 def test_sigkill_daemon_emulator_goes_to_zero_within_timeout(rig, tmp_path):
     probe, emu, dmn, db, truth = start_pair(rig, tmp_path, daemon_args=["--autostart"])
     try:
-        assert probe.wait_state(RUNNING, 60), logs(tmp_path)
+        assert probe.wait_state(RUNNING, 60 * SLOW), logs(tmp_path)
         time.sleep(3.0)
         dmn.kill()  # SIGKILL: no last frame from the daemon
         dmn.wait()
         t_kill = time.monotonic()
-        time.sleep(1.0)
-        finish(emu)
+        time.sleep(1.0 * SLOW)
+        finish(emu, timeout=30 * SLOW)
     finally:
         probe.close()
     cmds = probe.of("DynoCommand")
@@ -183,11 +197,12 @@ def test_sigkill_daemon_emulator_goes_to_zero_within_timeout(rig, tmp_path):
     assert t[i0] - t_last_cmd <= 0.010 + 2 * rig.dt + 0.005, t[i0] - t_last_cmd
 
 
-def test_bad_frames_are_counted_never_crash(rig, tmp_path):
+def test_bad_frames_are_counted_never_crash(hub_rig, tmp_path):
+    rig = hub_rig
     probe, emu, dmn, db, truth = start_pair(rig, tmp_path, daemon_args=["--autostart"],
                                             emu_args=[])
     try:
-        assert probe.wait_state(RUNNING, 60), logs(tmp_path)
+        assert probe.wait_state(RUNNING, 60 * SLOW), logs(tmp_path)
         cod = probe.codec
         tc = cod.messages["TorqueCell"]
         good = cod.encode_torque_cell(10.0, 5.0)
@@ -215,7 +230,8 @@ def test_bad_frames_are_counted_never_crash(rig, tmp_path):
     assert summary["fault"] in ("NONE", "E2E"), summary
 
 
-def test_bad_config_exits_2_and_sends_nothing(rig, tmp_path):
+def test_bad_config_exits_2_and_sends_nothing(hub_rig, tmp_path):
+    rig = hub_rig
     probe = Probe(rig)
     try:
         p = vvdyno("run", *rig.bus_args(), "--set", "vehicle.mass_kg=-1", "--autostart", log=tmp_path / "daemon.log")

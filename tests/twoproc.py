@@ -43,10 +43,11 @@ class Rig:
     def can_config(self) -> CanConfig:
         return CanConfig(interface=self.interface, channel=self.channel)
 
-    def open_bus(self) -> can.BusABC:
+    def open_bus(self, ids: list[int] | None = None) -> can.BusABC:
         if self.interface == "remote":
             return can.Bus(interface="remote", channel=self.channel, ignore_config=True)
-        return can.Bus(interface=self.interface, channel=self.channel, ignore_config=True)
+        filters = [{"can_id": i, "can_mask": 0x7FF, "extended": False} for i in ids] if ids else None
+        return can.Bus(interface=self.interface, channel=self.channel, ignore_config=True, can_filters=filters)
 
 
 _SPAWNED: list[subprocess.Popen] = []
@@ -94,8 +95,9 @@ class Probe:
     """A third node on the bus: records every frame (with the monotonic time it arrived) and sends frames."""
 
     def __init__(self, rig: Rig):
-        self.bus = rig.open_bus()
         self.codec = Codec(rig.can_config())
+        # SocketCAN: kernel filters for what the probe watches (a flood of other IDs must not load it)
+        self.bus = rig.open_bus([self.codec.messages[n].frame_id for n in ("DynoCommand", "ControllerStatus")])
         self.frames: list[tuple[float, can.Message]] = []
         self._stop = False
         self._lock = threading.Lock()
@@ -139,6 +141,10 @@ class Probe:
     def controller_state(self) -> int | None:
         d = self.decoded("ControllerStatus")
         return int(d[-1][1]["CS_State"]) if d else None
+
+    def fault_code(self) -> int | None:
+        d = self.decoded("ControllerStatus")
+        return int(d[-1][1]["CS_FaultCode"]) if d else None
 
     def wait_state(self, state: int, timeout: float) -> bool:
         end = time.monotonic() + timeout

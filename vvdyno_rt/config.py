@@ -164,7 +164,7 @@ class FeedforwardConfig(_Model):
     damping_compensation: bool = True
     pressure_compensation: bool = True
     k_source: Literal["model", "rig"] = "model"  # K from the feedback model (k J / p1) or from the rig's physics
-    prediction_s: NonNegFloat = 0.006  # T_veh extrapolated by this much (uses the 3rd observer state)
+    prediction_s: NonNegFloat = 0.0  # T_veh extrapolated by this much (uses the 3rd observer state)
     # Adaptive torque gain per quadrant (pumping / motoring): moves the feedback's steady share into the
     # feedforward, so a wrong K or a mode-dependent efficiency stops costing tracking. 0 disables.
     adapt_rate_per_s: NonNegFloat = 0.5
@@ -174,7 +174,7 @@ class FeedforwardConfig(_Model):
 class FeedbackConfig(_Model):
     structure: Literal["series", "paper"] = "series"
     model: PlantModel = Field(default_factory=PlantModel)
-    omega_n_rad_s: PosFloat = 100.0
+    omega_n_rad_s: PosFloat = 150.0
     zeta: PosFloat = 1.0
     prewarp_rad_s: PosFloat | None = None  # Tustin pre-warp frequency; default omega_n
     kp_inner: PosFloat = 0.001  # structure 'paper': inner proportional loop gain [U per rad/s]
