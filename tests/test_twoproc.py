@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import math
 import signal
-import sqlite3
 import time
 
 import can
@@ -43,7 +42,8 @@ def _make_rig(kind, request, tmp_path):
         hub.stop()
     else:
         rate = 100.0 if IN_GUEST else 1000.0
-        yield Rig("socketcan", request.getfixturevalue("vcan_channel"), rate_hz=rate, stale_ms=4.0 * 1000.0 / rate)
+        periods = 20.0 if IN_GUEST else 4.0  # see test_vcan_faults.py: the TCG guest stalls for tens of ms
+        yield Rig("socketcan", request.getfixturevalue("vcan_channel"), rate_hz=rate, stale_ms=periods * 1000.0 / rate)
 
 
 @pytest.fixture(params=["hub", pytest.param("vcan", marks=pytest.mark.vcan)])

@@ -11,7 +11,7 @@ import pytest
 
 from vvdyno_rt import verify
 from vvdyno_rt.cli import main
-from vvdyno_rt.config import Config, ConfigError, PlantConfig, load_config, si_to_lbf
+from vvdyno_rt.config import Config, PlantConfig, load_config, si_to_lbf
 from vvdyno_rt.control.vehicle import RoadLoad
 from vvdyno_rt.rundb import read_meta, read_samples
 

@@ -145,16 +145,7 @@ def compute_metrics(run: Run) -> dict:
     return _clean(m)
 
 
-def _clean(obj):
-    if isinstance(obj, dict):
-        return {k: _clean(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_clean(v) for v in obj]
-    if isinstance(obj, np.generic):
-        obj = obj.item()
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    return obj
+_clean = M.json_safe
 
 
 # --------------------------------------------------------------------------------------------------

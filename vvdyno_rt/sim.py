@@ -138,4 +138,4 @@ def _nulls(rows: list[tuple]):
 def metrics_json(m: dict) -> str:
     import json
 
-    return json.dumps(metrics.finite_or_none(m), sort_keys=True)
+    return json.dumps(metrics.json_safe(m), sort_keys=True)

@@ -148,16 +148,6 @@ def _simulate(cfg: Config, pc: PlantConfig, v0_mps: float, duration_s: float,
     cycle = const_cycle(v0_mps, duration_s)
     return sim.run(cfg, pc, duration_s=duration_s, cycle=cycle, t_veh_profile=profile, mode=mode).samples
 
-def _clean(obj):
-    if isinstance(obj, dict):
-        return {k: _clean(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [_clean(v) for v in obj]
-    if isinstance(obj, np.generic):
-        obj = obj.item()
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    return obj
 
 
 # --------------------------------------------------------------------------------------------------

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 
 from ..config import Config, ConfigError, PlantConfig, load_config, load_plant
+from ..metrics import json_safe
 
 
 def add_config_options(p: argparse.ArgumentParser, plant: bool = False) -> None:
@@ -41,21 +41,10 @@ def load_controller(args: argparse.Namespace) -> Config:
     return load_config(args.config, ctl_sets)
 
 
-def clean(obj):
-    """JSON-safe: NaN/inf -> None, numpy scalars -> float."""
-    if isinstance(obj, dict):
-        return {k: clean(v) for k, v in obj.items()}
-    if isinstance(obj, (list, tuple)):
-        return [clean(v) for v in obj]
-    if hasattr(obj, "item") and not isinstance(obj, (str, bytes)):
-        obj = obj.item()
-    if isinstance(obj, float) and not math.isfinite(obj):
-        return None
-    return obj
 
 
 def print_json(obj) -> None:
-    sys.stdout.write(json.dumps(clean(obj), sort_keys=True) + "\n")
+    sys.stdout.write(json.dumps(json_safe(obj), sort_keys=True) + "\n")
     sys.stdout.flush()
 
 

@@ -19,7 +19,7 @@ from ..rt.loop import Daemon
 from ..rt.sdnotify import SdNotifier
 from ..rundb import RunDB
 from ..sim import default_db_path
-from .common import add_config_options, load_controller, print_json, split_sets
+from .common import add_config_options, load_controller, print_json
 from .common_bus import add_bus_options, bus_overrides
 
 HELP = "run the real-time controller daemon on the CAN bus"

@@ -1,0 +1,195 @@
+"""Real SocketCAN (vcan0): can-utils interop and fault injection against the emulator + daemon processes.
+
+One scenario per test keeps the process starts few (each costs ~20x more inside the QEMU guest). Every fault
+is followed by a ControlRequest reset back to RUNNING, so one run covers them all; the time from each
+injection to the first safe DynoCommand (U = 0, enable off) is measured on the probe's clock and printed.
+"""
+
+from __future__ import annotations
+
+import math
+import shutil
+import signal
+import subprocess
+import time
+
+import can
+import cantools
+import pytest
+
+from twoproc import IN_GUEST, Probe, Rig, finish, kill_spawned, vvdyno
+from vvdyno_rt.bus.codec import Codec, default_dbc_path
+from vvdyno_rt.bus.config import CanConfig
+from vvdyno_rt.supervisor import State
+
+pytestmark = pytest.mark.vcan
+FAULT, RUNNING = int(State.FAULT), int(State.RUNNING)
+
+
+@pytest.fixture(autouse=True)
+def _no_leftovers():
+    yield
+    kill_spawned()
+
+
+@pytest.fixture
+def rig(vcan_channel):
+    rate = 100.0 if IN_GUEST else 1000.0
+    # staleness limit: 4 periods natively (safe within 5 periods of the last frame); in the QEMU guest (TCG,
+    # its vCPUs are host threads) process starts stall the loop for tens of ms, so 20 periods there
+    stale_ms = (20.0 if IN_GUEST else 4.0) * 1000.0 / rate
+    # kernel filters off: the flood of unknown IDs reaches the daemon and must be counted there
+    return Rig("socketcan", vcan_channel, rate_hz=rate, stale_ms=stale_ms, extra=["can.kernel_filters=false"])
+
+
+def need(tool: str) -> str:
+    path = shutil.which(tool)
+    if path is None:
+        pytest.fail(f"{tool} (can-utils) is not installed: run tests/harness/install-guest-deps.sh")
+    return path
+
+
+def cansend(channel: str, msg: can.Message) -> None:
+    frame = f"{msg.arbitration_id:03X}#{bytes(msg.data).hex().upper()}"
+    subprocess.run([need("cansend"), channel, frame], check=True, timeout=30)
+
+
+def safe_after(probe: Probe, t0: float, timeout: float) -> float | None:
+    """Seconds from t0 to the first DynoCommand with U = 0 and enable off (probe clock)."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        for t, d in probe.decoded("DynoCommand"):
+            if t >= t0 and d["DC_Enable"] == 0 and d["DC_U"] == 0.0:
+                return t - t0
+        time.sleep(0.01)
+    return None
+
+
+def assert_running(probe: Probe, what: str) -> None:
+    from vvdyno_rt.supervisor import Fault
+
+    st = probe.controller_state()
+    assert st == RUNNING, f"{what}: state {st}, fault {Fault(probe.fault_code() or 0).name}"
+
+
+def reset_to_running(probe: Probe, timeout: float) -> None:
+    probe.send(probe.codec.encode_control_request(True, True))
+    time.sleep(0.05)
+    probe.send(probe.codec.encode_control_request(True, False))
+    assert probe.wait_state(RUNNING, timeout), "no RUNNING after reset"
+
+
+def test_interop_and_faults_on_vcan(rig, tmp_path, capsys):
+    ch = rig.channel
+    slow = 20.0 if IN_GUEST else 1.0  # timeouts scale with the guest's speed
+    dump = tmp_path / "candump.log"
+    dumper = subprocess.Popen([need("candump"), "-L", ch], stdout=open(dump, "w"), stderr=subprocess.DEVNULL)  # noqa: SIM115
+    probe = Probe(rig)
+    times: dict[str, float | None] = {}
+    try:
+        truth = tmp_path / "truth.sqlite"
+        emu = vvdyno("emulate", *rig.sets(), *rig.bus_args(), "--cycle", "us06", "--truth", str(truth),
+                     log=tmp_path / "emulator.log")
+        dmn = vvdyno("run", *rig.sets(), *rig.bus_args(), "--db", str(tmp_path / "run.sqlite"), "--json",
+                     log=tmp_path / "daemon.log")
+        assert probe.wait_state(int(State.READY), 60 * slow) or probe.controller_state() is not None
+        reset_to_running(probe, 30 * slow)  # enable via ControlRequest (no --autostart here)
+        time.sleep(1.0 * slow)
+        cod = Codec(CanConfig(interface="socketcan", channel=ch))
+
+        # 1. cansend: a TorqueCell frame with a bad CRC (counted, rejected; one is not enough to fault)
+        good = cod.encode_torque_cell(30.0, 10.0)
+        bad = bytearray(good.data)
+        bad[0] ^= 0x5A
+        cansend(ch, can.Message(arbitration_id=good.arbitration_id, data=bytes(bad), is_extended_id=False))
+        time.sleep(0.5 * slow)
+        assert_running(probe, "after one bad-CRC frame")
+
+        # 2. a second sender on the TorqueCell ID: a stream with its own counter, one frame per period
+        t_second = time.monotonic()
+        for _ in range(30):
+            probe.send(cod.encode_torque_cell(30.0, 10.0))
+            time.sleep(rig.dt)
+        times["second_sender_to_safe_s"] = safe_after(probe, t_second, 10 * slow)
+        if probe.controller_state() == FAULT:
+            reset_to_running(probe, 30 * slow)
+        time.sleep(0.5 * slow)
+
+        # 3. the torque cell goes silent: safe command within 5 periods of the staleness limit
+        t_mute = time.monotonic()
+        emu.send_signal(signal.SIGUSR1)
+        assert probe.wait_state(FAULT, 10 * slow)
+        times["sensor_stop_to_safe_s"] = safe_after(probe, t_mute, 10 * slow)
+        # ... and, with the cell silent, cansend one valid frame several times: a repeated counter
+        for _ in range(4):
+            cansend(ch, good)
+        time.sleep(0.3 * slow)
+        emu.send_signal(signal.SIGUSR1)
+        time.sleep(0.3 * slow)
+        reset_to_running(probe, 30 * slow)
+
+        # 4. the interface goes down and comes back: fault, no crash, recovery after reset
+        t_down = time.monotonic()
+        subprocess.run(["ip", "link", "set", ch, "down"], check=True)
+        time.sleep(0.3 * slow)
+        subprocess.run(["ip", "link", "set", ch, "up"], check=True)
+        assert probe.wait_state(FAULT, 10 * slow), "link down did not fault the daemon"
+        times["link_down_to_safe_s"] = safe_after(probe, t_down, 10 * slow)
+        assert dmn.poll() is None and emu.poll() is None, "a process died on link down"
+        reset_to_running(probe, 30 * slow)
+
+        # 5. a flood of unknown IDs at 10x the nominal TorqueCell rate for 2 s: counted, loop on time
+        gap_ms = max(0.1, 1000.0 / rig.rate_hz / 10.0)
+        n_flood = int(2.0 * rig.rate_hz * 10)
+        subprocess.run([need("cangen"), ch, "-g", f"{gap_ms:g}", "-I", "7A5", "-L", "8", "-n", str(n_flood)],
+                       check=True, timeout=120 * slow)
+        time.sleep(0.5 * slow)
+        assert_running(probe, "after the flood of unknown IDs")
+
+        # 6. SIGTERM: the last DynoCommand is safe
+        rc, summary = finish(dmn, signal.SIGTERM, timeout=60 * slow)
+        time.sleep(0.3 * slow)
+        assert rc == 0
+        last = probe.decoded("DynoCommand")[-1][1]
+        assert last["DC_U"] == 0.0 and last["DC_Enable"] == 0
+        finish(emu, signal.SIGTERM, timeout=60 * slow)
+    finally:
+        probe.close()
+        dumper.send_signal(signal.SIGINT)
+        dumper.wait(10)
+    rx = summary["rx"]
+    print(f"daemon rx counters: {rx}")
+    assert rx["bad_crc"] >= 1, rx
+    assert rx["repeated_counter"] >= 1, rx
+    assert rx["second_sender"] + rx["repeated_counter"] + rx["counter_jump"] >= 3, rx
+    assert rx["unknown_id"] >= 0.9 * n_flood, rx
+    assert summary["overruns"] <= max(5, 0.01 * summary["ticks"]), summary
+    for k, v in times.items():
+        assert v is not None, (k, times)
+    # the literal requirement: safe within 5 periods of the stale limit (+ the probe's view of the bus)
+    assert times["sensor_stop_to_safe_s"] <= (rig.stale_ms / 1000.0) + 5 * rig.dt + 0.05 * slow, times
+
+    # candump -L of the run decodes with cantools and our DBC, and the E2E of the real senders holds
+    db = cantools.database.load_file(str(default_dbc_path()))
+    ids = {m.frame_id: m for m in db.messages}
+    checker = Codec(CanConfig(interface="socketcan", channel=ch, rate_check_factor=None))
+    counts: dict[str, int] = {}
+    decoded_u = []
+    with can.LogReader(str(dump)) as reader:
+        for m in reader:
+            msg = ids.get(m.arbitration_id)
+            if msg is None:
+                continue
+            vals = msg.decode(m.data, decode_choices=False)
+            counts[msg.name] = counts.get(msg.name, 0) + 1
+            if msg.name == "DynoCommand":
+                decoded_u.append(vals["DC_U"])
+            checker.check(m)
+    assert counts.get("TorqueCell", 0) > 2 * rig.rate_hz and counts.get("DynoCommand", 0) > 2 * rig.rate_hz, counts
+    assert all(-1.0 <= u <= 1.0 and math.isfinite(u) for u in decoded_u)
+    dc = checker.checkers["DynoCommand"].stats
+    assert dc.bad_crc == 0 and dc.accepted > 0.99 * counts["DynoCommand"], dc.as_dict()
+    with capsys.disabled():
+        print(f"\nvcan fault timing ({'guest' if IN_GUEST else 'native'}, {rig.rate_hz:g} Hz): "
+              + ", ".join(f"{k}={v * 1000:.1f} ms" for k, v in times.items())
+              + f"; candump frames {counts}; rx {rx}")
