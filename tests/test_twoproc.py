@@ -102,7 +102,8 @@ def test_closed_loop_and_sigterm_last_command_safe(rig, tmp_path):
     assert len(ticks) == summary["ticks"]
     missing = int(ticks[-1] + 1 - len(ticks))
     assert missing == summary["schedule_missed_deadlines"]
-    assert summary["overruns"] <= 0.001 * summary["ticks"] + 5
+    # <= 0.1 % natively; the QEMU guest (TCG) has host-level stalls: 2 % there
+    assert summary["overruns"] <= (0.02 if IN_GUEST else 0.001) * summary["ticks"] + 5, summary
     # tracking metrics against the offline sim of the same cycle (truth merged by the monotonic clock)
     from vvdyno_rt import metrics as M
     from vvdyno_rt.config import PlantConfig, load_config

@@ -134,7 +134,9 @@ def test_interop_and_faults_on_vcan(rig, tmp_path, capsys):
         time.sleep(0.3 * slow)
         subprocess.run(["ip", "link", "set", ch, "up"], check=True)
         assert probe.wait_state(FAULT, 10 * slow), "link down did not fault the daemon"
-        times["link_down_to_safe_s"] = safe_after(probe, t_down, 10 * slow)
+        # no frame leaves while the link is down (the drive's own 10 ms timeout stops the dyno): the
+        # reaction is read from the daemon's fault event below, on the shared monotonic clock
+        t_down_mono = t_down
         assert dmn.poll() is None and emu.poll() is None, "a process died on link down"
         reset_to_running(probe, 30 * slow)
 
@@ -164,6 +166,12 @@ def test_interop_and_faults_on_vcan(rig, tmp_path, capsys):
     assert rx["second_sender"] + rx["repeated_counter"] + rx["counter_jump"] >= 3, rx
     assert rx["unknown_id"] >= 0.9 * n_flood, rx
     assert summary["overruns"] <= max(5, 0.01 * summary["ticks"]), summary
+    from vvdyno_rt.rundb import read_events, read_meta
+
+    t0 = int(read_meta(tmp_path / "run.sqlite")["t0_monotonic_ns"]) * 1e-9
+    bus_faults = [e[0] + t0 for e in read_events(tmp_path / "run.sqlite") if e[2] == "fault" and e[3].get("fault") == "BUS"]
+    assert bus_faults, "no BUS fault event for the link going down"
+    times["link_down_to_fault_s"] = min(t for t in bus_faults if t >= t_down_mono - 0.001) - t_down_mono
     for k, v in times.items():
         assert v is not None, (k, times)
     # the literal requirement: safe within 5 periods of the stale limit (+ the probe's view of the bus)
