@@ -276,8 +276,8 @@ class PlantPressure(_Model):
     nominal_psi: PosFloat = 2100.0
     min_psi: PosFloat = 2000.0
     max_psi: PosFloat = 2200.0
-    hpu_time_constant_s: PosFloat = 3.0  # the power unit pulls dP back to nominal
-    accumulator_psi_per_kj: NonNegFloat = 40.0  # dP rises with energy absorbed (charging), falls motoring
+    hpu_time_constant_s: PosFloat = 2.0  # the power unit pulls dP back to nominal
+    accumulator_psi_per_kj: NonNegFloat = 5.0  # dP rises with energy absorbed (charging), falls motoring
 
     @model_validator(mode="after")
     def _band(self) -> PlantPressure:

@@ -9,7 +9,7 @@ actuator:
   u_min: -1.0
   u_max: 1.0
   command_timeout_ms: 10
-pressure: {nominal_psi: 2100, min_psi: 2000, max_psi: 2200, hpu_time_constant_s: 3.0, accumulator_psi_per_kj: 40}
+pressure: {nominal_psi: 2100, min_psi: 2000, max_psi: 2200, hpu_time_constant_s: 2.0, accumulator_psi_per_kj: 5}   # moves within 2026-2191 psi on UDDS
 torque_cell: {noise_std_nm: 0.3, resolution_nm: 0.05, speed_resolution_rpm: 0.1, delay_samples: 1, sign: 1, offset_nm: 0.0}
 powertrain: {time_constant_s: 0.1, torque_limit_nm: 95}
 driver: {cycle: udds, speed_scale: 0.65, min_speed_mps: 1.0, kp_n_per_mps: 3000, ki_n_per_m: 600, preview_s: 0.3}
