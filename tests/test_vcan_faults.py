@@ -106,10 +106,11 @@ def test_interop_and_faults_on_vcan(rig, tmp_path, capsys):
         assert_running(probe, "after one bad-CRC frame")
 
         # 2. a second sender on the TorqueCell ID: a stream with its own counter, one frame per period
+        # three frames a period: more E2E errors than the supervisor tolerates (10 in 100 ms) at any loop rate
         t_second = time.monotonic()
         for _ in range(30):
             probe.send(cod.encode_torque_cell(30.0, 10.0))
-            time.sleep(rig.dt)
+            time.sleep(rig.dt / 3)
         times["second_sender_to_safe_s"] = safe_after(probe, t_second, 10 * slow)
         if probe.controller_state() == FAULT:
             reset_to_running(probe, 30 * slow)

@@ -66,6 +66,7 @@ class Emulator:
         self.timeouts = 0  # steps run at U = 0 because commands had stopped
         self.send_errors = 0
         self.steps = 0
+        self.schedule: PeriodicSchedule | None = None
 
     def request_stop(self, *_: object) -> None:
         self.stop_requested = True
@@ -162,7 +163,7 @@ class Emulator:
                 self._record(now)
                 self._publish()
         else:
-            sched = PeriodicSchedule(int(round(self.dt * 1e9)))
+            sched = self.schedule = PeriodicSchedule(int(round(self.dt * 1e9)))
             sched.start()
             while not self.stop_requested and (n_max is None or self.steps < n_max):
                 sched.wait()
@@ -183,6 +184,7 @@ class Emulator:
             "rx": self.codec.rx_stats().as_dict(),
             "final_u": self.u_applied,
             "cell_mutes": self.cell_mutes,
+            "overruns": self.schedule.overruns if self.schedule is not None else 0,
             "w_rad_s": self.plant.shaft.w,
         }
 

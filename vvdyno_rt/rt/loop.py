@@ -245,21 +245,27 @@ class Daemon:
         end_ns = t0 + int(duration_s * 1e9) if duration_s else None
         sched.start(t0)
         frame_trigger = self.trigger == "frame"
-        recv_timeout = cfg.supervisor.stale_ms / 1000.0
+        recv_timeout_ns = int(cfg.supervisor.stale_ms * 1e6)
         handler = self.handler
         tick = self.tick
         while True:
-            if frame_trigger:  # the torque cell is the clock: step on each frame (or on staleness)
-                try:
-                    msg = bus.recv(recv_timeout)
-                except (can.CanError, OSError, ValueError) as e:
-                    msg = None
-                    stats.bus_errors += 1
-                    stats.last_bus_error = f"{type(e).__name__}: {e}"
-                    self._bus_error_this_tick = True
-                    time.sleep(self.dt)
-                if msg is not None:
-                    handler(msg)
+            if frame_trigger:  # the torque cell is the clock: step on each new complete pair (or on staleness)
+                seq0 = self.rx.cell_seq
+                deadline = clock() + recv_timeout_ns
+                while self.rx.cell_seq == seq0:
+                    left = (deadline - clock()) * 1e-9
+                    if left <= 0.0 or self.stop_requested:
+                        break
+                    try:
+                        msg = bus.recv(left)
+                    except (can.CanError, OSError, ValueError) as e:
+                        msg = None
+                        stats.bus_errors += 1
+                        stats.last_bus_error = f"{type(e).__name__}: {e}"
+                        self._bus_error_this_tick = True
+                        time.sleep(self.dt)
+                    if msg is not None:
+                        handler(msg)
                 now = clock()
                 state = tick(now)
             else:
