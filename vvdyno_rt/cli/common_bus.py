@@ -22,3 +22,18 @@ def bus_overrides(args) -> list[str]:
 
 def vcan0_exists() -> bool:
     return os.path.exists("/sys/class/net/vcan0")
+
+
+def open_codec_and_bus(cfg, command: str):
+    """(codec, bus) for a validated config, or (None, None) after printing why the bus could not be opened."""
+    import sys
+
+    from ..bus.codec import Codec
+    from ..bus.factory import BusOpenError, open_bus
+
+    codec = Codec(cfg.can)
+    try:
+        return codec, open_bus(cfg.can)
+    except BusOpenError as e:
+        print(f"vvdyno-rt {command}: {e}", file=sys.stderr)
+        return None, None

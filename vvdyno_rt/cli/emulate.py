@@ -9,11 +9,10 @@ import json
 import signal
 import sys
 
-from ..bus.codec import Codec
-from ..bus.factory import BusOpenError, close_bus, open_bus
+from ..bus.factory import close_bus
 from ..emulator import Emulator, default_cycle
 from .common import add_config_options, load_both, print_json
-from .common_bus import add_bus_options, bus_overrides
+from .common_bus import add_bus_options, bus_overrides, open_codec_and_bus
 
 HELP = "run the plant emulator on the CAN bus (stands in for the dyno hardware)"
 
@@ -39,11 +38,8 @@ def run(args) -> int:
     if args.seed is not None:
         pc.seed = args.seed
     cycle = default_cycle(pc, args.cycle)
-    codec = Codec(cfg.can)
-    try:
-        bus = open_bus(cfg.can)
-    except BusOpenError as e:
-        print(f"vvdyno-rt emulate: {e}", file=sys.stderr)
+    codec, bus = open_codec_and_bus(cfg, "emulate")
+    if bus is None:
         return 1
     emu = Emulator(cfg, pc, bus, codec, mode=args.mode, cycle=cycle, truth_path=args.truth,
                    lockstep_timeout_s=args.lockstep_timeout)

@@ -7,11 +7,9 @@ from __future__ import annotations
 
 import datetime as _dt
 import signal
-import sys
 
 from .. import __version__
-from ..bus.codec import Codec
-from ..bus.factory import BusOpenError, close_bus, open_bus
+from ..bus.factory import close_bus
 from ..config import dump_yaml
 from ..logs import setup as log_setup
 from ..rt import rtsetup
@@ -20,7 +18,7 @@ from ..rt.sdnotify import SdNotifier
 from ..rundb import RunDB
 from ..sim import default_db_path
 from .common import add_config_options, load_controller, print_json
-from .common_bus import add_bus_options, bus_overrides
+from .common_bus import add_bus_options, bus_overrides, open_codec_and_bus
 
 HELP = "run the real-time controller daemon on the CAN bus"
 
@@ -42,11 +40,8 @@ def run(args) -> int:
     log = log_setup()
     args.sets = list(args.sets) + bus_overrides(args)
     cfg = load_controller(args)  # ConfigError -> exit 2, nothing opened
-    codec = Codec(cfg.can)
-    try:
-        bus = open_bus(cfg.can)
-    except BusOpenError as e:
-        print(f"vvdyno-rt run: {e}", file=sys.stderr)
+    codec, bus = open_codec_and_bus(cfg, "run")
+    if bus is None:
         return 1
     db_path = None if args.no_db else str(args.db or default_db_path("run"))
     logger = None
