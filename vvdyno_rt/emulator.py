@@ -15,7 +15,6 @@ Truth (w, T_veh, T_dyno, cycle speed, applied U) is kept per step and written at
 
 from __future__ import annotations
 
-import math
 import sqlite3
 import time
 from pathlib import Path
@@ -226,10 +225,6 @@ def merge_truth(db_path: str | Path, truth_path: str | Path, t0_monotonic_ns: in
         return int(inside.sum())
     finally:
         con.close()
-
-
-def finite(x: float) -> bool:
-    return isinstance(x, float) and math.isfinite(x)
 
 
 def default_cycle(plant_cfg: PlantConfig, name: str | None = None) -> Cycle:

@@ -15,7 +15,7 @@ Structures (DESIGN §2):
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.linalg import expm
@@ -294,16 +294,3 @@ def margins(loop: Tf, dt: float | None) -> tuple[float | None, float | None, flo
         gms = [-20 * math.log10(mag[i]) for i in cross if mag[i] > 0]
         gm = float(min(gms)) if gms else None
     return gm, pm, wc
-
-
-def design_report(cfg: Config) -> dict:
-    des = synthesize(cfg)
-    out = des.summary()
-    out["loop_rate_hz"] = cfg.loop.rate_hz
-    return out
-
-
-def as_plain(obj):  # noqa: ANN001 - json helper
-    if isinstance(obj, Tf):
-        return obj.as_dict()
-    return asdict(obj)
