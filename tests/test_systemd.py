@@ -110,3 +110,51 @@ def test_notify_protocol_ready_watchdog_stopping(tmp_path):
     gaps = [b - a for a, b in zip(dogs, dogs[1:])]
     assert max(gaps) < 0.2  # always within the watchdog interval
     assert "STOPPING=1" in text[-1] or any("STOPPING=1" in m for m in text[ready_i:])
+
+
+def test_watchdog_ping_survives_an_overrun_on_the_due_tick():
+    """A ping that falls due on an overrun tick goes out on the next healthy tick, not a whole ping period
+    later (which, with pings every WatchdogSec / 2, would reach WatchdogSec and get the daemon killed)."""
+    import can
+
+    from vvdyno_rt.bus.codec import Codec
+    from vvdyno_rt.bus.config import CanConfig
+    from vvdyno_rt.config import Config
+    from vvdyno_rt.rt.loop import Daemon
+
+    class Dog:
+        def __init__(self):
+            self.pings: list[int] = []
+            self.now = 0
+
+        def watchdog_interval_s(self):
+            return 0.2
+
+        def watchdog(self):
+            self.pings.append(self.now)
+            return True
+
+        def ready(self, *_a):
+            return True
+
+        def status(self, *_a):
+            return True
+
+    cfg = Config(can=CanConfig(interface="virtual", channel="dog"))
+    bus = can.Bus(interface="virtual", channel="dog-test", receive_own_messages=False)
+    try:
+        dog = Dog()
+        d = Daemon(cfg, bus, Codec(cfg.can), autostart=False, notifier=dog)
+        d._measure_compute = False
+        d.start(0)
+        period = 1_000_000
+        # overruns on every tick a ping falls due (100, 200, ... ms), each lasting two ticks
+        for k in range(1, 1001):
+            dog.now = now = k * period
+            over = 1 if (k % 100) in (0, 1) else 0
+            d.tick(now, consecutive_overruns=over)
+    finally:
+        bus.shutdown()
+    gaps = [(b - a) / 1e6 for a, b in zip(dog.pings, dog.pings[1:])]
+    assert len(dog.pings) >= 9, dog.pings
+    assert max(gaps) <= 103, gaps  # ms: the due ping slips by the two overrun ticks, not by 100 ms

@@ -128,10 +128,14 @@ class Daemon:
         self._last_status_ns = 0
         self._cell_seq_seen = 0
         self._bus_error_this_tick = False
-        self._watchdog_every = 0
+        # systemd watchdog: a ping every WatchdogSec / 2, sent only from a healthy tick; a due ping that meets an
+        # overrun or a bus error goes out on the next healthy tick (not a whole period later, which would
+        # reach WatchdogSec after one unlucky overrun)
+        self._watchdog_ns = 0
+        self._last_dog_ns = t0_ns
         n = self.notifier
         if n is not None and n.watchdog_interval_s():
-            self._watchdog_every = max(1, int(n.watchdog_interval_s() / 2 / self.dt))
+            self._watchdog_ns = max(int(self.dt * 1e9), int(n.watchdog_interval_s() / 2 * 1e9))
         handler = self.rx
         if self.push_frame is not None:
             pf, rx = self.push_frame, self.rx
@@ -214,7 +218,9 @@ class Daemon:
             if not self.ready_sent and state in (State.READY, State.RUNNING) and self.notifier is not None:
                 self.notifier.ready(f"state {state.name}")
                 self.ready_sent = True
-        if self._watchdog_every and tick % self._watchdog_every == 0 and consecutive_overruns == 0 and bus_ok:
+        if (self._watchdog_ns and now - self._last_dog_ns >= self._watchdog_ns and consecutive_overruns == 0
+                and bus_ok):
+            self._last_dog_ns = now
             self.notifier.watchdog()
         comp_us = (time.monotonic_ns() - now) * 1e-3 if self._measure_compute else 0.0
         period_us = (now - self._prev_wake) * 1e-3
