@@ -11,6 +11,7 @@ controller:
     k_source: model
     prediction_s: 0.0
     adapt_rate_per_s: 0.0
+    inversion: tustin                            # eq. 16 as a linear filter
   feedback:
     structure: paper
     model: {k: 2835, p1: 5.6028, p2: 0.2972}   # eq. 12, the open-loop model the inversion uses
@@ -20,3 +21,5 @@ controller:
     omega_n_rad_s: 10
     zeta: 1.0
     gain_override: 158.7                         # eq. 19 as printed
+    slow_pole_rad_s: null                        # C cancels both model poles (the Youla design of the paper)
+    recovery_tau_s: 0.0                          # no saturation recovery

@@ -26,11 +26,15 @@ controller:
     k_source: model               # K, a, b from the identified model below (eq. 12): a real mismatch
     prediction_s: 0.0             # T_veh extrapolation: 6 ms cost 0.46 N*m on full UDDS (1.54 vs 1.08)
     adapt_rate_per_s: 0.5         # per-quadrant torque-gain adaptation (pumping / motoring efficiency)
+    inversion: model              # swashplate model that knows |U| <= 1: the fastest torque step (verify response)
   feedback:
     structure: series
     model: {k: 2835, p1: 5.6028, p2: 0.2972}   # eq. 12
     omega_n_rad_s: 150             # PM 70 deg, GM 19.5 dB with one sample of delay (vvdyno-rt design)
     zeta: 1.0
+    slow_pole_rad_s: 5.0           # the mechanical pole (0.30 rad/s) moved, not cancelled: no slow tail after a disturbance
+    recovery_tau_s: 0.3            # after saturation, hand back the speed error gently ...
+    recovery_torque_nm: 1.0        # ... with at most 1 N*m of extra dyno torque (verify response: no overshoot)
   limits: {u_min: -1.0, u_max: 1.0, safe_u: 0.0}
 loop:
   rate_hz: 1000

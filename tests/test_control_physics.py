@@ -10,7 +10,7 @@ from vvdyno_rt.config import Config, load_config
 from vvdyno_rt.control.core import Controller
 from vvdyno_rt.control.design import Tf, synthesize
 from vvdyno_rt.control.feedback import Feedback
-from vvdyno_rt.control.feedforward import ActuatorInversion, Feedforward
+from vvdyno_rt.control.feedforward import ActuatorInversion, Feedforward, ModelInversion
 from vvdyno_rt.control.observer import TorqueObserver, observer_matrices
 from vvdyno_rt.control.vehicle import RoadLoad, VirtualVehicle
 from pathlib import Path
@@ -168,6 +168,66 @@ def test_actuator_inversion_cancels_the_swashplate():
     # after 5/lambda (17 ms) the swashplate is within a few % of 0.5; without inversion it would be at 9 %
     assert out[int(5 / lam / dt)] == pytest.approx(0.5, rel=0.05)
     assert out[-1] == pytest.approx(0.5, rel=1e-3)
+
+
+def test_slow_pole_design_moves_the_mechanical_pole_and_keeps_the_pid_form():
+    """Pole placement: the closed loop's poles are the actuator pole, slow_pole_rad_s and the T0 pair; with
+    slow_pole = the model's own slow pole it is exactly the cancelling (Youla) design."""
+    cfg = Config()
+    m = cfg.controller.feedback.model
+    des = synthesize(cfg)
+    char = np.polyadd(np.polymul(des.c.den, des.model.den), np.polymul(des.c.num, des.model.num))
+    wn = cfg.controller.feedback.omega_n_rad_s
+    want = sorted([-m.p1, -cfg.controller.feedback.slow_pole_rad_s, -wn, -wn])
+    assert sorted(np.roots(char).real) == pytest.approx(want, rel=1e-4, abs=1e-3)
+    assert des.checks["discrete"]["stable"] and des.checks["discrete"]["phase_margin_deg"] > 60
+    youla = synthesize(load_config(sets=["controller.feedback.slow_pole_rad_s=null"]))
+    same = synthesize(load_config(sets=[f"controller.feedback.slow_pole_rad_s={m.p2}"]))
+    assert same.c.num == pytest.approx(youla.c.num, rel=1e-9) and same.c.den == pytest.approx(youla.c.den, rel=1e-9)
+
+
+def test_slow_pole_design_rejects_a_torque_disturbance_without_the_slow_tail():
+    """Speed response to a step torque disturbance at the plant input, P / (1 + C P): the cancelling design
+    keeps the 0.3 rad/s pole (a tail over seconds); with the slow pole at 5 rad/s it is gone within 2 s, and the
+    peak speed error is half as large."""
+    def response(sets):
+        des = synthesize(load_config(sets=sets))
+        p, c = des.plant_ol, des.c
+        num = np.polymul(p.num, c.den)
+        den = np.polyadd(np.polymul(p.den, c.den), np.polymul(p.num, c.num))
+        t = np.linspace(0.0, 3.0, 30001)
+        _, y = signal.step((num, den), T=t)
+        peak = float(np.max(np.abs(y)))
+        return peak, float(np.max(np.abs(y[t >= 2.0]))) / peak
+
+    peak, tail = response([])
+    peak_youla, tail_youla = response(["controller.feedback.slow_pole_rad_s=null"])
+    assert tail < 0.01 and tail_youla > 0.3
+    assert peak < 0.6 * peak_youla
+
+
+def test_model_inversion_equals_a_first_order_lag_and_is_time_optimal_when_saturated():
+    dt, a, lam = 1e-3, 5.6028, 300.0
+    phi = 1.0 - math.exp(-a * dt)
+    # unsaturated: the swashplate (the same first order) follows D through an exact lag at lambda
+    inv = ModelInversion(a, lam, dt, -1.0, 1.0)
+    x = 0.0
+    for k in range(1, 100):
+        u = inv.step(0.01)  # 0.01 x 46 overdrive: inside the limits
+        x += phi * (u - x)
+        assert x == pytest.approx(0.01 * (1.0 - math.exp(-lam * k * dt)), rel=1e-9, abs=1e-14)
+    # saturated: a step to 0.6 holds U at 1 until the swashplate is there: the time-optimal arrival
+    # (1/a) ln(1 / 0.4); the Tustin filter of eq. 16 lets its overdrive die with lambda and arrives later
+    def arrival(inv):
+        x, k = 0.0, 0
+        while x < 0.6 * 0.98 and k < 5000:
+            x += phi * (min(1.0, max(-1.0, inv.step(0.6))) - x)
+            k += 1
+        return k * dt
+
+    t_opt = math.log(1.0 / (1.0 - 0.6 * 0.98)) / a
+    assert arrival(ModelInversion(a, lam, dt, -1.0, 1.0)) == pytest.approx(t_opt, abs=2 * dt)
+    assert arrival(ActuatorInversion(a, lam, dt)) > 1.5 * t_opt
 
 
 def test_bumpless_start():

@@ -150,6 +150,52 @@ def test_response_small_step_settles_and_reports_both_edges():
         assert x["pass"] == (x["settling_s"] < 0.1)
 
 
+@pytest.mark.parametrize("vehicle", ["car", "pickup"])
+def test_response_passes_at_the_default_rates_near_the_rigs_slew_floor(vehicle):
+    """§1066.245 at the default rates (0.5 mph/s and the top of the range the swashplate can step within
+    100 ms): every edge settles in < 100 ms, and no faster than the physical floor allows."""
+    cfg = load_config([RIG, PICKUP] if vehicle == "pickup" else [])
+    res = verify.response(cfg, PlantConfig())
+    rates = sorted({x["rate_mph_s"] for x in res["results"]})
+    assert rates[0] == 0.5 and len(rates) == 2
+    hi = rates[1]
+    assert verify.slew_floor(cfg, 30.0, hi)["rise_s"] <= verify.SLEW_SHARE * 0.1 < verify.slew_floor(cfg, 30.0, hi + 0.1)["rise_s"]
+    assert res["pass"], res["results"]
+    for x in res["results"]:
+        assert 0.8 * x["slew_floor_s"] <= x["settling_s"] < 0.1, x
+        assert abs(x["steady_state_error_pct_of_step"]) < 3.0, x
+    if vehicle == "car":  # our goal (< 50 ms) at 0.5 mph/s; above it the floor itself is near 50 ms
+        assert all(x["goal_met"] for x in res["results"] if x["rate_mph_s"] == 0.5)
+
+
+def test_response_beyond_the_slew_limit_fails_and_says_it_is_the_rig():
+    cfg = Config()
+    res = verify.response(cfg, PlantConfig(), rates=[1.5], pre_s=1.0, hold_s=1.5)
+    assert not res["pass"]
+    rise = next(x for x in res["results"] if x["edge"] == "rise")
+    assert rise["slew_floor_s"] > 0.1 and rise["settling_s"] > 0.1
+    assert any("1.5 mph/s rise" in n and "no controller meets the regulation's 100 ms" in n for n in res["notes"])
+    assert 1.0 <= res["slew_limited_max_rate_mph_s"] < 1.5
+
+
+def test_saturation_recovery_keeps_the_torque_in_the_band_and_the_model_inversion_steps_fastest():
+    """0.5 mph/s on the car: with the saturation recovery the dyno torque does not overshoot the +-10 % band
+    (the speed error is handed back with <= 1 N*m); without it the feedback removes the speed error at once
+    and the torque overshoots; with eq. 16's linear inversion instead of the model the step is slower."""
+    def edge(sets):
+        r = verify.response(load_config(sets=sets), PlantConfig(), rates=[0.5], pre_s=1.0, hold_s=1.5)
+        return {x["edge"]: x for x in r["results"]}
+
+    on = edge([])
+    off = edge(["controller.feedback.recovery_tau_s=0"])
+    tustin = edge(["controller.feedforward.inversion=tustin"])
+    for e in ("rise", "fall"):
+        assert on[e]["overshoot_pct"] < 10.0 < off[e]["overshoot_pct"], (on[e], off[e])
+        assert on[e]["settling_s"] < 0.05 and off[e]["settling_s"] > 0.05
+        assert tustin[e]["u_saturated_s"] < on[e]["u_saturated_s"]
+    assert tustin["rise"]["settling_s"] > on["rise"]["settling_s"]
+
+
 # --------------------------------------------------------------------------------------------------
 # CLI
 # --------------------------------------------------------------------------------------------------

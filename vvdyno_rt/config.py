@@ -169,6 +169,10 @@ class FeedforwardConfig(_Model):
     # feedforward, so a wrong K or a mode-dependent efficiency stops costing tracking. 0 disables.
     adapt_rate_per_s: NonNegFloat = 0.5
     adapt_limits: tuple[PosFloat, PosFloat] = (0.7, 1.4)
+    # Actuator inversion: "model" keeps a model of the swashplate driven by the clamped command, so a
+    # saturated command stays at its limit until the model has arrived (the fastest torque step the rig can
+    # make); "tustin" is eq. 16 as a linear filter (the paper's; its overdrive dies with lambda).
+    inversion: Literal["model", "tustin"] = "model"
 
 
 class FeedbackConfig(_Model):
@@ -181,7 +185,21 @@ class FeedbackConfig(_Model):
     inner_model_num: Finite = 2.835  # structure 'paper': Gp = num / (s^2 + d1 s + d0) of eq. 11
     inner_model_den: tuple[Finite, Finite] = (5.9, 4.5)
     gain_override: PosFloat | None = None  # replaces the synthesized gain (158.7 reproduces eq. 19 as printed)
+    # Where the closed loop puts the model's slow (mechanical, ~0.3 rad/s) pole. null: C cancels it (the
+    # paper's Youla design, T = T0 exactly), so a disturbance at the plant input decays at that pole's rate.
+    slow_pole_rad_s: PosFloat | None = 5.0
     anti_windup: bool = True
+    # Saturation recovery: the speed error built up while U was at its limit is handed back to the feedback
+    # gently (time constant recovery_tau_s, at most recovery_torque_nm of extra dyno torque) instead of being
+    # removed at the feedback's own rate with a torque overshoot. 0 / null: off.
+    recovery_tau_s: NonNegFloat = 0.3
+    recovery_torque_nm: PosFloat | None = 1.0
+
+    @model_validator(mode="after")
+    def _override_needs_youla(self) -> FeedbackConfig:
+        if self.gain_override is not None and self.slow_pole_rad_s is not None:
+            raise ValueError("gain_override scales the cancelling (Youla) design: set slow_pole_rad_s: null with it")
+        return self
 
 
 class LimitsConfig(_Model):

@@ -33,6 +33,7 @@ import numpy as np
 
 from . import __version__, sim
 from .config import Config, PlantConfig, dump_yaml
+from .control.core import actuator_params
 from .control.vehicle import RoadLoad
 from .cycles import Cycle
 from .rundb import SAMPLE_COLUMNS, RunDB
@@ -44,6 +45,7 @@ COASTDOWN_TOL_PCT = (1.0, 1.0)  # §1066.270(d)(1): +-1.0 % of F_target or +-9.0
 COASTDOWN_TOL_FLOOR_N = 9.0
 RESPONSE_TOL_S = (0.100, 0.050)  # §1066.245: settling time < 100 ms
 
+SLEW_SHARE = 0.8  # response: the default top rate is where the swashplate slew alone takes 80 % of the limit
 DEFAULT_MARGIN = 0.85  # share of the rig's nominal K * |U| the procedures plan to use (pressure band, headroom)
 
 
@@ -98,6 +100,53 @@ def envelope(cfg: Config, v_lo_mph: float = 10.0, v_hi_mph: float = 40.0, margin
     out["max_accel_mph_s"] = max(acc, 0.0)
     out["max_decel_mph_s"] = max(dec, 0.0)
     return out
+
+
+def slew_floor(cfg: Config, v0_mph: float, rate_mph_s: float, band: float = 0.10) -> dict:
+    """The rig's physical lower bound on the response settling time of a vehicle-torque step from cruise at v0
+    to the torque of `rate_mph_s` (rise) and back (fall): the swashplate at full command (|U| at its limit,
+    first order 1/a) moving from the ideal displacement before the step to within `band` of the step from the
+    one after. From the controller's model of the rig (K, a, b at nominal dP); no controller can settle
+    faster. inf when the final displacement is beyond the command limits."""
+    veh = cfg.vehicle
+    lim = cfg.controller.limits
+    k, a, b = actuator_params(cfg)
+    r = veh.ratio_m_per_rad
+    road = RoadLoad(veh)
+    c = cfg.rig.j_shaft_kgm2 / veh.j_veh_kgm2
+    w0 = v0_mph * MPH_MPS / r
+    t_base = road.force(v0_mph * MPH_MPS) * r
+    d_t = veh.effective_mass_kg * rate_mph_s * MPH_MPS * r
+    drag = road.torque(w0)
+
+    def x_of(t_veh: float) -> float:
+        return (-(1.0 - c) * t_veh - c * drag + b * w0) / k
+
+    x0, x1 = x_of(t_base), x_of(t_base + d_t)
+
+    def t_move(xs: float, xe: float) -> float:
+        x_lim = lim.u_max if xe > xs else lim.u_min
+        xb = xe - band * (xe - xs)
+        if (xe - x_lim) * (xs - x_lim) <= 0.0 or abs(xb - x_lim) < 1e-12:
+            return math.inf
+        return math.log((xs - x_lim) / (xb - x_lim)) / a
+
+    return {"rise_s": t_move(x0, x1), "fall_s": t_move(x1, x0), "x_cruise": x0, "x_step": x1}
+
+
+def slew_limited_rate(cfg: Config, v0_mph: float, within_s: float, band: float = 0.10,
+                      cap_mph_s: float = math.inf, step: float = 0.1) -> float:
+    """The highest rate on a `step` mph/s grid (<= cap) whose torque step the swashplate can settle (both
+    edges) within `within_s` at full command; 0 if none."""
+    best = 0.0
+    n = 1
+    while n * step <= cap_mph_s + 1e-9:
+        f = slew_floor(cfg, v0_mph, n * step, band)
+        if max(f["rise_s"], f["fall_s"]) > within_s:
+            break
+        best = round(n * step, 6)
+        n += 1
+    return best
 
 
 def _steady_max_speed(cfg: Config, cap_abs: float) -> float:
@@ -474,8 +523,12 @@ def response(cfg: Config, pc: PlantConfig, *, rates: Sequence[float] | None = No
     m_eff = veh.effective_mass_kg
     road = RoadLoad(veh)
     env = envelope(cfg, max(v0_mph - 5, 1.0), v0_mph + 5, margin)
+    slew_max = slew_limited_rate(cfg, v0_mph, RESPONSE_TOL_S[0], band, env["max_accel_mph_s"])
     if rates is None:
-        hi = math.floor(env["max_accel_mph_s"] * 2 + 1e-9) / 2
+        # §1066.245 (c): two rates covering the range used in testing, e.g. 0.5 and 8 mph/s. The top of this
+        # rig's range is where the swashplate slew alone would use SLEW_SHARE of the 100 ms (the envelope's
+        # steady-state limit is higher: the rig can hold more than it can step to within 100 ms)
+        hi = slew_limited_rate(cfg, v0_mph, SLEW_SHARE * RESPONSE_TOL_S[0], band, env["max_accel_mph_s"])
         rates = sorted({0.5, hi}) if hi >= 0.5 else ([hi] if hi > 0 else [])
     if not rates:
         raise VerifyError(f"response: the dyno cannot hold 0.5 mph/s at {v0_mph:g} mph for {veh.name}")
@@ -498,19 +551,29 @@ def response(cfg: Config, pc: PlantConfig, *, rates: Sequence[float] | None = No
         if recorder:
             recorder.add(f"response {rate:g} mph/s", s,
                          {"rate_mph_s": rate, "t_veh_base_nm": t_base, "t_veh_step_nm": d_t, "seed": seed}, dt)
+        floor = slew_floor(cfg, v0_mph, rate, band)
         for edge, t_nom in (("rise", t_on), ("fall", t_off)):
             results.append(_settling(cfg, s, road, t_nom, d_t, band, final_window_s) | {
-                "rate_mph_s": rate, "edge": edge})
+                "rate_mph_s": rate, "edge": edge, "slew_floor_s": floor[f"{edge}_s"]})
+    notes = []
     for x in results:
         x.update({"tolerance_s": RESPONSE_TOL_S[0], "goal_s": RESPONSE_TOL_S[1],
                   "pass": x["settling_s"] < RESPONSE_TOL_S[0], "goal_met": x["settling_s"] < RESPONSE_TOL_S[1]})
+        for lim, what in ((RESPONSE_TOL_S[0], "the regulation's"), (RESPONSE_TOL_S[1], "our goal's")):
+            if x["slew_floor_s"] >= lim:
+                notes.append(f"{x['rate_mph_s']:g} mph/s {x['edge']}: the swashplate slew alone takes "
+                             f"{x['slew_floor_s'] * 1e3:.0f} ms (1/a = {1 / actuator_params(cfg)[1]:.3g} s at |U| = 1): "
+                             f"no controller meets {what} {lim * 1e3:.0f} ms at this step on this rig")
+                break
     return {
         "kind": "response", "procedure": "40 CFR 1066.245 (response time verification)",
         "vehicle": veh.name, "j_veh_kgm2": j_veh, "j_shaft_over_j_veh": j_sh / j_veh, "speed_mph": v0_mph,
         "t_veh_base_nm": t_base, "envelope": env, "powertrain_time_constant_s": powertrain_time_constant_s,
+        "slew_limited_max_rate_mph_s": slew_max,
         "tolerance": {"regulation_s": RESPONSE_TOL_S[0], "goal_s": RESPONSE_TOL_S[1],
-                      "criterion": f"T_dyno (true) stays within +-{band:.0%} of the step around its final value"},
-        "results": results, "notes": [],
+                      "criterion": f"T_dyno (true) stays within +-{band:.0%} of the step around its final value",
+                      "slew_floor": "the time the swashplate needs at full command (physics, not the controller)"},
+        "results": results, "notes": notes,
         "pass": bool(results) and all(x["pass"] for x in results),
         "goal_met": bool(results) and all(x["goal_met"] for x in results),
     }

@@ -5,7 +5,9 @@
   coastdown  §1066.270  coast from ~80 mph (or the overspeed limit) to 10 mph; force per 10 mph band vs
                         A + B v + C v^2 (±max(9 N, 1 %), goal ±1 %)
   response   §1066.245  steps in vehicle torque from cruise; settling time of the dyno torque into ±10 % of
-                        the step around its final value (< 100 ms, goal < 50 ms) and its steady-state error
+                        the step around its final value (< 100 ms, goal < 50 ms) and its steady-state error, at
+                        0.5 mph/s and the highest rate the swashplate can step within 80 ms (each result shows
+                        that physical slew floor)
 
 Each result is printed next to its tolerance. Exit 0 pass, 1 fail, 2 bad input. The runs are recorded in one
 run database (meta mode verify-<kind>, verify_json = the full result)."""
@@ -26,7 +28,7 @@ def add_arguments(p) -> None:
     add_config_options(p, plant=True)
     p.add_argument("--rates", metavar="LIST", help="mph/s, comma separated (inertia: both directions unless "
                    "--decel-rates; response: the step sizes). Default: 1, 2, ... up to the envelope (inertia), "
-                   "0.5 and the highest half step (response)")
+                   "0.5 and the highest rate the swashplate slew allows (response)")
     p.add_argument("--decel-rates", metavar="LIST", help="inertia: deceleration rates, mph/s")
     p.add_argument("--runs", type=int, help="runs per rate (inertia, default 5) or coastdowns (default 1), noise seeds seed..seed+N-1")
     p.add_argument("--seed", type=int, help="first noise seed (default: the plant config's)")
@@ -136,9 +138,12 @@ def print_text(res: dict, out=None) -> None:
     else:
         w(f"  J_veh {res['j_veh_kgm2']:.2f} kg m^2, cruise {res['speed_mph']:g} mph (T_veh {res['t_veh_base_nm']:.1f} N m), "
           f"powertrain lag {res['powertrain_time_constant_s']:g} s (a step at the shaft)")
+        w(f"  the swashplate can step up to {res['slew_limited_max_rate_mph_s']:g} mph/s within 100 ms (the dyno holds "
+          f"{res['envelope']['max_accel_mph_s']:.2f} mph/s steady); slew floor = that physical limit for each step")
         for x in res["results"]:
             w(f"  {x['rate_mph_s']:g} mph/s {x['edge']:4s} (T_veh {x['t_veh_step_nm']:+.1f} N m, T_dyno {x['t_dyno_step_nm']:+.1f} N m): "
-              f"settling {1e3 * x['settling_s']:.0f} ms [tolerance < {1e3 * x['tolerance_s']:.0f} ms, goal < "
+              f"settling {1e3 * x['settling_s']:.0f} ms (slew floor {1e3 * x['slew_floor_s']:.0f} ms) "
+              f"[tolerance < {1e3 * x['tolerance_s']:.0f} ms, goal < "
               f"{1e3 * x['goal_s']:.0f} ms]  {_verdict(x)}; steady-state error {x['steady_state_error_nm']:+.2f} N m "
               f"({x['steady_state_error_pct_of_step']:+.2f} % of the step); rise 10-90 % {1e3 * x['rise_10_90_s']:.0f} ms, "
               f"overshoot {x['overshoot_pct']:.0f} %, +-10 % of the final value (literal) {1e3 * x['settling_cfr_s']:.0f} ms")

@@ -20,6 +20,7 @@ FLAG_SAT_HIGH = 1
 FLAG_SAT_LOW = 2
 FLAG_RATE_LIMITED = 4
 FLAG_NONFINITE = 8
+FLAG_RECOVERING = 16  # the feedback is handed back a speed error built up during saturation (recovery)
 
 
 def actuator_params(cfg: Config) -> tuple[float, float, float]:
@@ -58,8 +59,18 @@ class Controller:
             damping_compensation=c.feedforward.damping_compensation,
             pressure_compensation=c.feedforward.pressure_compensation,
             enabled=c.feedforward.enabled,
+            inversion=c.feedforward.inversion,
+            u_limits=(c.limits.u_min, c.limits.u_max),
         )
         self.fb = Feedback(self.design, anti_windup=c.feedback.anti_windup)
+        # saturation recovery: while U is clamped the feedback's error is held; the offset rec_delta takes the
+        # speed error that builds up meanwhile and hands it back (decay per tick, at most rec_step per tick)
+        f = c.feedback
+        self.rec_on = f.recovery_tau_s > 0.0
+        self.rec_keep = math.exp(-dt / f.recovery_tau_s) if self.rec_on else 0.0
+        self.rec_step = (f.recovery_torque_nm * dt / cfg.rig.j_shaft_kgm2) if f.recovery_torque_nm else math.inf
+        self.rec_delta = 0.0
+        self.rec_hold: float | None = None
         self.prediction_s = c.feedforward.prediction_s if c.observer.order == 3 else 0.0
         # adaptive feedforward scale, one per quadrant: [0] pumping (U_ff * w < 0), [1] motoring
         self.adapt_gain = c.feedforward.adapt_rate_per_s * dt
@@ -82,6 +93,8 @@ class Controller:
         self.vehicle.reset(w)
         self.ff.reset(t_meas, self.vehicle.road.torque(w), w, dp_pa)
         self.fb.reset(w)
+        self.rec_delta = 0.0
+        self.rec_hold = None
         self.theta = [1.0, 1.0]
         self.t_veh_hat, self.w_v = t_meas, w
         self.u = self.safe_u if u_now is None else u_now
@@ -99,7 +112,23 @@ class Controller:
         t_use = t_hat + self.prediction_s * obs.t_rate if self.prediction_s else t_hat
         u_ff = self.ff.step(t_use, self.vehicle.road.torque(w_v), w_v, dp_pa)
         fb = self.fb
-        u_fb = fb.step(w_v - w, w)
+        e = w_v - w
+        flags = 0
+        if self.rec_on:
+            if self.flags & (FLAG_SAT_HIGH | FLAG_SAT_LOW):  # clamped last tick: hold the feedback's error
+                if self.rec_hold is None:
+                    self.rec_hold = e + self.rec_delta
+                self.rec_delta = self.rec_hold - e
+            elif self.rec_delta != 0.0:
+                self.rec_hold = None
+                d = self.rec_delta * (1.0 - self.rec_keep)
+                st = self.rec_step
+                d = st if d > st else -st if d < -st else d
+                self.rec_delta = 0.0 if abs(self.rec_delta - d) < 1e-9 else self.rec_delta - d
+            if self.rec_delta != 0.0:
+                flags = FLAG_RECOVERING
+                e += self.rec_delta
+        u_fb = fb.step(e, w)
         if self.adapt_gain:
             q = 0 if u_ff * w < 0.0 else 1
             th = self.theta[q]
@@ -108,14 +137,13 @@ class Controller:
             th += self.adapt_gain * u_fb * u_ff / (u_ff * u_ff + 1e-4)
             self.theta[q] = self.adapt_lo if th < self.adapt_lo else self.adapt_hi if th > self.adapt_hi else th
         u = u_ff + u_fb
-        flags = 0
         if u > self.u_max:
             u = self.u_max
-            flags = FLAG_SAT_HIGH
+            flags |= FLAG_SAT_HIGH
             fb.saturated(1.0)
         elif u < self.u_min:
             u = self.u_min
-            flags = FLAG_SAT_LOW
+            flags |= FLAG_SAT_LOW
             fb.saturated(-1.0)
         du = u - self.u
         if du > self.du_max:

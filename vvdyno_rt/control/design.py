@@ -6,6 +6,13 @@ T0(s) = wn^2 / (s^2 + 2 zeta wn s + wn^2):
 a PID with a filtered D term. Realised as  C = g [1 + ki / s + kf / (s + c)],  c = 2 zeta wn,
 g = wn^2 / k (or the override), ki = d0 / c, kf = d1 - c - d0 / c; discretized by Tustin with pre-warp.
 
+That C cancels both model poles, the slow mechanical one (b / J ~ 0.3 rad/s) too: the response to a torque
+disturbance at the plant input, M (1 - T0), keeps that pole and decays over seconds. With `slow_pole_rad_s`
+set, the same PID form is found by pole placement instead: the closed-loop characteristic polynomial
+s (s + c)(s^2 + d1 s + d0) + k (q2 s^2 + q1 s + q0) is made (s + p_fast)(s + slow)(s^2 + 2 zeta wn s + wn^2),
+so the actuator pole stays cancelled and the slow pole moves to `slow_pole_rad_s`; the closed loop is then
+k q2 (s + z) / ((s + slow)(s^2 + 2 zeta wn s + wn^2)) (unity at DC) and the checks compare against that.
+
 Structures (DESIGN §2):
   series: M = the open-loop model P (eq. 12 / eq. 10), U = U_ff + C (w_v - w).
   paper:  M = Gp of eq. 11 (inner P loop Kp around the open-loop model), r = C (w_v - w),
@@ -130,7 +137,7 @@ def _bilinear(num: list[float], den: list[float], k: float) -> tuple[np.ndarray,
     zp1 = np.poly1d([1.0, 1.0])
 
     def sub(c: list[float]) -> np.ndarray:
-        c = list(c)
+        c = [float(x) for x in c]  # a numpy scalar times a poly1d is an ndarray, not a poly1d
         m = len(c) - 1
         out = np.poly1d([0.0])
         for i, ci in enumerate(c):
@@ -212,6 +219,33 @@ def synthesize(cfg: Config, *, delay_samples: int = 1) -> FeedbackDesign:
     kf = d1 - c_pole - d0 / c_pole
     c_tf = Tf([g, g * d1, g * d0], [1.0, c_pole, 0.0])
     target = Tf([wn * wn], [1.0, c_pole, wn * wn])
+    slow_pole = fb.slow_pole_rad_s
+    if slow_pole is not None:
+        disc = d1 * d1 - 4.0 * d0
+        if disc < 0.0:
+            raise DesignError(
+                f"controller.feedback.slow_pole_rad_s: the model's poles are complex (s^2 + {d1:g} s + {d0:g}); "
+                "there is no slow real pole to move -- set slow_pole_rad_s: null")
+        p_fast = 0.5 * (d1 + math.sqrt(disc))
+        # pole placement: s (s + r)(s^2 + d1 s + d0) + k (q2 s^2 + q1 s + q0)
+        #               = (s + p_fast)(s + slow_pole)(s^2 + 2 zeta wn s + wn^2)
+        ch = np.polymul(np.polymul([1.0, p_fast], [1.0, slow_pole]), [1.0, c_pole, wn * wn])
+        r = float(ch[1] - d1)
+        q2 = float(ch[2] - r * d1 - d0) / k
+        q1 = float(ch[3] - r * d0) / k
+        q0 = float(ch[4]) / k
+        if r <= 0.0 or q2 <= 0.0:
+            raise DesignError(
+                f"controller.feedback.slow_pole_rad_s={slow_pole:g}: no proper stable controller "
+                f"(filter pole {r:.4g}, gain {q2:.4g}); choose a slow pole below omega_n")
+        # C = (q2 s^2 + q1 s + q0) / (s (s + r)) = g [1 + ki / s + kf / (s + r)]; C's zeros are p_fast and z
+        z = q0 / (q2 * p_fast)
+        c_pole, g, g_syn = r, q2, q2
+        ki = q0 / r / q2
+        kf = (q1 - q2 * r - q0 / r) / q2
+        c_tf = Tf([q2, q1, q0], [1.0, r, 0.0])
+        # the closed loop C M / (1 + C M) with (s + p_fast) cancelled: k q2 (s + z) / ((s + slow)(s^2 + ...))
+        target = Tf([k * q2, k * q2 * z], list(np.polymul([1.0, slow_pole], [1.0, 2.0 * zeta * wn, wn * wn])))
     prewarp = fb.prewarp_rad_s or wn
     nyquist = math.pi / dt
     if not prewarp < nyquist:

@@ -2,10 +2,13 @@
 
     T_ff  = -(J_shaft / J_veh) T_drag(w_v) - ((J_veh - J_shaft) / J_veh) T̂_veh
     D_cmd = (T_ff [+ b w_v]) / K [* dP_nom / dP_meas]          damping / pressure compensation switchable
-    U_ff  = lambda / (s + lambda) * (s + a) / a * D_cmd        Tustin, plain floats
+    U_ff  = lambda / (s + lambda) * (s + a) / a * D_cmd        Tustin (eq. 16), or through a swashplate model
+                                                                that knows the command limits (ModelInversion)
 """
 
 from __future__ import annotations
+
+import math
 
 
 class ActuatorInversion:
@@ -34,6 +37,34 @@ class ActuatorInversion:
         return y
 
 
+class ModelInversion:
+    """The inversion through a model of the swashplate, x_m[k+1] = x_m + (1 - e^(-a dt)) (clamp(U) - x_m).
+
+    U = x_m + g (D - x_m), g = (1 - e^(-lambda dt)) / (1 - e^(-a dt)), makes x_m follow D through an exact
+    first-order lag at lambda when U is inside its limits: the transfer lambda/(s + lambda) (s + a)/a of eq. 16,
+    discretized exactly instead of by Tustin. When U is clamped, x_m moves only as fast as the clamped command
+    moves the real swashplate, so U stays at its limit until the model has arrived: the fastest torque step the
+    rig can make (eq. 16's filter lets its overdrive die with lambda, whatever the swashplate did)."""
+
+    __slots__ = ("ea", "gl", "lo", "hi", "x")
+
+    def __init__(self, a: float, lam: float, dt: float, lo: float, hi: float):
+        self.ea = 1.0 - math.exp(-a * dt)
+        self.gl = (1.0 - math.exp(-lam * dt)) / self.ea
+        self.lo, self.hi = lo, hi
+        self.x = 0.0
+
+    def reset(self, d: float) -> None:
+        self.x = d
+
+    def step(self, d: float) -> float:
+        x = self.x
+        u = x + (d - x) * self.gl
+        uc = self.lo if u < self.lo else self.hi if u > self.hi else u
+        self.x = x + self.ea * (uc - x)
+        return u
+
+
 class Feedforward:
     __slots__ = ("c_drag", "c_veh", "k", "b", "dp_nom", "pressure_comp", "enabled", "inv", "t_ff", "d_cmd")
 
@@ -51,6 +82,8 @@ class Feedforward:
         damping_compensation: bool,
         pressure_compensation: bool,
         enabled: bool = True,
+        inversion: str = "tustin",
+        u_limits: tuple[float, float] = (-1.0, 1.0),
     ):
         self.c_drag = j_shaft / j_veh
         self.c_veh = (j_veh - j_shaft) / j_veh
@@ -59,7 +92,8 @@ class Feedforward:
         self.dp_nom = dp_nominal_pa
         self.pressure_comp = pressure_compensation
         self.enabled = enabled
-        self.inv = ActuatorInversion(a_rad_s, lambda_rad_s, dt)
+        self.inv = (ModelInversion(a_rad_s, lambda_rad_s, dt, *u_limits) if inversion == "model"
+                    else ActuatorInversion(a_rad_s, lambda_rad_s, dt))
         self.t_ff = 0.0
         self.d_cmd = 0.0
 
