@@ -37,7 +37,10 @@ def run(args) -> int:
         print(f"model M(s)     {tf_str(des.model)}")
         if des.structure == "paper":
             print(f"inner loop     Kp = {des.kp_inner:g} around P(s) = {tf_str(des.plant_ol)}")
-        print(f"target T0(s)   {tf_str(des.target)}")
+        sp = cfg.controller.feedback.slow_pole_rad_s
+        how = (f"pole placement: actuator pole cancelled, slow pole at {sp:g} rad/s" if sp is not None
+               else "Youla: C cancels both model poles")
+        print(f"target T(s)    {tf_str(des.target)}   ({how})")
         print(f"C(s)           {out['C']['text']}")
         if des.gain != des.gain_synthesized:
             print(f"               gain {des.gain:g} overrides the synthesized {des.gain_synthesized:.6g} (T0 then not met)")
