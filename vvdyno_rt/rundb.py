@@ -49,11 +49,26 @@ _SCHEMA = (
 _INSERT_SAMPLE = f"INSERT INTO samples ({', '.join(SAMPLE_COLUMNS)}) VALUES ({', '.join('?' * len(SAMPLE_COLUMNS))})"
 
 
+class RunDBExists(FileExistsError):
+    pass
+
+
+def check_new(path: str | os.PathLike[str]) -> None:
+    """A run database holds one run: an existing non-empty file is refused (appending would mix two runs'
+    ticks, and every metric computed over them would be garbage)."""
+    p = Path(path)
+    if p.exists() and p.stat().st_size > 0:
+        raise RunDBExists(f"run database {p} already exists: it holds one run; give a new --db path or remove it")
+
+
 class RunDB:
     """Writer for one run database. Not for the RT process: the logger process or the offline sim owns it."""
 
-    def __init__(self, path: str | os.PathLike[str]):
+    def __init__(self, path: str | os.PathLike[str], *, new: bool = True):
+        """new: the run's first writer (an existing non-empty file is refused); False: add to the run's database."""
         self.path = Path(path)
+        if new:
+            check_new(self.path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._con = sqlite3.connect(str(self.path))
         self._con.execute("PRAGMA journal_mode=WAL")

@@ -57,3 +57,15 @@ def print_table(d: dict, keys: list[str] | None = None, out=None) -> None:
         if isinstance(v, float):
             v = f"{v:.4g}"
         print(f"  {k:<{width}}  {v}", file=out)
+
+
+def new_db_ok(path, command: str) -> bool:
+    """False (and the reason on stderr) when `path` is an existing run database: one run per file."""
+    from ..rundb import RunDBExists, check_new
+
+    try:
+        check_new(path)
+    except RunDBExists as e:
+        print(f"vvdyno-rt {command}: --db: {e}", file=sys.stderr)
+        return False
+    return True

@@ -17,7 +17,7 @@ from ..rt.loop import Daemon
 from ..rt.sdnotify import SdNotifier
 from ..rundb import RunDB
 from ..sim import default_db_path
-from .common import add_config_options, load_controller, print_json
+from .common import add_config_options, load_controller, new_db_ok, print_json
 from .common_bus import add_bus_options, bus_overrides, open_codec_and_bus
 
 HELP = "run the real-time controller daemon on the CAN bus"
@@ -40,10 +40,12 @@ def run(args) -> int:
     log = log_setup()
     args.sets = list(args.sets) + bus_overrides(args)
     cfg = load_controller(args)  # ConfigError -> exit 2, nothing opened
+    db_path = None if args.no_db else str(args.db or default_db_path("run"))
+    if db_path and not new_db_ok(db_path, "run"):
+        return 2
     codec, bus = open_codec_and_bus(cfg, "run")
     if bus is None:
         return 1
-    db_path = None if args.no_db else str(args.db or default_db_path("run"))
     logger = None
     if db_path:
         from ..telemetry.logger import LoggerProcess
@@ -87,7 +89,7 @@ def run(args) -> int:
             rt.close()
         logsum = logger.stop() if logger else None
         if db_path and daemon is not None:
-            with RunDB(db_path) as db:
+            with RunDB(db_path, new=False) as db:
                 db.set_meta("t0_monotonic_ns", str(daemon.t0_ns))
                 db.set_meta("outcome", f"stopped: {daemon.stop_reason or 'error'}")
                 db.set_meta("daemon_summary", summary)

@@ -7,7 +7,7 @@ import sys
 
 from .. import sim
 from ..cycles import load_cycle
-from .common import add_config_options, load_both, print_json, print_table
+from .common import add_config_options, load_both, print_json, print_table, new_db_ok
 
 HELP = "offline closed-loop simulation (controller + emulator, no bus)"
 
@@ -35,6 +35,8 @@ def run(args) -> int:
         print("vvdyno-rt sim: --duration must be > 0", file=sys.stderr)
         return 2
     db = None if args.no_db else (args.db or sim.default_db_path("sim"))
+    if db and not new_db_ok(db, "sim"):
+        return 2
     res = sim.run(cfg, pc, duration_s=args.duration, cycle=cycle, db_path=db)
     m = res.metrics
     if args.json:
