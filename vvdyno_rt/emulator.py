@@ -9,8 +9,10 @@ Modes
   lockstep  the plant advances one period per DynoCommand it receives (deterministic on slow machines;
             the daemon runs with the frame trigger); without commands it still advances, at U = 0, every
             `lockstep_timeout_s`, so a dead controller shows as a dyno at rest, not a frozen one.
-Truth (w, T_veh, T_dyno, cycle speed, applied U) is kept per step and written at the end (and every
-`flush_every_s`) to a small SQLite file for the demo and the tests to merge with the daemon's run database.
+With `hold`, the plant stands still (publishing) until the first enabled DynoCommand (verification over the
+bus: the procedure's time 0 is where the controller takes over). A `t_veh_profile` replaces the driver.
+Truth (w, T_veh, T_dyno, cycle speed, applied U) is kept per step and written every `flush_every_s` (small
+batches: a large one stalls the loop) and at the end to a small SQLite file for the demo and the tests to merge with the daemon's run database.
 """
 
 from __future__ import annotations
@@ -42,10 +44,20 @@ class Emulator:
         cycle: Cycle | None = None,
         truth_path: str | Path | None = None,
         lockstep_timeout_s: float = 0.05,
-        flush_every_s: float = 10.0,
+        flush_every_s: float = 0.1,
+        t_veh_profile=None,
+        hold: bool = False,
     ):
         self.dt = cfg.loop.dt_s
         self.plant = Plant(plant_cfg, cfg.vehicle, self.dt, cycle)
+        if t_veh_profile is not None:  # a verification procedure's vehicle torque instead of the driver
+            from .sim import ProfileDriver
+
+            self.plant.driver = ProfileDriver(t_veh_profile, self.plant.driver)
+        # hold: the plant stands still (publishing its measurements) until the first enabled DynoCommand, so a
+        # procedure's time 0 is where the controller takes over, as in the offline sim
+        self.hold = hold
+        self.held_publishes = 0
         self.bus = bus
         self.codec = codec
         self.mode = mode
@@ -85,7 +97,7 @@ class Emulator:
         if not self.mute_cell:
             for m in self.codec.encode_cell(w, t):
                 self._send(m)
-        if self.steps % 10 == 0:
+        if (self.steps + self.held_publishes) % 10 == 0:
             self._send(self.codec.encode_dyno_status(dp, self.plant.actuator.d, 0))
 
     def _record(self, now_ns: int) -> None:
@@ -102,6 +114,9 @@ class Emulator:
             self.truth_path.parent.mkdir(parents=True, exist_ok=True)
             self._con = sqlite3.connect(str(self.truth_path))
             self._con.execute("PRAGMA journal_mode=WAL")
+            # a test/bench artifact, written from the loop: no fsync per commit (a 10 s batch used to stall
+            # the plant's loop ~20 ms; 100 rows every 0.1 s cost ~0.1 ms)
+            self._con.execute("PRAGMA synchronous=OFF")
             self._con.execute(f"CREATE TABLE IF NOT EXISTS truth ({', '.join(TRUTH_COLUMNS)})")
         self._con.executemany(f"INSERT INTO truth VALUES ({', '.join('?' * len(TRUTH_COLUMNS))})", self._truth)
         self._con.commit()
@@ -168,6 +183,13 @@ class Emulator:
                 sched.wait()
                 now = clock()
                 self.u_applied, last_cmd_ns = self._newest_command(now, last_cmd_ns)
+                if self.hold:
+                    cmd = self.rx.dyno_command
+                    if cmd is None or not cmd.enable or now - last_cmd_ns > self.timeout_ns:
+                        self.held_publishes += 1
+                        self._publish()
+                        continue
+                    self.hold = False
                 self.plant.step(self.u_applied)
                 self.steps += 1
                 self._record(now)
@@ -185,6 +207,7 @@ class Emulator:
             "cell_mutes": self.cell_mutes,
             "overruns": self.schedule.overruns if self.schedule is not None else 0,
             "w_rad_s": self.plant.shaft.w,
+            "held_publishes": self.held_publishes,
         }
 
 
