@@ -238,7 +238,16 @@ def test_bumpless_start():
     u = ctl.step(100.0, t_drag, cfg.rig.dp_nominal_pa)
     assert ctl.w_v == pytest.approx(100.0, abs=1e-6)
     assert abs(ctl.u_fb) < 1e-6
-    assert u == pytest.approx(ctl.ff.d_cmd * ctl.theta[0], abs=1e-6)  # the inversion filter starts at steady state
+    # the swashplate is at the safe command (0) when the controller takes over: the model inversion moves it to
+    # D at the limit from the first tick; told that it is already at D, it holds D
+    d = ctl.ff.d_cmd
+    assert d < 0 and u == cfg.controller.limits.u_min
+    ctl.reset(100.0, t_drag, cfg.rig.dp_nominal_pa, u_now=d)
+    assert ctl.step(100.0, t_drag, cfg.rig.dp_nominal_pa) == pytest.approx(d * ctl.theta[0], abs=1e-6)
+    # eq. 16's Tustin filter starts at its steady state on D
+    tus = Controller(load_config(sets=["controller.feedforward.inversion=tustin"]))
+    tus.reset(100.0, t_drag, cfg.rig.dp_nominal_pa)
+    assert tus.step(100.0, t_drag, cfg.rig.dp_nominal_pa) == pytest.approx(tus.ff.d_cmd * tus.theta[0], abs=1e-6)
     # paper structure: r starts at w, so the inner P term is ~0
     lit = Controller(load_config(LITERAL))
     lit.reset(100.0, 30.0, 1.45e7)

@@ -91,7 +91,8 @@ class Controller:
         t_meas = self.t_sign * t_meas_raw - self.t_offset
         self.observer.reset(w, t_meas)
         self.vehicle.reset(w)
-        self.ff.reset(t_meas, self.vehicle.road.torque(w), w, dp_pa)
+        self.u = self.safe_u if u_now is None else u_now
+        self.ff.reset(t_meas, self.vehicle.road.torque(w), w, dp_pa, x_now=self.u)
         self.fb.reset(w)
         self.rec_delta = 0.0
         self.rec_hold = None

@@ -106,10 +106,15 @@ class Feedforward:
             k = k * dp_pa / self.dp_nom
         return (t_ff + self.b * w_v) / k
 
-    def reset(self, t_veh_hat: float, t_drag_wv: float, w_v: float, dp_pa: float) -> None:
+    def reset(self, t_veh_hat: float, t_drag_wv: float, w_v: float, dp_pa: float, x_now: float | None = None) -> None:
+        """x_now: where the swashplate is (the command it has been given); the model inversion starts from it
+        and moves it to D as fast as the limits allow. The Tustin filter starts at its steady state on D."""
         self.t_ff = self.torque(t_veh_hat, t_drag_wv)
         self.d_cmd = self.displacement(self.t_ff, w_v, dp_pa) if self.enabled else 0.0
-        self.inv.reset(self.d_cmd)
+        if isinstance(self.inv, ModelInversion) and x_now is not None:
+            self.inv.reset(x_now)
+        else:
+            self.inv.reset(self.d_cmd)
 
     def step(self, t_veh_hat: float, t_drag_wv: float, w_v: float, dp_pa: float) -> float:
         if not self.enabled:
