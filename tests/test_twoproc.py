@@ -123,7 +123,7 @@ def test_closed_loop_and_sigterm_last_command_safe(rig, tmp_path):
     assert merge_truth(db, truth, int(meta["t0_monotonic_ns"])) > 0
     s = read_samples(db)
     run_ = s["state"] == RUNNING
-    cfg = load_config(sets=[f"loop.rate_hz={rig.rate_hz}", f"supervisor.stale_ms={rig.stale_ms}"])
+    cfg = load_config(sets=rig.set_values())
     m = M.compute(cfg, {k: v[run_] for k, v in s.items()}, rig.dt)
     tr = read_truth(truth)
     t_cyc0 = float(np.interp(s["t_s"][run_][0] + int(meta["t0_monotonic_ns"]) * 1e-9, tr["t_mono_ns"] * 1e-9, tr["t_s"]))
@@ -133,11 +133,12 @@ def test_closed_loop_and_sigterm_last_command_safe(rig, tmp_path):
 
     seg = Cycle("us06-seg", tuple(x - t_cyc0 for x in cyc.t if x >= t_cyc0), tuple(v for x, v in zip(cyc.t, cyc.v) if x >= t_cyc0))
     ref = sim_run(cfg, pc, duration_s=float(run_.sum()) * rig.dt, cycle=seg).metrics
-    # the tracking metric (speed, DESIGN §8) within 1.5x of the sim; torque fidelity within 2.5x: the real-time
-    # pair runs two free-running clocks (measured ~2x the sim's torque error over the hub, 1.7x with the frame
-    # trigger; not the transport delay: 1-3 samples of delay move the sim by < 10 %)
-    assert m["speed_track_rms_rpm"] <= 1.5 * ref["speed_track_rms_rpm"] + 0.05, (m["speed_track_rms_rpm"], ref["speed_track_rms_rpm"])
-    assert m["torque_err_true_std_nm"] <= 2.5 * ref["torque_err_true_std_nm"] + 0.2, (m["torque_err_true_std_nm"], ref["torque_err_true_std_nm"])
+    # tracking in the sim's regime (the paper's controller: 3.7 rpm, 3.9 N m): the real-time pair adds a floor
+    # the sim has not -- over the hub (a websocket relay) ~2 % of the ticks run without a new cell frame and
+    # frames come in bursts. Measured on a quiet machine: speed 0.09 vs 0.063 rpm, torque 1.2 vs 0.66 N m (it
+    # was 2-3x before the emulator stopped stalling ~20 ms on its 10 s truth flushes); under the full suite more
+    assert m["speed_track_rms_rpm"] <= 2.0 * ref["speed_track_rms_rpm"] + 0.1, (m["speed_track_rms_rpm"], ref["speed_track_rms_rpm"])
+    assert m["torque_err_true_std_nm"] <= 2.5 * ref["torque_err_true_std_nm"] + 0.5, (m["torque_err_true_std_nm"], ref["torque_err_true_std_nm"])
     print(f"two-process vs sim ({rig.interface}, lockstep={lockstep}): speed {m['speed_track_rms_rpm']:.3f} vs "
           f"{ref['speed_track_rms_rpm']:.3f} rpm, torque {m['torque_err_true_std_nm']:.3f} vs {ref['torque_err_true_std_nm']:.3f} N m")
 

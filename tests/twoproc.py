@@ -21,6 +21,12 @@ from vvdyno_rt.bus.config import CanConfig
 IN_GUEST = os.environ.get("VVDYNO_IN_GUEST") == "1"
 
 
+# The 1 kHz tuning (omega_n 150, lambda 300) has a GM of 2.5 dB at 100 Hz: the loop rings and saturates. At the
+# guest's 100 Hz: omega_n 40 (GM 9.9 dB, PM 46 deg), lambda 60, observer poles 100 rad/s (sim: U saturated 0.2 %).
+LOW_RATE_TUNING = ["controller.feedback.omega_n_rad_s=40", "controller.feedforward.lambda_rad_s=60",
+                   "controller.observer.pole_rad_s=100"]
+
+
 @dataclass
 class Rig:
     interface: str
@@ -33,9 +39,15 @@ class Rig:
     def dt(self) -> float:
         return 1.0 / self.rate_hz
 
+    def set_values(self) -> list[str]:
+        """The config overrides of this rig (dotted=value), for the processes and for the reference sim."""
+        s = [f"loop.rate_hz={self.rate_hz}", f"supervisor.stale_ms={self.stale_ms}"]
+        if self.rate_hz < 500:
+            s += LOW_RATE_TUNING
+        return s + self.extra
+
     def sets(self) -> list[str]:
-        s = [f"loop.rate_hz={self.rate_hz}", f"supervisor.stale_ms={self.stale_ms}", *self.extra]
-        return [a for x in s for a in ("--set", x)]
+        return [a for x in self.set_values() for a in ("--set", x)]
 
     def bus_args(self) -> list[str]:
         return ["--interface", self.interface, "--channel", self.channel]
