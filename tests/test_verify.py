@@ -170,7 +170,7 @@ def test_response_passes_at_the_default_rates_near_the_rigs_slew_floor(vehicle):
 
 def test_response_beyond_the_slew_limit_fails_and_says_it_is_the_rig():
     cfg = Config()
-    res = verify.response(cfg, PlantConfig(), rates=[1.5], pre_s=1.0, hold_s=1.5)
+    res = verify.response(cfg, PlantConfig(), rates=[1.5], pre_s=1.0)
     assert not res["pass"]
     rise = next(x for x in res["results"] if x["edge"] == "rise")
     assert rise["slew_floor_s"] > 0.1 and rise["settling_s"] > 0.1
@@ -183,7 +183,7 @@ def test_saturation_recovery_keeps_the_torque_in_the_band_and_the_model_inversio
     (the speed error is handed back with <= 1 N*m); without it the feedback removes the speed error at once
     and the torque overshoots; with eq. 16's linear inversion instead of the model the step is slower."""
     def edge(sets):
-        r = verify.response(load_config(sets=sets), PlantConfig(), rates=[0.5], pre_s=1.0, hold_s=1.5)
+        r = verify.response(load_config(sets=sets), PlantConfig(), rates=[0.5], pre_s=1.0)
         return {x["edge"]: x for x in r["results"]}
 
     on = edge([])
@@ -222,11 +222,51 @@ def test_cli_verify_text_shows_tolerances_and_exit_1_on_fail(tmp_path, capsys):
 
 
 def test_cli_verify_bad_input_exit_2(capsys):
-    assert main(["verify", "inertia", "--interface", "socketcan", "--channel", "vcan0"]) == 2
-    assert "offline only for now" in capsys.readouterr().err
+    assert main(["verify", "inertia", "--channel", "vcan0"]) == 2
+    assert "--channel needs --interface" in capsys.readouterr().err
+    assert main(["verify", "inertia", "--interface", "socketcan"]) == 2
+    assert "needs --channel" in capsys.readouterr().err
     assert main(["verify", "inertia", "--rates", "1,x", "--no-db"]) == 2
     assert main(["verify", "response", "--rates", "-1", "--no-db"]) == 2
+    with pytest.raises(verify.VerifyError, match="final-value window"):
+        verify.response(Config(), PlantConfig(), rates=[0.5], hold_s=1.5)
     assert main(["verify", "coastdown", "--set", "vehicle.mass_kg=-5", "--no-db"]) == 2
     with pytest.raises(SystemExit) as e:
         main(["verify", "bogus"])
     assert e.value.code == 2
+
+
+# --------------------------------------------------------------------------------------------------
+# over the bus: the daemon and the emulator as processes
+# --------------------------------------------------------------------------------------------------
+def test_profile_json_round_trip_and_bad_profile_exit_2(capsys):
+    p = verify.Profile("step", 16.7, step=25.0, t_on=2.0, t_off=4.0)
+    assert verify.Profile.from_json(p.to_json()) == p
+    assert p(1.999) == 16.7 and p(2.0) == pytest.approx(41.7) and p(4.0) == 16.7
+    r = verify.Profile("ramp", 10.0, ramp_s=1.0)
+    assert r(0.0) == 0.0 and r(0.5) == pytest.approx(5.0) and r(2.0) == 10.0
+    assert main(["emulate", "--interface", "virtual", "--channel", "x", "--profile", '{"kind": "spline"}']) == 2
+    assert "kind const, ramp or step" in capsys.readouterr().err
+
+
+@pytest.mark.twoproc
+def test_verify_response_over_the_bus_matches_offline(tmp_path, capsys):
+    """One §1066.245 step (0.5 mph/s) through `vvdyno-rt run` and `vvdyno-rt emulate` on the loopback hub, in
+    real time: the step lands where the profile puts it (time 0 = the daemon taking over), it passes, and it
+    settles like the offline run (the hub's delivery jitter and the two free-running clocks allow some slack)."""
+    db = tmp_path / "resp.sqlite"
+    rc = main(["verify", "response", "--interface", "remote", "--rates", "0.5", "--db", str(db), "--json"])
+    out = capsys.readouterr().out.strip().splitlines()
+    res = json.loads(out[-1])
+    assert res["runner"] == "bus" and res["bus"].startswith("remote:")
+    seg = res["bus_segments"][0]
+    assert seg["faults_during_segment"] == [], seg  # (it faults on a stale cell once the emulator has stopped)
+    assert seg["emulator"]["held_publishes"] > 0 and seg["emulator"]["timeout_steps"] < 20, seg
+    offline = {x["edge"]: x for x in verify.response(Config(), PlantConfig(), rates=[0.5])["results"]}
+    for x in res["results"]:
+        assert x["t_step_s"] == pytest.approx(2.0 if x["edge"] == "rise" else 4.0, abs=0.01), x
+        assert x["t_dyno_step_nm"] == pytest.approx(offline[x["edge"]]["t_dyno_step_nm"], rel=0.05), x
+        assert x["settling_s"] < max(1.5 * offline[x["edge"]]["settling_s"], offline[x["edge"]]["settling_s"] + 0.02), x
+    assert rc == 0 and res["pass"]
+    s = read_samples(db)
+    assert len(s["t_s"]) > 5000 and np.all(np.isfinite(s["t_dyno_true_nm"]))

@@ -26,7 +26,9 @@ from __future__ import annotations
 import datetime as _dt
 import json
 import math
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+from typing import Protocol
 from pathlib import Path
 
 import numpy as np
@@ -192,10 +194,59 @@ def plant_variant(pc: PlantConfig, *, seed: int | None = None, torque_limit_nm: 
     return p
 
 
-def _simulate(cfg: Config, pc: PlantConfig, v0_mps: float, duration_s: float,
-              profile: Callable[[float, float], float], mode: str) -> dict[str, np.ndarray]:
-    cycle = const_cycle(v0_mps, duration_s)
-    return sim.run(cfg, pc, duration_s=duration_s, cycle=cycle, t_veh_profile=profile, mode=mode).samples
+@dataclass(frozen=True)
+class Profile:
+    """The vehicle torque of a procedure, T_veh(t) [N m] at the shaft, as data (so it can go to an emulator
+    process as JSON): "const" level; "ramp" 0 -> level along a raised cosine over ramp_s; "step" level, plus
+    step for t_on <= t < t_off."""
+
+    kind: str
+    level: float = 0.0
+    ramp_s: float = 0.0
+    step: float = 0.0
+    t_on: float = 0.0
+    t_off: float = 0.0
+
+    def __call__(self, t: float, w: float = 0.0) -> float:
+        if self.kind == "ramp" and self.ramp_s > 0 and t < self.ramp_s:
+            return self.level * 0.5 * (1.0 - math.cos(math.pi * t / self.ramp_s))
+        if self.kind == "step" and self.t_on <= t < self.t_off:
+            return self.level + self.step
+        return self.level
+
+    def to_json(self) -> str:
+        return json.dumps(asdict(self))
+
+    @classmethod
+    def from_json(cls, text: str) -> Profile:
+        d = json.loads(text)
+        if not isinstance(d, dict) or d.get("kind") not in ("const", "ramp", "step"):
+            raise ValueError(f"a T_veh profile is a JSON object with kind const, ramp or step, got {text!r}")
+        return cls(**d)
+
+
+class Runner(Protocol):
+    """Runs one segment of a procedure: from v0, `duration_s` of closed loop under `profile`; returns the
+    samples (rundb.SAMPLE_COLUMNS, the truth columns filled), t_s = 0 where the profile starts."""
+
+    name: str
+
+    def segment(self, cfg: Config, pc: PlantConfig, v0_mps: float, duration_s: float, profile: Profile,
+                mode: str) -> dict[str, np.ndarray]: ...
+
+
+class OfflineRunner:
+    """Runs a procedure's segment in this process: the controller and the emulator in lockstep (sim.run)."""
+
+    name = "offline"
+
+    def segment(self, cfg: Config, pc: PlantConfig, v0_mps: float, duration_s: float, profile: Profile,
+                mode: str) -> dict[str, np.ndarray]:
+        cycle = const_cycle(v0_mps, duration_s)
+        return sim.run(cfg, pc, duration_s=duration_s, cycle=cycle, t_veh_profile=profile, mode=mode).samples
+
+
+OFFLINE = OfflineRunner()
 
 
 
@@ -282,11 +333,12 @@ def inertia(cfg: Config, pc: PlantConfig, *, rates: Sequence[float] | None = Non
             decel_rates: Sequence[float] | None = None, runs: int = 5, seed0: int | None = None,
             v_lo_mph: float = 10.0, v_hi_mph: float = 40.0, margin: float = DEFAULT_MARGIN,
             powertrain_limit_nm: float | None = None, ramp_s: float = 1.0, settle_s: float = 2.0,
-            recorder: Recorder | None = None) -> dict:
+            recorder: Recorder | None = None, runner: Runner | None = None) -> dict:
     """Constant vehicle torque, accelerate v_lo -> v_hi and decelerate v_hi -> v_lo at each rate, `runs` seeds.
 
     rates / decel_rates: mph/s (default 1, 2, ... up to the envelope). powertrain_limit_nm: the powertrain
     limit configured for the test (default: high enough that the dyno is the limit)."""
+    runner = runner or OFFLINE
     veh = cfg.vehicle
     r = veh.ratio_m_per_rad
     m_eff = veh.effective_mass_kg
@@ -341,7 +393,8 @@ def inertia(cfg: Config, pc: PlantConfig, *, rates: Sequence[float] | None = Non
         for i in range(runs):
             seed = seed0 + i
             p = plant_variant(pc, seed=seed, torque_limit_nm=pt_limit)
-            s = _simulate(cfg, p, v0 * MPH_MPS, duration, _ramp(t_veh_cmd, ramp_s), "verify-inertia")
+            s = runner.segment(cfg, p, v0 * MPH_MPS, duration, Profile("ramp", t_veh_cmd, ramp_s=ramp_s),
+                               "verify-inertia")
             m = _inertia_measure(cfg, s, v_from * MPH_MPS, v_to * MPH_MPS, up)
             m["seed"] = seed
             run_res.append(m)
@@ -370,17 +423,6 @@ def inertia(cfg: Config, pc: PlantConfig, *, rates: Sequence[float] | None = Non
         "pass": bool(results) and all(x["pass"] for x in results),
         "goal_met": bool(results) and all(x["goal_met"] for x in results),
     }
-
-
-def _ramp(t1: float, ramp_s: float) -> Callable[[float, float], float]:
-    """0 -> t1 along a raised cosine over ramp_s, then constant."""
-    if ramp_s <= 0:
-        return lambda t, w: t1
-
-    def profile(t: float, w: float) -> float:
-        return t1 if t >= ramp_s else t1 * 0.5 * (1.0 - math.cos(math.pi * t / ramp_s))
-
-    return profile
 
 
 def _inertia_measure(cfg: Config, s: dict[str, np.ndarray], v_from: float, v_to: float, up: bool) -> dict:
@@ -415,8 +457,10 @@ def _inertia_measure(cfg: Config, s: dict[str, np.ndarray], v_from: float, v_to:
 # --------------------------------------------------------------------------------------------------
 def coastdown(cfg: Config, pc: PlantConfig, *, v_top_mph: float = 80.0, v_end_mph: float = 10.0,
               band_mph: float = 10.0, runs: int = 1, seed0: int | None = None, pre_mph: float = 5.0,
-              speed_margin: float = 0.95, recorder: Recorder | None = None) -> dict:
+              speed_margin: float = 0.95, recorder: Recorder | None = None,
+              runner: Runner | None = None) -> dict:
     """Coast (T_veh = 0) from v_top (+pre_mph, bumpless) to below v_end; force per band vs the target."""
+    runner = runner or OFFLINE
     veh = cfg.vehicle
     r = veh.ratio_m_per_rad
     m_eff = veh.effective_mass_kg
@@ -444,7 +488,8 @@ def coastdown(cfg: Config, pc: PlantConfig, *, v_top_mph: float = 80.0, v_end_mp
     bands: dict[tuple[float, float], list[dict]] = {}
     for i in range(runs):
         seed = seed0 + i
-        s = _simulate(cfg, plant_variant(pc, seed=seed), v0 * MPH_MPS, duration, lambda t, w: 0.0, "verify-coastdown")
+        s = runner.segment(cfg, plant_variant(pc, seed=seed), v0 * MPH_MPS, duration, Profile("const", 0.0),
+                           "verify-coastdown")
         if recorder:
             recorder.add(f"coastdown seed {seed}", s, {"seed": seed, "start_mph": v0}, dt)
         t = s["t_s"]
@@ -511,13 +556,18 @@ def band_mean_force(road: RoadLoad, v_hi: float, v_lo: float, n: int = 2001) -> 
 def response(cfg: Config, pc: PlantConfig, *, rates: Sequence[float] | None = None, v0_mph: float = 30.0,
              pre_s: float = 2.0, hold_s: float = 2.0, final_window_s: tuple[float, float] = (1.0, 1.8),
              band: float = 0.10, powertrain_time_constant_s: float = 1e-6, seed: int | None = None,
-             margin: float = DEFAULT_MARGIN, recorder: Recorder | None = None) -> dict:
+             margin: float = DEFAULT_MARGIN, recorder: Recorder | None = None,
+             runner: Runner | None = None) -> dict:
     """Steps in vehicle torque from steady cruise at v0: T_road(v0) -> T_road(v0) + M_eff rate R -> T_road(v0).
 
     The powertrain lag is removed for the test (time constant `powertrain_time_constant_s`), so the step is a
     step at the shaft and the settling time is the dyno's. Settling: time from the step until T_dyno (true)
     stays within +-band x |step| of its final equilibrium value (mean over final_window_s after the step).
     `settling_cfr_s` is the regulation's literal reading (+-band x |final value|), looser from cruise."""
+    runner = runner or OFFLINE
+    if not (0.0 < final_window_s[0] < final_window_s[1] < hold_s and 0.2 < pre_s):
+        raise VerifyError(f"response: the final-value window {final_window_s} s must lie inside the hold "
+                          f"({hold_s:g} s) and the pre-step time ({pre_s:g} s) exceed 0.2 s")
     veh = cfg.vehicle
     r = veh.ratio_m_per_rad
     m_eff = veh.effective_mass_kg
@@ -542,12 +592,11 @@ def response(cfg: Config, pc: PlantConfig, *, rates: Sequence[float] | None = No
         t_on, t_off = pre_s, pre_s + hold_s
         duration = pre_s + 2 * hold_s
 
-        def profile(t, w, _b=t_base, _d=d_t, _on=t_on, _off=t_off):
-            return _b + _d if _on <= t < _off else _b
+        profile = Profile("step", t_base, step=d_t, t_on=t_on, t_off=t_off)
 
         limit = max(pc.powertrain.torque_limit_nm, 1.25 * (t_base + d_t) + 5.0)
         p = plant_variant(pc, seed=seed, time_constant_s=powertrain_time_constant_s, torque_limit_nm=limit)
-        s = _simulate(cfg, p, v0_mph * MPH_MPS, duration, profile, "verify-response")
+        s = runner.segment(cfg, p, v0_mph * MPH_MPS, duration, profile, "verify-response")
         if recorder:
             recorder.add(f"response {rate:g} mph/s", s,
                          {"rate_mph_s": rate, "t_veh_base_nm": t_base, "t_veh_step_nm": d_t, "seed": seed}, dt)

@@ -6,9 +6,6 @@ database (the emulator's truth merged into it)."""
 from __future__ import annotations
 
 import json
-import os
-import signal
-import subprocess
 import sys
 import tempfile
 import time
@@ -19,9 +16,10 @@ import numpy as np
 from .. import metrics as M
 from ..config import load_config
 from ..emulator import merge_truth
+from ..procs import spawn, stop
 from ..rundb import read_meta, read_samples
 from ..sim import default_db_path
-from .common import add_config_options, load_both, print_json, print_table
+from .common import add_config_options, load_both, print_json, print_table, new_db_ok
 from .common_bus import vcan0_exists
 
 HELP = "emulator + daemon as two processes on the default bus, in real time (no CAN hardware needed)"
@@ -44,31 +42,14 @@ def add_arguments(p) -> None:
     p.add_argument("--keep-truth", action="store_true", help="keep the emulator's truth file next to the run database")
 
 
-def _spawn(argv: list[str], log_path: Path) -> subprocess.Popen:
-    env = dict(os.environ)
-    for k in ("NOTIFY_SOCKET", "WATCHDOG_USEC", "WATCHDOG_PID"):
-        env.pop(k, None)
-    return subprocess.Popen([sys.executable, "-m", "vvdyno_rt", *argv], stdout=subprocess.PIPE,
-                            stderr=open(log_path, "wb"), stdin=subprocess.DEVNULL, env=env)  # noqa: SIM115
-
-
-def _stop(proc: subprocess.Popen, timeout: float = 10.0) -> tuple[int, str]:
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGTERM)
-    try:
-        out, _ = proc.communicate(timeout=timeout)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        out, _ = proc.communicate()
-    return proc.returncode, (out or b"").decode(errors="replace")
-
-
 def run(args) -> int:
     cfg, pc = load_both(args)  # validate everything before starting anything
     if not args.duration > 0:
         print("vvdyno-rt demo: --duration must be > 0", file=sys.stderr)
         return 2
     db = Path(args.db or default_db_path("demo"))
+    if not new_db_ok(db, "demo"):
+        return 2
     db.parent.mkdir(parents=True, exist_ok=True)
     work = Path(tempfile.mkdtemp(prefix="vvdyno-demo-"))
     truth = db.with_suffix(".truth.sqlite") if args.keep_truth else work / "truth.sqlite"
@@ -94,7 +75,7 @@ def run(args) -> int:
     plant_opts = [a for f in getattr(args, "plant", []) for a in ("--plant", f)]
     cyc = ["--cycle", args.cycle] if args.cycle else []
     t_start = time.time()
-    emu = _spawn(["emulate", *common, *plant_opts, *bus, *cyc, "--mode", args.mode, "--truth", str(truth), "--json"],
+    emu = spawn(["emulate", *common, *plant_opts, *bus, *cyc, "--mode", args.mode, "--truth", str(truth), "--json"],
                  work / "emulator.log")
     daemon = None
     rc = 1
@@ -103,14 +84,14 @@ def run(args) -> int:
         run_argv = ["run", *common, *bus, "--autostart", "--db", str(db), "--json", "--duration", str(args.duration)]
         if args.raw_log:
             run_argv += ["--raw-log", args.raw_log]
-        daemon = _spawn(run_argv, work / "daemon.log")
+        daemon = spawn(run_argv, work / "daemon.log")
         # the daemon runs its loop for the duration and stops by itself (same path as SIGTERM); then the
         # emulator gets SIGTERM. A daemon that does not finish in time is stopped with SIGTERM.
         deadline = time.monotonic() + args.duration + 60.0
         while time.monotonic() < deadline and daemon.poll() is None and emu.poll() is None:
             time.sleep(0.05)
-        d_rc, d_out = _stop(daemon, 20.0)
-        e_rc, e_out = _stop(emu, 10.0)
+        d_rc, d_out = stop(daemon, 20.0)
+        e_rc, e_out = stop(emu, 10.0)
         if d_rc != 0 or e_rc != 0:
             tail = (work / "daemon.log").read_text(errors="replace")[-3000:] + (work / "emulator.log").read_text(errors="replace")[-2000:]
             print(f"vvdyno-rt demo: daemon exit {d_rc}, emulator exit {e_rc}\n{tail}", file=sys.stderr)

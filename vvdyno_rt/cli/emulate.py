@@ -23,6 +23,12 @@ def add_arguments(p) -> None:
     p.add_argument("--mode", choices=["realtime", "lockstep"], default="realtime")
     p.add_argument("--cycle", help="udds, hwfet, us06, wltc3 or a CSV path")
     p.add_argument("--duration", type=float, metavar="S")
+    p.add_argument("--profile", metavar="JSON",
+                   help='the vehicle torque as a verification profile instead of the driver, e.g. '
+                        '\'{"kind": "step", "level": 16.7, "step": 25, "t_on": 2, "t_off": 4}\' (verify over the bus)')
+    p.add_argument("--initial-speed", type=float, metavar="M_S", help="start at this vehicle speed (a constant cycle)")
+    p.add_argument("--hold", action="store_true",
+                   help="hold the plant (publishing) until the first enabled DynoCommand; time 0 is then")
     p.add_argument("--seed", type=int)
     p.add_argument("--truth", metavar="PATH", help="write the emulator's truth (SQLite) here")
     p.add_argument("--lockstep-timeout", type=float, default=0.05, metavar="S",
@@ -37,12 +43,30 @@ def run(args) -> int:
     cfg, pc = load_both(args)
     if args.seed is not None:
         pc.seed = args.seed
-    cycle = default_cycle(pc, args.cycle)
+    profile = None
+    try:
+        if args.profile is not None:
+            from ..verify import Profile
+
+            profile = Profile.from_json(args.profile)
+        if args.hold and args.mode != "realtime":
+            raise ValueError("--hold is for --mode realtime (lockstep already waits for each command)")
+        if args.initial_speed is not None and not args.initial_speed >= 0.0:
+            raise ValueError(f"--initial-speed must be >= 0 m/s, got {args.initial_speed}")
+    except (ValueError, TypeError) as e:
+        print(f"vvdyno-rt emulate: --profile / --initial-speed: {e}", file=sys.stderr)
+        return 2
+    if args.initial_speed is not None:
+        from ..verify import const_cycle
+
+        cycle = const_cycle(args.initial_speed, max(args.duration or 0.0, 1.0) + 3600.0)
+    else:
+        cycle = default_cycle(pc, args.cycle)
     codec, bus = open_codec_and_bus(cfg, "emulate")
     if bus is None:
         return 1
     emu = Emulator(cfg, pc, bus, codec, mode=args.mode, cycle=cycle, truth_path=args.truth,
-                   lockstep_timeout_s=args.lockstep_timeout)
+                   lockstep_timeout_s=args.lockstep_timeout, t_veh_profile=profile, hold=args.hold)
     rt = None
     if args.rt_priority > 0:
         from ..rt import rtsetup

@@ -1,4 +1,6 @@
-"""Dynamometer verification after 40 CFR part 1066 subpart C, on the offline closed loop (controller + emulator):
+"""Dynamometer verification after 40 CFR part 1066 subpart C, on the offline closed loop (controller + emulator
+in one process), or with --interface/--channel through the daemon and the emulator as two processes on that bus
+in real time (--interface remote without --channel: a loopback hub):
 
   inertia    §1066.265  constant vehicle torque, 10->40 and 40->10 mph at 1, 2, ... mph/s (up to what the dyno
                         can hold), five runs each; mean emulated acceleration vs F/M_eff (±1.0 %, goal ±0.25 %)
@@ -18,7 +20,7 @@ import math
 import sys
 
 from .. import sim, verify
-from .common import add_config_options, load_both, print_json
+from .common import add_config_options, load_both, print_json, new_db_ok
 
 HELP = "verification procedures after 40 CFR 1066 (inertia, coastdown, response) on the emulator"
 
@@ -37,8 +39,9 @@ def add_arguments(p) -> None:
                    help="share of the rig's nominal K x |U limit| the rate envelope may use (default %(default)s)")
     p.add_argument("--powertrain-limit", type=float, metavar="NM",
                    help="inertia: the vehicle's torque limit for the test (default: enough for every planned rate)")
-    p.add_argument("--interface", help="bus mode (emulator + daemon processes): not available yet")
-    p.add_argument("--channel", help="bus mode channel: not available yet")
+    p.add_argument("--interface", help="run each segment through the daemon and the emulator as processes on this "
+                   "bus, in real time (socketcan, remote, ...)")
+    p.add_argument("--channel", help="the bus channel (vcan0, ...; remote without it: a loopback hub)")
     p.add_argument("--db", metavar="PATH", help="run database (default runs/verify-<kind>-<utc>.sqlite)")
     p.add_argument("--no-db", action="store_true", help="do not write a run database")
     p.add_argument("--json", action="store_true", help="print exactly one JSON object (the full result) on stdout")
@@ -58,9 +61,11 @@ def _rates(text: str | None, what: str) -> list[float] | None:
 
 def run(args) -> int:
     me = f"vvdyno-rt verify {args.kind}"
-    if args.interface or args.channel:
-        print(f"{me}: --interface/--channel: bus mode is not implemented, verification is offline only for now "
-              "(controller + emulator in one process); drop the bus options", file=sys.stderr)
+    if args.channel and not args.interface:
+        print(f"{me}: --channel needs --interface (e.g. socketcan, or remote for the loopback hub)", file=sys.stderr)
+        return 2
+    if args.interface and args.interface != "remote" and not args.channel:
+        print(f"{me}: --interface {args.interface} needs --channel (e.g. vcan0)", file=sys.stderr)
         return 2
     cfg, pc = load_both(args)  # ConfigError -> exit 2
     try:
@@ -82,21 +87,44 @@ def run(args) -> int:
         print(f"{me}: {e}", file=sys.stderr)
         return 2
     db = None if args.no_db else str(args.db or sim.default_db_path(f"verify-{args.kind}"))
+    if db and not new_db_ok(db, f"verify {args.kind}"):
+        return 2
     rec = verify.Recorder(db, args.kind, cfg, pc)
     seed = args.seed
+    runner, hub = verify.OFFLINE, None
     try:
+        if args.interface:  # each segment through the daemon and the emulator as processes on this bus
+            from ..verify_bus import BusRunner
+
+            chan = args.channel
+            if args.interface == "remote" and not chan:
+                from ..bus.hub import CanHub
+
+                hub = CanHub("vvdyno-verify", rt_priority=60)
+                chan = hub.start()
+            runner = BusRunner(args.interface, chan)
         if args.kind == "inertia":
             res = verify.inertia(cfg, pc, rates=rates, decel_rates=decel, runs=args.runs or 5, seed0=seed,
-                                 margin=args.margin, powertrain_limit_nm=args.powertrain_limit, recorder=rec)
+                                 margin=args.margin, powertrain_limit_nm=args.powertrain_limit, recorder=rec,
+                                 runner=runner)
         elif args.kind == "coastdown":
-            res = verify.coastdown(cfg, pc, v_top_mph=args.speed or 80.0, runs=args.runs or 1, seed0=seed, recorder=rec)
+            res = verify.coastdown(cfg, pc, v_top_mph=args.speed or 80.0, runs=args.runs or 1, seed0=seed,
+                                   recorder=rec, runner=runner)
         else:
             res = verify.response(cfg, pc, rates=rates, v0_mph=args.speed or 30.0, seed=seed, margin=args.margin,
-                                  recorder=rec)
+                                  recorder=rec, runner=runner)
     except verify.VerifyError as e:
         rec.finish({"pass": False, "error": str(e)})
         print(f"{me}: {e}", file=sys.stderr)
-        return 2
+        return 2 if runner is verify.OFFLINE else 1
+    finally:
+        if hub is not None:
+            hub.stop()
+    res["runner"] = runner.name
+    if runner is not verify.OFFLINE:
+        res["bus"] = f"{runner.interface}:{runner.channel}"
+        res["bus_segments"] = runner.segments
+        res["bus_workdir"] = str(runner.work)
     res["db"] = db
     rec.finish(res)
     if args.json:
@@ -114,7 +142,8 @@ def print_text(res: dict, out=None) -> None:
     out = out or sys.stdout
     kind = res["kind"]
     w = lambda s="": print(s, file=out)  # noqa: E731
-    w(f"verify {kind}: {res['procedure']}, vehicle {res['vehicle']}")
+    w(f"verify {kind}: {res['procedure']}, vehicle {res['vehicle']}"
+      + (f", over the bus {res['bus']} (daemon + emulator processes, real time)" if res.get("bus") else ""))
     if kind == "inertia":
         env = res["envelope"]
         w(f"  M_eff {res['effective_mass_kg']:.0f} kg, J_veh {env['j_veh_kgm2']:.2f} kg m^2, J_shaft/J_veh "
