@@ -65,3 +65,15 @@ def test_check_bus_load_and_rt(capsys):
 def test_check_bad_config_exits_2(capsys):
     assert main(["check", "--set", "can.interface=nonsense"]) == 2
     assert "can.interface" in capsys.readouterr().err
+
+
+def test_an_existing_run_database_is_refused(tmp_path, capsys):
+    db = tmp_path / "one.sqlite"
+    assert main(["sim", "--duration", "0.5", "--db", str(db), "--json"]) == 0
+    size = db.stat().st_size
+    capsys.readouterr()
+    assert main(["sim", "--duration", "0.5", "--db", str(db), "--json"]) == 2
+    err = capsys.readouterr().err
+    assert str(db) in err and "already exists" in err
+    assert db.stat().st_size == size  # untouched
+    assert main(["run", "--interface", "virtual", "--channel", "x", "--db", str(db)]) == 2
