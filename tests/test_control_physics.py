@@ -273,6 +273,29 @@ def test_saturation_anti_windup_and_nonfinite():
     assert ctl.step(100.0, float("inf"), 1e7) == cfg.controller.limits.safe_u
 
 
+def test_saturation_recovery_never_latches_the_clamp():
+    """While U is clamped the feedback does not see the error grow further into the clamp -- but a reversed
+    error must reach it at once: a shaft that was too slow and then overshoots must get U off the upper
+    limit (holding the onset error would keep U clamped whatever the shaft does)."""
+    cfg = Config()
+    ctl = Controller(cfg)
+    dp = cfg.rig.dp_nominal_pa
+    ctl.reset(100.0, 0.0, dp)
+    for _ in range(50):  # shaft far below w_v: the feedback drives U to its upper limit
+        u = ctl.step(95.0, 0.0, dp)
+    assert u == cfg.controller.limits.u_max and ctl.flags & 1
+    # the shaft speeds up slowly (no torque-observer kick) through w_v and beyond: U leaves the clamp as the
+    # error falls, and is negative by the time the shaft is 2 rad/s too fast
+    k_off = None
+    for k in range(1, 701):
+        w = 95.0 + 0.01 * k
+        u = ctl.step(w, 0.0, dp)
+        if k_off is None and u < cfg.controller.limits.u_max:
+            k_off = k
+    assert k_off is not None and 95.0 + 0.01 * k_off < ctl.w_v + 1.0, (k_off, ctl.w_v)
+    assert w > ctl.w_v + 1.5 and u < 0.0, (w, ctl.w_v, u)
+
+
 def test_sign_convention_vehicle_driving_dyno_absorbs():
     """Vehicle accelerating (T_veh > 0): T_meas > 0, T̂ > 0, the dyno absorbs (U < 0, T_dyno < 0) and w_v rises."""
     from vvdyno_rt import sim

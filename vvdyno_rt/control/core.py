@@ -116,10 +116,15 @@ class Controller:
         e = w_v - w
         flags = 0
         if self.rec_on:
-            if self.flags & (FLAG_SAT_HIGH | FLAG_SAT_LOW):  # clamped last tick: hold the feedback's error
+            sat = self.flags & (FLAG_SAT_HIGH | FLAG_SAT_LOW)
+            if sat:  # clamped last tick: the feedback does not see the error grow further into the clamp
                 if self.rec_hold is None:
                     self.rec_hold = e + self.rec_delta
-                self.rec_delta = self.rec_hold - e
+                hold = self.rec_hold
+                # at the upper clamp a larger e would only push U further up: held there; a smaller (or reversed)
+                # error goes through, so the feedback can always leave the clamp (no latch)
+                e_fb = (e if e < hold else hold) if sat & FLAG_SAT_HIGH else (e if e > hold else hold)
+                self.rec_delta = e_fb - e
             elif self.rec_delta != 0.0:
                 self.rec_hold = None
                 d = self.rec_delta * (1.0 - self.rec_keep)
