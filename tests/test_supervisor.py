@@ -51,6 +51,7 @@ def test_autostart():
         (dict(t_meas=float("nan")), Fault.NONFINITE),
         (dict(bus_ok=False), Fault.BUS),
         (dict(consecutive_overruns=20), Fault.OVERRUN),
+        (dict(stalled_periods=50), Fault.OVERRUN),
         (dict(dyno_fault_bits=4), Fault.DYNO_FAULT),
         (dict(foreign_commands=1), Fault.SECOND_CONTROLLER),
     ],
@@ -134,3 +135,17 @@ def test_stopping_is_final():
     assert sv.state == State.STOPPING and sv.command(0.5) == 0.0
     sv.update(t + DT, **OK, enable=True, reset=True)
     assert sv.state == State.STOPPING
+
+
+def test_a_long_stall_faults_only_while_running():
+    """One stall of max_stall_periods: the drive has been without commands (its own 10 ms timeout put it at
+    U = 0) -- a fault while RUNNING; shorter stalls and stalls before RUNNING are not."""
+    sv, t = running()
+    t += DT
+    assert sv.update(t, **OK, enable=True, stalled_periods=49) == State.RUNNING
+    t += 0.05
+    assert sv.update(t, **OK, enable=True, stalled_periods=50) == State.FAULT
+    ev = [e for e in sv.drain_events() if e[2] == "fault"]
+    assert ev[-1][3] == {"fault": "OVERRUN", "stalled_ms": 50.0}
+    sv2 = Supervisor(SupervisorConfig(), DT)
+    assert sv2.update(0.0, **OK, stalled_periods=500) != State.FAULT

@@ -249,6 +249,8 @@ class SupervisorConfig(_Model):
     torque_limit_nm: PosFloat = 1400.0
     saturation_hold_s: PosFloat = 2.0
     max_consecutive_overruns: Annotated[int, Field(ge=1)] = 20
+    # one loop stall of this many periods while RUNNING (50 ms at 1 kHz; the drive's own timeout is 10 ms): fault
+    max_stall_periods: Annotated[int, Field(ge=1)] = 50
     e2e_error_limit: Annotated[int, Field(ge=1)] = 10  # E2E errors within e2e_window_s -> fault
     e2e_window_s: PosFloat = 0.1
     safe_ramp_per_s: PosFloat | None = None  # None: step to safe U at once

@@ -6,7 +6,7 @@ WAIT_SENSORS  until the torque cell is fresh (and the dyno status, when required
 READY         sensors fresh, dyno held at the safe command; enable (ControlRequest or --autostart) -> RUNNING
 RUNNING       the controller's command goes out; enable dropped -> READY
 FAULT         any fault: stale torque cell, E2E errors above the limit, overspeed, torque out of range,
-              non-finite values, saturation held too long, bus error / interface down, repeated overruns,
+              non-finite values, saturation held too long, bus error / interface down, repeated overruns or one long stall,
               dyno drive fault bits, a second controller sending DynoCommand. The command goes to the safe value (at once, or ramped). Latched:
               only a reset request (rising edge) leaves it, back to WAIT_SENSORS.
 STOPPING      shutdown: safe command, nothing leaves it.
@@ -100,6 +100,7 @@ class Supervisor:
         e2e_errors_total: int = 0,
         bus_ok: bool = True,
         consecutive_overruns: int = 0,
+        stalled_periods: int = 0,
         saturated: bool = False,
         dyno_fault_bits: int = 0,
         foreign_commands: int = 0,
@@ -132,6 +133,10 @@ class Supervisor:
             self.trip(now, Fault.BUS)
         elif consecutive_overruns >= self.cfg.max_consecutive_overruns:
             self.trip(now, Fault.OVERRUN, consecutive=consecutive_overruns)
+        elif st == State.RUNNING and stalled_periods >= self.cfg.max_stall_periods:
+            # one stall this long: the drive ran without commands (its own timeout put it at U = 0) and the
+            # shaft got away from w_v; carrying on would slam the dyno to catch up. Latched, operator reset.
+            self.trip(now, Fault.OVERRUN, stalled_ms=round(stalled_periods * self.dt * 1e3, 3))
         elif self._e2e_bucket > self.cfg.e2e_error_limit:
             self.trip(now, Fault.E2E, errors_total=e2e_errors_total)
         elif st != State.WAIT_SENSORS and not fresh:

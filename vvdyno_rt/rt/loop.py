@@ -188,6 +188,7 @@ class Daemon:
             e2e_errors_total=e2e_total,
             bus_ok=bus_ok and not self._bus_error_this_tick,
             consecutive_overruns=consecutive_overruns,
+            stalled_periods=skipped,
             saturated=bool(ctl.flags & (FLAG_SAT_HIGH | FLAG_SAT_LOW)),
             dyno_fault_bits=ds.fault_bits if ds is not None else 0,
             foreign_commands=rx.dyno_command_seq,  # we never receive our own: any is a second controller
