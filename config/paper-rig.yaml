@@ -35,6 +35,7 @@ controller:
     slow_pole_rad_s: 5.0           # the mechanical pole (0.30 rad/s) moved, not cancelled: no slow tail after a disturbance
     recovery_tau_s: 0.3            # after saturation, hand back the speed error gently ...
     recovery_torque_nm: 1.0        # ... with at most 1 N*m of extra dyno torque (verify response: no overshoot)
+    recovery_max_tau_s: 1.0        # ... unless a large error would then take longer than this time constant
   limits: {u_min: -1.0, u_max: 1.0, safe_u: 0.0}
 loop:
   rate_hz: 1000

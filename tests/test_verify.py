@@ -272,3 +272,25 @@ def test_verify_response_over_the_bus_matches_offline(tmp_path, capsys):
     assert rc == (0 if res["pass"] else 1)
     s = read_samples(db)
     assert len(s["t_s"]) > 5000 and np.all(np.isfinite(s["t_dyno_true_nm"]))
+
+
+def test_a_large_speed_error_after_saturation_is_handed_back_within_recovery_max_tau():
+    """A 1.6 mph/s step (beyond what the swashplate can follow) leaves the shaft ~240 rpm ahead of w_v: with
+    only the 1 N*m limit it would take ~10 s to hand back; recovery_max_tau_s (1 s) bounds that."""
+    def errors(sets):
+        cap = {}
+
+        class Rec:
+            def add(self, label, s, detail, dt):
+                cap["s"] = s
+
+        verify.response(load_config(sets=sets), PlantConfig(), rates=[1.6], recorder=Rec())
+        s = cap["s"]
+        t, e = s["t_s"], np.abs(s["w_rad_s"] - s["w_v_rad_s"])
+        peak = float(np.max(e[(t > 2.0) & (t < 4.0)]))
+        return peak, float(np.max(e[(t > 3.9) & (t < 4.0)])) / peak
+
+    peak, left = errors([])
+    peak_slow, left_slow = errors(["controller.feedback.recovery_max_tau_s=1000"])
+    assert peak > 20.0 and peak == pytest.approx(peak_slow, rel=0.05)  # rad/s: the saturation itself is the same
+    assert left < 0.25 < 0.6 < left_slow, (left, left_slow)

@@ -194,6 +194,9 @@ class FeedbackConfig(_Model):
     # removed at the feedback's own rate with a torque overshoot. 0 / null: off.
     recovery_tau_s: NonNegFloat = 0.3
     recovery_torque_nm: PosFloat | None = 1.0
+    # ... but a large speed error (a full tip-in the swashplate could not follow) is never handed back slower
+    # than this time constant: the torque limit above gives way to |error| J / recovery_max_tau_s
+    recovery_max_tau_s: PosFloat = 1.0
 
     @model_validator(mode="after")
     def _override_needs_youla(self) -> FeedbackConfig:

@@ -69,6 +69,7 @@ class Controller:
         self.rec_on = f.recovery_tau_s > 0.0
         self.rec_keep = math.exp(-dt / f.recovery_tau_s) if self.rec_on else 0.0
         self.rec_step = (f.recovery_torque_nm * dt / cfg.rig.j_shaft_kgm2) if f.recovery_torque_nm else math.inf
+        self.rec_slow = dt / f.recovery_max_tau_s
         self.rec_delta = 0.0
         self.rec_hold: float | None = None
         self.prediction_s = c.feedforward.prediction_s if c.observer.order == 3 else 0.0
@@ -128,7 +129,11 @@ class Controller:
             elif self.rec_delta != 0.0:
                 self.rec_hold = None
                 d = self.rec_delta * (1.0 - self.rec_keep)
+                # at most recovery_torque_nm -- unless that would take longer than recovery_max_tau_s
                 st = self.rec_step
+                big = abs(self.rec_delta) * self.rec_slow
+                if big > st:
+                    st = big
                 d = st if d > st else -st if d < -st else d
                 self.rec_delta = 0.0 if abs(self.rec_delta - d) < 1e-9 else self.rec_delta - d
             if self.rec_delta != 0.0:
