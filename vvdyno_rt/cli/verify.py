@@ -124,7 +124,11 @@ def run(args) -> int:
     if runner is not verify.OFFLINE:
         res["bus"] = f"{runner.interface}:{runner.channel}"
         res["bus_segments"] = runner.segments
-        res["bus_workdir"] = str(runner.work)
+        # the segments' samples are in the verify run database; the per-segment files (configs, the daemon's
+        # run database, the emulator's truth, logs) are kept only when a segment failed (VerifyError above)
+        import shutil
+
+        shutil.rmtree(runner.work, ignore_errors=True)
     res["db"] = db
     rec.finish(res)
     if args.json:
