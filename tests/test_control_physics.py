@@ -296,6 +296,27 @@ def test_saturation_recovery_never_latches_the_clamp():
     assert w > ctl.w_v + 1.5 and u < 0.0, (w, ctl.w_v, u)
 
 
+def test_saturation_recovery_holds_from_each_clamps_own_onset():
+    """A clamp after an earlier one starts its hold from its own error, not the old clamp's: a shaft too slow
+    (upper clamp), back to w_v, then too fast (lower clamp) must see the feedback keep pushing U down."""
+    cfg = Config()
+    ctl = Controller(cfg)
+    dp = cfg.rig.dp_nominal_pa
+    ctl.reset(100.0, 0.0, dp)
+    w = 100.0
+    for _ in range(30):  # too slow: upper clamp
+        ctl.step(w - 5.0, 0.0, dp)
+    assert ctl.flags & 1
+    for _ in range(3000):  # the shaft follows w_v again: the clamp is left, the recovery done
+        ctl.step(ctl.w_v, 0.0, dp)
+    assert not ctl.flags & 3 and ctl.rec_delta == 0.0
+    low = []
+    for _ in range(30):  # too fast: lower clamp; the feedback keeps asking for less U, never more
+        ctl.step(ctl.w_v + 5.0, 0.0, dp)
+        low.append((ctl.flags & 2, ctl.u_fb))
+    assert low[-1][0] and all(ufb < 0.0 for _, ufb in low[1:]), low[:5]
+
+
 def test_sign_convention_vehicle_driving_dyno_absorbs():
     """Vehicle accelerating (T_veh > 0): T_meas > 0, T̂ > 0, the dyno absorbs (U < 0, T_dyno < 0) and w_v rises."""
     from vvdyno_rt import sim

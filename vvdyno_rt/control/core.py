@@ -63,8 +63,9 @@ class Controller:
             u_limits=(c.limits.u_min, c.limits.u_max),
         )
         self.fb = Feedback(self.design, anti_windup=c.feedback.anti_windup)
-        # saturation recovery: while U is clamped the feedback's error is held; the offset rec_delta takes the
-        # speed error that builds up meanwhile and hands it back (decay per tick, at most rec_step per tick)
+        # saturation recovery: while U is clamped the feedback does not see the error grow further into the
+        # clamp; the offset rec_delta takes that growth and, once U is free, hands it back (decay per tick, at
+        # most rec_step per tick unless the error is large: then |rec_delta| dt / recovery_max_tau_s)
         f = c.feedback
         self.rec_on = f.recovery_tau_s > 0.0
         self.rec_keep = math.exp(-dt / f.recovery_tau_s) if self.rec_on else 0.0
@@ -72,6 +73,7 @@ class Controller:
         self.rec_slow = dt / f.recovery_max_tau_s
         self.rec_delta = 0.0
         self.rec_hold: float | None = None
+        self.rec_dir = 0  # which clamp the hold belongs to (FLAG_SAT_HIGH / FLAG_SAT_LOW)
         self.prediction_s = c.feedforward.prediction_s if c.observer.order == 3 else 0.0
         # adaptive feedforward scale, one per quadrant: [0] pumping (U_ff * w < 0), [1] motoring
         self.adapt_gain = c.feedforward.adapt_rate_per_s * dt
@@ -88,7 +90,8 @@ class Controller:
         self.flags = 0
 
     def reset(self, w: float, t_meas_raw: float, dp_pa: float, u_now: float | None = None) -> None:
-        """Bumpless start: w_v = w, observer at (w, T_meas), feedforward filter at its steady state."""
+        """Bumpless start: w_v = w, observer at (w, T_meas); the inversion starts from the swashplate at u_now (the
+        safe command unless given), the Tustin filter at its steady state."""
         t_meas = self.t_sign * t_meas_raw - self.t_offset
         self.observer.reset(w, t_meas)
         self.vehicle.reset(w)
@@ -99,7 +102,6 @@ class Controller:
         self.rec_hold = None
         self.theta = [1.0, 1.0]
         self.t_veh_hat, self.w_v = t_meas, w
-        self.u = self.safe_u if u_now is None else u_now
         self.flags = 0
 
     def step(self, w: float, t_meas_raw: float, dp_pa: float) -> float:
@@ -119,15 +121,17 @@ class Controller:
         if self.rec_on:
             sat = self.flags & (FLAG_SAT_HIGH | FLAG_SAT_LOW)
             if sat:  # clamped last tick: the feedback does not see the error grow further into the clamp
-                if self.rec_hold is None:
+                if self.rec_hold is None or sat != self.rec_dir:  # a new clamp (or the other one): hold from here
                     self.rec_hold = e + self.rec_delta
+                    self.rec_dir = sat
                 hold = self.rec_hold
                 # at the upper clamp a larger e would only push U further up: held there; a smaller (or reversed)
                 # error goes through, so the feedback can always leave the clamp (no latch)
                 e_fb = (e if e < hold else hold) if sat & FLAG_SAT_HIGH else (e if e > hold else hold)
                 self.rec_delta = e_fb - e
-            elif self.rec_delta != 0.0:
-                self.rec_hold = None
+            else:
+                self.rec_hold = None  # the next clamp holds from its own onset
+            if not sat and self.rec_delta != 0.0:
                 d = self.rec_delta * (1.0 - self.rec_keep)
                 # at most recovery_torque_nm -- unless that would take longer than recovery_max_tau_s
                 st = self.rec_step
@@ -135,7 +139,7 @@ class Controller:
                 if big > st:
                     st = big
                 d = st if d > st else -st if d < -st else d
-                self.rec_delta = 0.0 if abs(self.rec_delta - d) < 1e-9 else self.rec_delta - d
+                self.rec_delta = 0.0 if abs(self.rec_delta - d) < 1e-4 else self.rec_delta - d  # rad/s: done
             if self.rec_delta != 0.0:
                 flags = FLAG_RECOVERING
                 e += self.rec_delta
