@@ -4,8 +4,8 @@ C(s) = g [1 + ki / s + kf / (s + c)], each term by Tustin with the design's pre-
 (s -> kt (z - 1) / (z + 1)), so the sum equals the Tustin image of C exactly.
   series: u_fb = C (w_v - w)
   paper:  r = C (w_v - w), u_fb = Kp (r - w); started bumpless with r = w.
-Anti-windup: conditional integration -- while U is saturated, the integrator does not move further
-into the saturation.
+Anti-windup: clamping -- while U is clamped (either limit) the integrator holds. (Integrating "out of" the
+clamp let it wind up the other way whenever the feedforward held U at a limit: a property test found it.)
 """
 
 from __future__ import annotations
@@ -58,6 +58,6 @@ class Feedback:
         return out
 
     def saturated(self, direction: float) -> None:
-        """Called when U was clamped: direction > 0 at the upper limit, < 0 at the lower one."""
-        if self.anti_windup and direction * self.e > 0.0:
+        """Called when U was clamped (direction > 0 at the upper limit, < 0 at the lower one): the integrator holds."""
+        if self.anti_windup:
             self.xi = self.xi_prev
