@@ -257,8 +257,12 @@ def test_verify_response_over_the_bus_matches_offline(tmp_path, capsys):
     machine: 39 / 29 ms as offline; under CI load a hub hiccup during the step reached 79 ms, so the bound is
     2x offline + 30 ms and the verdict is not asserted (exit code and verdict must agree)."""
     db = tmp_path / "resp.sqlite"
-    rc = main(["verify", "response", "--interface", "remote", "--rates", "0.5", "--db", str(db), "--json"])
-    out = capsys.readouterr().out.strip().splitlines()
+    # (a 50-100 ms stall of this VM would fault the segment -- OVERRUN -- and fail the procedure: see twoproc.py)
+    rc = main(["verify", "response", "--interface", "remote", "--rates", "0.5", "--db", str(db), "--json",
+               "--set", "supervisor.max_stall_periods=200"])
+    cap = capsys.readouterr()
+    out = cap.out.strip().splitlines()
+    assert out, (rc, cap.err[-2000:])
     res = json.loads(out[-1])
     assert res["runner"] == "bus" and res["bus"].startswith("remote:")
     seg = res["bus_segments"][0]

@@ -27,6 +27,12 @@ LOW_RATE_TUNING = ["controller.feedback.omega_n_rad_s=40", "controller.feedforwa
                    "controller.observer.pole_rad_s=100"]
 
 
+# This VM now and then stalls a process for 50-100 ms (steal time): on the hub, where no test is about a
+# stall, the one-stall OVERRUN fault (50 periods by default) is set to 200 periods so such a stall does not
+# fault a test about something else (tests/test_rt_loop.py and test_supervisor.py test the fault itself)
+HUB_STALL = ["supervisor.max_stall_periods=200"]
+
+
 @dataclass
 class Rig:
     interface: str
@@ -44,6 +50,8 @@ class Rig:
         s = [f"loop.rate_hz={self.rate_hz}", f"supervisor.stale_ms={self.stale_ms}"]
         if self.rate_hz < 500:
             s += LOW_RATE_TUNING
+        if self.interface == "remote":
+            s += HUB_STALL
         return s + self.extra
 
     def sets(self) -> list[str]:
