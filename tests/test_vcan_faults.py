@@ -89,7 +89,10 @@ def reset_to_running(probe: Probe, timeout: float) -> None:
 
 def test_interop_and_faults_on_vcan(rig, tmp_path, capsys):
     ch = rig.channel
-    slow = 20.0 if IN_GUEST else 1.0  # timeouts scale with the guest's speed
+    slow = 20.0 if IN_GUEST else 1.0  # sleeps scale with the guest's speed
+    # waits for an event are bounded well inside the guest's 720 s budget (each takes < 1 s there, process
+    # starts ~30 s): a step that never happens fails here with its message instead of the guest timing out
+    ev = 60.0 if IN_GUEST else 10.0
     dump = tmp_path / "candump.log"
     dumper = subprocess.Popen([need("candump"), "-L", ch], stdout=open(dump, "w"), stderr=subprocess.DEVNULL)  # noqa: SIM115
     probe = Probe(rig)
@@ -100,8 +103,8 @@ def test_interop_and_faults_on_vcan(rig, tmp_path, capsys):
                      log=tmp_path / "emulator.log")
         dmn = vvdyno("run", *rig.sets(), *rig.bus_args(), "--db", str(tmp_path / "run.sqlite"), "--json",
                      log=tmp_path / "daemon.log")
-        assert probe.wait_state(int(State.READY), 60 * slow) or probe.controller_state() is not None
-        reset_to_running(probe, 30 * slow)  # enable via ControlRequest (no --autostart here)
+        assert probe.wait_state(int(State.READY), 5 * ev) or probe.controller_state() is not None
+        reset_to_running(probe, ev)  # enable via ControlRequest (no --autostart here)
         time.sleep(1.0 * slow)
         cod = Codec(CanConfig(interface="socketcan", channel=ch))
 
@@ -118,7 +121,7 @@ def test_interop_and_faults_on_vcan(rig, tmp_path, capsys):
         # burst is not enough: in a slow guest its frames spread over more time than the E2E window.
         t_second = time.monotonic()
         times["second_sender_to_safe_s"] = None
-        end = t_second + 10 * slow
+        end = t_second + ev
         while time.monotonic() < end and times["second_sender_to_safe_s"] is None:
             for _ in range(3):
                 probe.send(cod.encode_torque_cell(30.0, 10.0))
@@ -127,49 +130,49 @@ def test_interop_and_faults_on_vcan(rig, tmp_path, capsys):
         if times["second_sender_to_safe_s"] is None:
             times["second_sender_to_safe_s"] = safe_after(probe, t_second, 1.0 * slow)
         if probe.controller_state() == FAULT:
-            reset_to_running(probe, 30 * slow)
+            reset_to_running(probe, ev)
         time.sleep(0.5 * slow)
 
         # 3. the torque cell goes silent: safe command within 5 periods of the staleness limit
         t_mute = time.monotonic()
         emu.send_signal(signal.SIGUSR1)
-        assert probe.wait_state(FAULT, 10 * slow)
-        times["sensor_stop_to_safe_s"] = safe_after(probe, t_mute, 10 * slow)
+        assert probe.wait_state(FAULT, ev), "the silent torque cell did not fault the daemon"
+        times["sensor_stop_to_safe_s"] = safe_after(probe, t_mute, ev)
         # ... and, with the cell silent, cansend one valid frame several times: a repeated counter
         for _ in range(4):
             cansend(ch, good)
         time.sleep(0.3 * slow)
         emu.send_signal(signal.SIGUSR1)
         time.sleep(0.3 * slow)
-        reset_to_running(probe, 30 * slow)
+        reset_to_running(probe, ev)
 
         # 4. the interface goes down and comes back: fault, no crash, recovery after reset
         t_down = time.monotonic()
         subprocess.run(["ip", "link", "set", ch, "down"], check=True)
         time.sleep(0.3 * slow)
         subprocess.run(["ip", "link", "set", ch, "up"], check=True)
-        assert probe.wait_state(FAULT, 10 * slow), "link down did not fault the daemon"
+        assert probe.wait_state(FAULT, ev), "link down did not fault the daemon"
         # no frame leaves while the link is down (the drive's own 10 ms timeout stops the dyno): the
         # reaction is read from the daemon's fault event below, on the shared monotonic clock
         t_down_mono = t_down
         assert dmn.poll() is None and emu.poll() is None, "a process died on link down"
-        reset_to_running(probe, 30 * slow)
+        reset_to_running(probe, ev)
 
         # 5. a flood of unknown IDs at 10x the nominal TorqueCell rate for 2 s: counted, loop on time
         gap_ms = max(0.1, 1000.0 / rig.rate_hz / 10.0)
         n_flood = int(2.0 * rig.rate_hz * 10)
         subprocess.run([need("cangen"), ch, "-g", f"{gap_ms:g}", "-I", "7A5", "-L", "8", "-n", str(n_flood)],
-                       check=True, timeout=120 * slow)
+                       check=True, timeout=5 * ev)
         time.sleep(0.5 * slow)
         assert_running(probe, "after the flood of unknown IDs")
 
         # 6. SIGTERM: the last DynoCommand is safe
-        rc, summary = finish(dmn, signal.SIGTERM, timeout=60 * slow)
+        rc, summary = finish(dmn, signal.SIGTERM, timeout=2 * ev)
         time.sleep(0.3 * slow)
         assert rc == 0
         last = probe.decoded("DynoCommand")[-1][1]
         assert last["DC_U"] == 0.0 and last["DC_Enable"] == 0
-        finish(emu, signal.SIGTERM, timeout=60 * slow)
+        finish(emu, signal.SIGTERM, timeout=2 * ev)
     finally:
         probe.close()
         dumper.send_signal(signal.SIGINT)
