@@ -3,6 +3,7 @@ stderr to a log file, stdout captured (their --json summary), and a SIGTERM-then
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -31,7 +32,5 @@ def stop(proc: subprocess.Popen, timeout: float = 10.0) -> tuple[int, str]:
 
 
 def last_json_line(text: str) -> dict:
-    import json
-
     lines = [ln for ln in text.strip().splitlines() if ln.startswith("{")]
     return json.loads(lines[-1]) if lines else {}

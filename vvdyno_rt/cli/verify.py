@@ -17,6 +17,7 @@ run database (meta mode verify-<kind>, verify_json = the full result)."""
 from __future__ import annotations
 
 import math
+import shutil
 import sys
 
 from .. import sim, verify
@@ -126,8 +127,6 @@ def run(args) -> int:
         res["bus_segments"] = runner.segments
         # the segments' samples are in the verify run database; the per-segment files (configs, the daemon's
         # run database, the emulator's truth, logs) are kept only when a segment failed (VerifyError above)
-        import shutil
-
         shutil.rmtree(runner.work, ignore_errors=True)
     res["db"] = db
     rec.finish(res)
