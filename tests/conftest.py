@@ -21,6 +21,9 @@ from harness.vcan_guest import VcanGuestPlugin  # noqa: E402
 def pytest_configure(config: pytest.Config) -> None:
     if not config.pluginmanager.has_plugin("vvdyno-vcan-guest"):
         config.pluginmanager.register(VcanGuestPlugin(config), "vvdyno-vcan-guest")
+    if not config.pluginmanager.has_plugin("vvdyno-systemd-guest"):
+        # tests marked systemd: the shipped units under systemd 252 booted as PID 1 in a QEMU guest
+        config.pluginmanager.register(VcanGuestPlugin(config, kind="systemd"), "vvdyno-systemd-guest")
 
 
 @pytest.fixture

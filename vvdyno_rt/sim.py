@@ -32,9 +32,10 @@ class SimResult:
     db: str | None
 
 
-def default_db_path(kind: str = "sim") -> Path:
+def default_db_path(kind: str = "sim", directory: str | Path = "runs") -> Path:
+    """A new run database's path: <directory>/<kind>-<UTC stamp to the µs>.sqlite (one per start)."""
     stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%dT%H%M%S.%fZ")
-    return Path("runs") / f"{kind}-{stamp}.sqlite"
+    return Path(directory) / f"{kind}-{stamp}.sqlite"
 
 
 def run(

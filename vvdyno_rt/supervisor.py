@@ -81,7 +81,7 @@ class Supervisor:
         if self.state != State.FAULT:
             self.fault = fault
             self.fault_detail = detail
-            self.events.append((now, "error", "fault", {"fault": fault.name, **detail}))
+            self.events.append((now, "error", "fault", {"fault": fault.name, "code": int(fault), **detail}))
             self._to(now, State.FAULT, "error", fault=fault.name)
         elif fault != self.fault:
             self.events.append((now, "warning", "fault_also", {"fault": fault.name, **detail}))

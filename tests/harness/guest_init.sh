@@ -13,8 +13,13 @@
 #   4. bring up lo and create vcan0
 #   5. switch_root into the host root and run $vvdyno_job/stage2.sh (written per run by the harness)
 #      with the host's /bin/sh; stage2 runs the tests and powers off.
+#   systemd mode (vvdyno_mode=systemd): the host root over 9p is the read-only lower layer of an overlayfs
+#      with a tmpfs upper (the guest may install units and write /etc, /var, /opt without touching the
+#      host), the run's job dir is bind-mounted through so results reach the host, the runner units in
+#      $vvdyno_job/units/ are copied into /etc/systemd/system, and systemd 252 boots as PID 1 into
+#      vvdyno-guest.target, whose one service runs stage2.sh (vcan0 is left to the units under test).
 # Kernel command line: vvdyno_job=<host dir of this run>  vvdyno_9pcache=<none|loose|mmap>
-#                      vvdyno_tmp=<tmpfs|host>
+#                      vvdyno_tmp=<tmpfs|host>  vvdyno_mode=<plain|systemd>
 
 export PATH=/bin
 /bin/busybox --install -s /bin
@@ -31,12 +36,13 @@ mount -t proc proc /proc
 mount -t sysfs sysfs /sys
 mount -t devtmpfs devtmpfs /dev
 
-job=""; p9cache=none; tmpmode=tmpfs
+job=""; p9cache=none; tmpmode=tmpfs; mode=plain
 for arg in $(cat /proc/cmdline); do
     case "$arg" in
         vvdyno_job=*) job="${arg#vvdyno_job=}" ;;
         vvdyno_9pcache=*) p9cache="${arg#vvdyno_9pcache=}" ;;
         vvdyno_tmp=*) tmpmode="${arg#vvdyno_tmp=}" ;;
+        vvdyno_mode=*) mode="${arg#vvdyno_mode=}" ;;
     esac
 done
 [ -n "$job" ] || die "no vvdyno_job= on the kernel command line"
@@ -44,6 +50,27 @@ done
 for m in $(cat /modules.list); do
     insmod "/lib/modules/$m" || die "insmod $m failed"
 done
+
+if [ "$mode" = systemd ]; then
+    mkdir -p /lower /rw
+    mount -t 9p -o "trans=virtio,version=9p2000.L,msize=512000,cache=$p9cache" host0 /lower \
+        || die "9p mount of the host root failed"
+    mount -t tmpfs -o mode=0755,size=50% tmpfs /rw || die "tmpfs for the overlay's upper layer"
+    mkdir -p /rw/upper /rw/work
+    mount -t overlay overlay -o "lowerdir=/lower,upperdir=/rw/upper,workdir=/rw/work" /mnt \
+        || die "overlayfs over the host root failed"
+    [ -f "/lower$job/stage2.sh" ] || die "no $job/stage2.sh on the host root"
+    mount --bind "/lower$job" "/mnt$job" || die "bind mount of the job dir"
+    mount -t tmpfs -o mode=0755 tmpfs /mnt/run || die "tmpfs on /run"
+    mkdir -p /mnt/etc/systemd/system
+    for u in "/mnt$job"/units/*; do cp "$u" /mnt/etc/systemd/system/ || die "cp $u"; done
+    mount --move /proc /mnt/proc || die "move /proc"
+    mount --move /sys /mnt/sys || die "move /sys"
+    mount --move /dev /mnt/dev || die "move /dev"
+    ip link set lo up || die "lo up"
+    say "init done (systemd), uptime $(cut -d' ' -f1 /mnt/proc/uptime) s"
+    exec switch_root /mnt /lib/systemd/systemd --unit=vvdyno-guest.target
+fi
 
 mount -t 9p -o "trans=virtio,version=9p2000.L,msize=512000,cache=$p9cache" host0 /mnt \
     || die "9p mount of the host root failed"

@@ -63,7 +63,9 @@ GUEST_INIT = HERE / "guest_init.sh"
 INITRAMFS_FORMAT = 3  # bump when the initramfs layout changes
 
 MARK = "vcan"
+SYSTEMD_MARK = "systemd"  # tests of the shipped units under systemd 252 booted as PID 1 in the guest
 ENV_IN_GUEST = "VVDYNO_IN_GUEST"
+ENV_KIND = "VVDYNO_GUEST_KIND"  # inside a guest: "vcan" (busybox init, vcan0 up) or "systemd" (systemd PID 1)
 ENV_RESULT = "VVDYNO_GUEST_RESULT"
 ENV_NODEIDS = "VVDYNO_GUEST_NODEIDS"
 DEFAULT_CACHE = "/var/cache/vvdyno-rt/guest"
@@ -71,7 +73,7 @@ INSTALL_HINT = "run tests/harness/install-guest-deps.sh (as root)"
 
 # Load order is computed from each module's .modinfo "depends="; these are the roots.
 REQUIRED_MODULES = ["virtio_pci", "9pnet_virtio", "9p", "can", "can_raw", "vcan"]
-OPTIONAL_MODULES = ["can_bcm", "can_gw", "can_isotp", "vxcan", "virtio_rng"]
+OPTIONAL_MODULES = ["can_bcm", "can_gw", "can_isotp", "vxcan", "virtio_rng", "overlay"]  # overlay: systemd mode
 
 MARK_INIT_DONE = "vvdyno-guest: init done"
 MARK_STAGE2 = "vvdyno-guest: stage2 start"
@@ -80,7 +82,7 @@ MARK_DONE = "vvdyno-guest: command done rc="
 PASS_ENV = ["PATH", "HOME", "USER", "LOGNAME", "LANG", "LC_ALL", "LC_CTYPE", "TZ", "PYTHONPATH",
             "PYTHONHASHSEED", "PYTHONWARNINGS", "PYTHONDONTWRITEBYTECODE", "PYTHONPYCACHEPREFIX",
             "VIRTUAL_ENV", "PYENV_ROOT", "PYENV_VERSION", "CI"]
-HARNESS_ENV = {"VVDYNO_VCAN_MODE", ENV_IN_GUEST, ENV_RESULT, ENV_NODEIDS}
+HARNESS_ENV = {"VVDYNO_VCAN_MODE", "VVDYNO_SYSTEMD_MODE", ENV_IN_GUEST, ENV_RESULT, ENV_NODEIDS, ENV_KIND}
 
 
 def _env_int(name: str, default: int) -> int:
@@ -92,6 +94,15 @@ def _env_int(name: str, default: int) -> int:
 
 def in_guest() -> bool:
     return os.environ.get(ENV_IN_GUEST) == "1"
+
+
+def guest_kind() -> str | None:
+    return (os.environ.get(ENV_KIND) or "vcan") if in_guest() else None
+
+
+def systemd_is_pid1() -> bool:
+    """Is this machine booted with systemd as PID 1 (sd_booted(): /run/systemd/system exists)?"""
+    return os.path.isdir("/run/systemd/system")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -273,6 +284,32 @@ def resolve(create: bool = True) -> tuple[Decision, NativeProbe, GuestProbe | No
         native = NativeProbe(False, "not probed")
     guest = None if (native.ok and forced.lower() == "auto") else probe_guest()
     return decide(native, guest, forced), native, guest
+
+
+def resolve_systemd() -> Decision:
+    """Where the ``systemd`` tests run: in the systemd guest (default), natively only when asked
+    (VVDYNO_SYSTEMD_MODE=native on a machine booted with systemd: the tests install and start the units
+    on THIS machine), else skipped with the reason."""
+    forced = (os.environ.get("VVDYNO_SYSTEMD_MODE") or "auto").strip().lower()
+    if in_guest():
+        return Decision("native", "inside the systemd QEMU guest")
+    if forced == "skip":
+        return Decision("skip", "systemd tests disabled by VVDYNO_SYSTEMD_MODE=skip")
+    if forced == "native":
+        if systemd_is_pid1():
+            return Decision("native", "VVDYNO_SYSTEMD_MODE=native: the units are installed on this machine")
+        return Decision("skip", "VVDYNO_SYSTEMD_MODE=native but this machine was not booted with systemd")
+    if forced not in ("auto", "guest"):
+        return Decision("skip", f"bad VVDYNO_SYSTEMD_MODE={forced!r} (auto|guest|native|skip)")
+    g = probe_guest()
+    missing = list(g.missing)
+    if not os.path.exists("/lib/systemd/systemd"):
+        missing.append("no /lib/systemd/systemd (apt-get install systemd)")
+    if g.kernel is not None and not any((g.kernel.moddir / "kernel" / "fs" / "overlayfs").glob("overlay.ko*")):
+        missing.append(f"kernel {g.kernel.version} has no overlay module")
+    if missing:
+        return Decision("skip", "no systemd guest: " + "; ".join(missing) + f"; {INSTALL_HINT}")
+    return Decision("guest", f"systemd 252 as PID 1 in a QEMU guest with Debian kernel {g.kernel.version}")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -493,15 +530,17 @@ def _guest_env(extra: dict[str, str]) -> dict[str, str]:
     return env
 
 
-def _stage2_script(run: GuestRun, cwd: str, env: dict[str, str]) -> str:
+def _stage2_script(run: GuestRun, cwd: str, env: dict[str, str], kind: str = "vcan") -> str:
     q = shlex.quote
+    vcan = ["if [ ! -e /sys/class/net/vcan0 ]; then ip link add dev vcan0 type vcan; fi",
+            "ip link set up vcan0"] if kind == "vcan" else []  # systemd: the units under test bring it up
     lines = [
         "#!/bin/sh",
         "# written by tests/harness/vcan_guest.py; run by the guest as PID 1 after switch_root",
+        "# (systemd mode: by vvdyno-guest-run.service under systemd as PID 1)",
         f'echo "{MARK_STAGE2}, uptime $(cut -d" " -f1 /proc/uptime) s"',
         *(f"export {k}={q(v)}" for k, v in sorted(env.items())),
-        "if [ ! -e /sys/class/net/vcan0 ]; then ip link add dev vcan0 type vcan; fi",
-        "ip link set up vcan0",
+        *vcan,
         "ip -brief link 2>/dev/null || ip link",
         f"cd {q(cwd)} || echo 'vvdyno-guest: cannot cd to {cwd}'",
         # the guest also bounds itself (rc 124), so a qemu orphaned by a killed host still powers off
@@ -516,6 +555,20 @@ def _stage2_script(run: GuestRun, cwd: str, env: dict[str, str]) -> str:
         "",
     ]
     return "\n".join(lines)
+
+
+def _systemd_units(job: Path) -> dict[str, str]:
+    """The runner units of the systemd guest: a target with nothing but basic.target and one service
+    that runs stage2.sh (the tests), its output on the console the host reads."""
+    return {
+        "vvdyno-guest.target": "\n".join([
+            "[Unit]", "Description=vvdyno-rt test harness guest", "Requires=basic.target",
+            "After=basic.target", "Wants=vvdyno-guest-run.service", "AllowIsolate=yes", ""]),
+        "vvdyno-guest-run.service": "\n".join([
+            "[Unit]", "Description=vvdyno-rt test harness: the test run", "After=basic.target systemd-journald.service",
+            "[Service]", "Type=oneshot", f"ExecStart=/bin/sh {job}/stage2.sh", "StandardOutput=journal+console",
+            "StandardError=journal+console", "TimeoutStartSec=infinity", ""]),
+    }
 
 
 def _die_with_parent() -> None:
@@ -554,10 +607,11 @@ def _prune_jobs(jobs: Path, keep: int = 8, min_age_s: float = 3600) -> None:
 def start_guest(argv: list[str], cwd: str, extra_env: dict[str, str] | None = None,
                 tee: Callable[[str], None] | None = None, log: Callable[[str], None] = lambda s: None,
                 timeout: float | None = None, boot_timeout: float | None = None,
-                nodeids: list[str] | None = None) -> GuestRun:
+                nodeids: list[str] | None = None, kind: str = "vcan") -> GuestRun:
     """Boot the guest in the background and run ``argv`` (cwd ``cwd``) inside it. Returns at once;
     use ``GuestRun.wait()``. With ``nodeids``, the guest's pytest keeps only those items (the guest
-    plugin filters on VVDYNO_GUEST_NODEIDS). Raises RuntimeError when prerequisites are missing."""
+    plugin filters on VVDYNO_GUEST_NODEIDS). kind "vcan": busybox init, vcan0 up; "systemd": systemd
+    as PID 1 on an overlay of the host root. Raises RuntimeError when prerequisites are missing."""
     probe = probe_guest()
     if probe.missing:
         raise RuntimeError("cannot boot the vcan guest: " + "; ".join(probe.missing) + f"; {INSTALL_HINT}")
@@ -579,17 +633,23 @@ def start_guest(argv: list[str], cwd: str, extra_env: dict[str, str] | None = No
     run.guest_timeout = timeout + 60  # backstop only (orphaned qemu); the host kills qemu at `timeout`
     p9cache = os.environ.get("VVDYNO_GUEST_9P_CACHE", "loose")
     tmpmode = "host" if host_tmp_needed(cwd, job, run.argv[0]) else "tmpfs"
-    extra = {ENV_RESULT: str(run.result_path), **(extra_env or {})}
+    extra = {ENV_RESULT: str(run.result_path), ENV_KIND: kind, **(extra_env or {})}
     if nodeids is not None:
         (job / "nodeids.txt").write_text("".join(n + "\n" for n in nodeids))
         extra[ENV_NODEIDS] = str(job / "nodeids.txt")
     env = _guest_env(extra)
-    if tmpmode == "host":
+    if tmpmode == "host" and kind != "systemd":  # systemd: /tmp is on the overlay (writes stay in the guest)
         env["TMPDIR"] = "/run/tmp"  # guest-private tmpfs; /tmp is the host's (see guest_init.sh)
-    (job / "stage2.sh").write_text(_stage2_script(run, cwd, env))
+    (job / "stage2.sh").write_text(_stage2_script(run, cwd, env, kind))
+    if kind == "systemd":
+        (job / "units").mkdir()
+        for name, text in _systemd_units(job).items():
+            (job / "units" / name).write_text(text)
     secmodel = "passthrough" if os.geteuid() == 0 else "none"
     cmdline = (f"console=ttyS0 panic=-1 quiet mitigations=off vvdyno_job={job} vvdyno_9pcache={p9cache} "
-               f"vvdyno_tmp={tmpmode} {os.environ.get('VVDYNO_GUEST_KERNEL_ARGS', '')}").strip()
+               f"vvdyno_tmp={tmpmode} vvdyno_mode={'systemd' if kind == 'systemd' else 'plain'} "
+               + ("systemd.show_status=0 " if kind == "systemd" else "")
+               + os.environ.get('VVDYNO_GUEST_KERNEL_ARGS', '')).strip()
     run.qemu_argv = [
         probe.qemu, "-accel", "tcg", "-cpu", os.environ.get("VVDYNO_GUEST_CPU", "max"),
         "-smp", str(run.smp), "-m", str(run.mem),
@@ -679,13 +739,11 @@ class ResultTail:
 # The pytest plugin
 # ----------------------------------------------------------------------------------------------
 
-def _is_vcan(item) -> bool:
-    return item.get_closest_marker(MARK) is not None
-
-
-def _for_guest(item) -> bool:
-    """vcan items that need the guest (an unconditional @skip is skipped on the host, no boot)."""
-    return _is_vcan(item) and item.get_closest_marker("skip") is None
+def item_kind(item) -> str | None:
+    """Which guest an item needs: "systemd" (marked systemd), "vcan" (marked vcan), or None (host)."""
+    if item.get_closest_marker(SYSTEMD_MARK) is not None:
+        return "systemd"
+    return "vcan" if item.get_closest_marker(MARK) is not None else None
 
 
 def _forwarded_args(cfg) -> list[str]:
@@ -711,12 +769,15 @@ def _forwarded_args(cfg) -> list[str]:
 
 
 class VcanGuestPlugin:
-    """Registered by tests/conftest.py. On the host: decides the mode lazily and, in guest mode, runs
-    the vcan items in the QEMU guest and reports their outcomes. In the guest: writes reports."""
+    """Registered by tests/conftest.py, once per guest kind ("vcan", "systemd"). On the host: decides the
+    mode lazily and, in guest mode, runs that kind's items in a QEMU guest and reports their outcomes.
+    In a guest of its kind: writes reports. In a guest of the other kind: does nothing."""
 
-    def __init__(self, config):
+    def __init__(self, config, kind: str = "vcan"):
         self.config = config
-        self.in_guest = in_guest()
+        self.kind = kind
+        self.passive = in_guest() and guest_kind() != kind
+        self.in_guest = in_guest() and not self.passive
         self.decision: Decision | None = None
         self.run: GuestRun | None = None
         self.tail: ResultTail | None = None
@@ -729,9 +790,19 @@ class VcanGuestPlugin:
         self._out = None
 
     # -- shared ---------------------------------------------------------------------------------
+    def _mine(self, item) -> bool:
+        return item_kind(item) == self.kind
+
+    def _for_guest(self, item) -> bool:
+        """Items of this kind that need the guest (an unconditional @skip is skipped on the host, no boot)."""
+        return self._mine(item) and item.get_closest_marker("skip") is None
+
     def mode(self) -> Decision:
         if self.decision is None:
-            self.decision, _, _ = resolve(create=True)
+            if self.kind == "systemd":
+                self.decision = resolve_systemd()
+            else:
+                self.decision, _, _ = resolve(create=True)
         return self.decision
 
     def _say(self, msg: str) -> None:
@@ -789,11 +860,13 @@ class VcanGuestPlugin:
 
     # -- on the host --------------------------------------------------------------------------------
     def pytest_runtest_setup(self, item):
-        if not _is_vcan(item):
+        if self.passive or not self._mine(item):
             return
         if self.in_guest:
-            if _iface_up("vcan0") is not True:
+            if self.kind == "vcan" and _iface_up("vcan0") is not True:
                 pytest.fail("inside the QEMU guest but vcan0 is not up (see the guest console log)")
+            if self.kind == "systemd" and not systemd_is_pid1():
+                pytest.fail("inside the systemd guest but systemd is not PID 1 (see the guest console log)")
             return
         d = self.mode()
         if d.mode == "skip":
@@ -802,7 +875,7 @@ class VcanGuestPlugin:
 
     @pytest.hookimpl(tryfirst=True)
     def pytest_runtest_protocol(self, item, nextitem):
-        if self.in_guest or not _for_guest(item) or self.mode().mode != "guest":
+        if self.in_guest or self.passive or not self._for_guest(item) or self.mode().mode != "guest":
             return None
         self.n_vcan += 1
         if self.run is None:
@@ -821,14 +894,14 @@ class VcanGuestPlugin:
         st = getattr(item.session, "_setupstate", None)
         if st is not None:
             st.teardown_exact(nextitem)
-        if nextitem is None or not _for_guest(nextitem):
+        if nextitem is None or not self._for_guest(nextitem):
             # never run host tests while qemu eats both CPUs: wait for the guest to finish
             self._finish_run()
         return True
 
     def _start(self, session) -> None:
         cfg = self.config
-        items = [i for i in session.items if _for_guest(i)]
+        items = [i for i in session.items if self._for_guest(i)]
         paths = list(dict.fromkeys(str(i.path) for i in items))
         verbose = max(1, int(getattr(cfg.option, "verbose", 0) or 0))
         argv = [sys.executable, "-m", "pytest", *paths, "-p", "no:cacheprovider", "--color=no",
@@ -845,19 +918,19 @@ class VcanGuestPlugin:
             for p in plugins:
                 argv += ["-p", p.__name__]
         t0 = time.monotonic()
-        self._say(f"\nvcan: {self.mode().reason}; booting it for {len(items)} test(s) ...")
+        self._say(f"\n{self.kind}: {self.mode().reason}; booting it for {len(items)} test(s) ...")
         try:
             run = start_guest(argv, cwd=str(cfg.rootpath), log=self._say, nodeids=[i.nodeid for i in items],
-                              extra_env=extra_env)
-        except Exception as e:  # noqa: BLE001 - reported on every vcan item
+                              extra_env=extra_env, kind=self.kind)
+        except Exception as e:  # noqa: BLE001 - reported on every item of this kind
             run = GuestRun(job=Path("."), console_log=Path("(none)"), result_path=Path("/nonexistent"), argv=argv)
-            run.error = f"could not start the vcan guest: {e}"
+            run.error = f"could not start the {self.kind} guest: {e}"
             run._finished.set()
             self.run = run
             return
         self.run = run
         self.tail = ResultTail(run.result_path)
-        self._say(f"vcan: guest console log: {run.console_log} (initramfs ready in {time.monotonic() - t0:.1f} s)")
+        self._say(f"{self.kind}: guest console log: {run.console_log} (initramfs ready in {time.monotonic() - t0:.1f} s)")
 
     def _drain(self) -> None:
         if self.tail is None:
@@ -896,7 +969,7 @@ class VcanGuestPlugin:
             data["longrepr"] = tuple(data["longrepr"])  # skip reasons: (path, lineno, reason)
         rep = self.config.hook.pytest_report_from_serializable(config=self.config, data=data)
         if rep.failed and self.run is not None:
-            rep.sections.append(("vcan guest", f"ran in the QEMU guest; console log: {self.run.console_log}"))
+            rep.sections.append((f"{self.kind} guest", f"ran in the QEMU guest; console log: {self.run.console_log}"))
         return rep
 
     def _synthetic(self, item):
@@ -920,7 +993,7 @@ class VcanGuestPlugin:
         else:
             why += f" (guest exit status {run.rc})"
         errs = "".join(f"\n{r['text']}" for r in self.guest_meta.get("collecterror", []))
-        msg = f"vcan guest: {why}\nconsole log: {run.console_log}{errs}"
+        msg = f"{self.kind} guest: {why}\nconsole log: {run.console_log}{errs}"
         if not self.reports:  # nothing ran at all: show how the guest ended
             try:
                 tail = run.console_log.read_text(errors="replace").splitlines()[-25:]
@@ -935,21 +1008,23 @@ class VcanGuestPlugin:
                 TestReport(item.nodeid, item.location, kw, "passed", None, "teardown", start=now, stop=now)]
 
     def pytest_terminal_summary(self, terminalreporter):
-        if self.in_guest:
+        if self.in_guest or self.passive:
             return
         run = self.run
         if run is None:
             if self.n_native:
-                terminalreporter.write_line(f"vcan: {self.n_native} test(s) ran natively ({self.mode().reason})")
+                terminalreporter.write_line(f"{self.kind}: {self.n_native} test(s) ran natively ({self.mode().reason})")
+            elif self.decision is not None and self.decision.mode == "skip":
+                terminalreporter.write_line(f"{self.kind}: tests skipped: {self.decision.reason}")
             return
         boot = f"booted in {run.boot_s:.1f} s" if run.boot_s is not None else "did not boot"
         ran = f"{self.n_vcan} tests in {run.run_s:.1f} s" if run.run_s is not None else f"{self.n_vcan} tests"
-        line = (f"vcan guest: {boot}, {ran} (qemu tcg, smp {run.smp}, {run.mem} MiB, kernel {run.kernel}); "
+        line = (f"{self.kind} guest: {boot}, {ran} (qemu tcg, smp {run.smp}, {run.mem} MiB, kernel {run.kernel}); "
                 f"console log: {run.console_log}")
-        terminalreporter.write_sep("-", "vcan guest")
+        terminalreporter.write_sep("-", f"{self.kind} guest")
         terminalreporter.write_line(line)
         if run.error:
-            terminalreporter.write_line(f"vcan guest error: {run.error}", red=True)
+            terminalreporter.write_line(f"{self.kind} guest error: {run.error}", red=True)
 
     def pytest_unconfigure(self, config):
         if self.run is not None and not self.run.finished:
@@ -985,10 +1060,11 @@ def _cli_plugin_args() -> list[str]:
     return out
 
 
-def _cli_run(argv: list[str], extra_env: dict[str, str] | None = None) -> int:
+def _cli_run(argv: list[str], extra_env: dict[str, str] | None = None, kind: str = "vcan") -> int:
     def tee(line: str) -> None:
         print(line, flush=True)
-    run = start_guest(argv, cwd=os.getcwd(), tee=tee, log=lambda s: print(s, file=sys.stderr), extra_env=extra_env)
+    run = start_guest(argv, cwd=os.getcwd(), tee=tee, log=lambda s: print(s, file=sys.stderr), extra_env=extra_env,
+                      kind=kind)
     print(f"[vcan guest] console log: {run.console_log}", file=sys.stderr)
     try:
         run.wait()
@@ -1009,8 +1085,10 @@ def main(args: list[str] | None = None) -> int:
     sub.add_parser("status", help="print which mode vcan tests would use, and why")
     sub.add_parser("build", help="build the initramfs into the cache now")
     p = sub.add_parser("run", help="boot the guest and run `python -m pytest ARGS` inside (cwd = here)")
+    p.add_argument("--systemd", action="store_true", help="the systemd guest (systemd as PID 1)")
     p.add_argument("args", nargs=argparse.REMAINDER)
     p = sub.add_parser("exec", help="boot the guest and run COMMAND inside (cwd = here)")
+    p.add_argument("--systemd", action="store_true", help="the systemd guest (systemd as PID 1)")
     p.add_argument("args", nargs=argparse.REMAINDER)
     ns = ap.parse_args(args)
     rest = [a for a in getattr(ns, "args", [])]
@@ -1026,13 +1104,14 @@ def main(args: list[str] | None = None) -> int:
         assert g.kernel and g.busybox
         print(build_initramfs(g.kernel, g.busybox, log=print))
         return 0
+    kind = "systemd" if getattr(ns, "systemd", False) else "vcan"
     if ns.cmd == "run":
         return _cli_run([sys.executable, "-m", "pytest", "-p", "no:cacheprovider", *_cli_plugin_args(), *rest],
                         extra_env={"PYTEST_DISABLE_PLUGIN_AUTOLOAD": "1"} if os.environ.get(
-                            "VVDYNO_GUEST_AUTOLOAD") != "1" else None)
+                            "VVDYNO_GUEST_AUTOLOAD") != "1" else None, kind=kind)
     if not rest:
         ap.error("exec needs a command")
-    return _cli_run(rest)
+    return _cli_run(rest, kind=kind)
 
 
 if __name__ == "__main__":

@@ -31,6 +31,7 @@ def add_arguments(p) -> None:
                    help="hold the plant (publishing) until the first enabled DynoCommand; time 0 is then")
     p.add_argument("--seed", type=int)
     p.add_argument("--truth", metavar="PATH", help="write the emulator's truth (SQLite) here")
+    p.add_argument("--truth-dir", metavar="DIR", help="a new truth file DIR/truth-<utc>.sqlite for each start (the bench unit)")
     p.add_argument("--lockstep-timeout", type=float, default=0.05, metavar="S",
                    help="lockstep: advance at U = 0 when no DynoCommand arrives within S")
     p.add_argument("--rt-priority", type=int, default=70, metavar="N",
@@ -62,6 +63,13 @@ def run(args) -> int:
         cycle = const_cycle(args.initial_speed, max(args.duration or 0.0, 1.0) + 3600.0)
     else:
         cycle = default_cycle(pc, args.cycle)
+    if args.truth and args.truth_dir:
+        print("vvdyno-rt emulate: --truth and --truth-dir: give one", file=sys.stderr)
+        return 2
+    if args.truth_dir:
+        from ..sim import default_db_path
+
+        args.truth = str(default_db_path("truth", args.truth_dir))
     codec, bus = open_codec_and_bus(cfg, "emulate")
     if bus is None:
         return 1
@@ -75,7 +83,8 @@ def run(args) -> int:
     signal.signal(signal.SIGTERM, emu.request_stop)
     signal.signal(signal.SIGINT, emu.request_stop)
     signal.signal(signal.SIGUSR1, emu.toggle_mute)  # fault injection: torque cell silent / back
-    print(json.dumps({"event": "emulator_started", "mode": args.mode, "cycle": cycle.name}), file=sys.stderr, flush=True)
+    print(json.dumps({"event": "emulator_started", "mode": args.mode, "cycle": cycle.name, "truth": args.truth}),
+          file=sys.stderr, flush=True)
     try:
         summary = emu.run(args.duration)
     finally:

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import datetime as _dt
 import signal
+import sys
 
 from .. import __version__
 from ..bus.factory import close_bus
@@ -30,6 +31,8 @@ def add_arguments(p) -> None:
     p.add_argument("--trigger", choices=["timer", "frame"], help="timer: fixed rate; frame: step on each TorqueCell frame")
     p.add_argument("--duration", type=float, metavar="S", help="stop by itself after S seconds")
     p.add_argument("--db", metavar="PATH", help="run database (default runs/run-<utc>.sqlite)")
+    p.add_argument("--db-dir", metavar="DIR",
+                   help="a new run database DIR/run-<utc>.sqlite for each start (the systemd unit: restarts keep every run)")
     p.add_argument("--no-db", action="store_true", help="no run database (no logger process)")
     p.add_argument("--raw-log", metavar="PATH", help="raw CAN log through python-can's writers (.blf, .asc, ...)")
     p.add_argument("--no-rt", action="store_true", help="skip SCHED_FIFO / mlockall / affinity / cpu_dma_latency")
@@ -40,7 +43,10 @@ def run(args) -> int:
     log = log_setup()
     args.sets = list(args.sets) + bus_overrides(args)
     cfg = load_controller(args)  # ConfigError -> exit 2, nothing opened
-    db_path = None if args.no_db else str(args.db or default_db_path("run"))
+    if args.db and args.db_dir:
+        print("vvdyno-rt run: --db and --db-dir: give one", file=sys.stderr)
+        return 2
+    db_path = None if args.no_db else str(args.db or default_db_path("run", args.db_dir or "runs"))
     if db_path and not new_db_ok(db_path, "run"):
         return 2
     codec, bus = open_codec_and_bus(cfg, "run")
@@ -65,6 +71,7 @@ def run(args) -> int:
             push_sample=logger.push_sample if logger else None,
             push_frame=logger.push_frame if (logger and args.raw_log) else None,
             push_event=logger.event if logger else None,
+            log_event=lambda t, level, event, detail: getattr(log, level, log.info)(event, t_s=round(t, 4), **detail),
             notifier=notifier,
             autostart=True if args.autostart else None,
             trigger=args.trigger,

@@ -67,6 +67,7 @@ class Daemon:
         push_sample=None,  # callable(tuple) -> bool, e.g. LoggerProcess.push_sample
         push_frame=None,  # callable(can.Message, is_rx) -> bool, for the raw CAN log
         push_event=None,  # callable(t_s, level, event, detail) -> bool
+        log_event=None,  # callable(t_s, level, event, detail): the supervisor's events to the journal (rare)
         notifier=None,  # rt.sdnotify.SdNotifier or None
         autostart: bool | None = None,
         trigger: str | None = None,
@@ -88,6 +89,7 @@ class Daemon:
         self.push_sample = push_sample
         self.push_frame = push_frame
         self.push_event = push_event
+        self.log_event = log_event
         self.notifier = notifier
         self.stats = LoopStats()
         self._max_samples = max_lateness_samples
@@ -105,6 +107,8 @@ class Daemon:
     def _event(self, t: float, level: str, event: str, detail: dict) -> None:
         if self.push_event is not None:
             self.push_event(t, level, event, detail)
+        if self.log_event is not None:
+            self.log_event(t, level, event, detail)
 
     def _send(self, msg: can.Message) -> bool:
         try:
