@@ -195,7 +195,7 @@ def running(installed):
 
 
 # ----------------------------------------------------------------------------------------------------- tests
-def test_units_bring_up_the_bus_and_the_daemon_is_active_only_after_ready(installed):
+def test_units_bring_up_the_bus_and_the_daemon_is_active_only_after_ready(installed, record_property):
     sh("systemctl", "stop", RT, EMU, "vvdyno-vcan.service", check=False)
     assert not Path("/sys/class/net/vcan0").exists(), "vcan0 still there after vvdyno-vcan stop (ExecStop)"
     sh("systemctl", "start", "vvdyno-vcan.service")
@@ -221,8 +221,8 @@ def test_units_bring_up_the_bus_and_the_daemon_is_active_only_after_ready(instal
     t_exec, t_ready, t_active = utc(p["ExecMainStartTimestamp"]), utc(ready["timestamp"]), utc(p["ActiveEnterTimestamp"])
     # the daemon logs the READY state on the tick it sends READY=1: the unit became active after it, not at exec
     assert t_exec < t_ready <= t_active, (t_exec, t_ready, t_active)
-    print(f"\nsystemd: exec -> READY {(t_ready - t_exec).total_seconds():.2f} s, "
-          f"READY -> active {(t_active - t_ready).total_seconds() * 1e3:.1f} ms")
+    record_property("exec_to_ready_s", round((t_ready - t_exec).total_seconds(), 2))
+    record_property("ready_to_active_ms", round((t_active - t_ready).total_seconds() * 1e3, 1))
 
 
 def test_journal_holds_rt_setup_every_state_change_and_the_fault_with_its_code(running):
@@ -256,14 +256,14 @@ def _truth_rows(path: Path, t_from_ns: int) -> list[tuple[int, float]]:
         con.close()
 
 
-def test_watchdog_kills_a_stopped_daemon_restart_brings_it_back_with_a_new_run_database(running):
+def test_watchdog_kills_a_stopped_daemon_restart_brings_it_back_with_a_new_run_database(running, record_property):
     before = show(RT, "MainPID", "NRestarts", "InvocationID")
     old_db = newest(RUNS, "run-*.sqlite")
     truth = newest(TRUTHS, "truth-*.sqlite")
     assert old_db is not None and truth is not None, (list(RUNS.glob("*")), list(TRUTHS.glob("*")))
     time.sleep(1.0)  # some ticks of this run in its database
+    sh("systemctl", "kill", "-s", "SIGSTOP", RT)  # PID 1 has signalled every process of the unit when it returns
     t_stop = time.monotonic_ns()
-    sh("systemctl", "kill", "-s", "SIGSTOP", RT)
     wait(lambda: int(show(RT, "NRestarts")["NRestarts"]) > int(before["NRestarts"]), 60.0, "a watchdog restart")
     new_inv = wait(lambda: (lambda p: p["InvocationID"] if p["InvocationID"] != before["InvocationID"]
                             and active_running(RT) else None)(show(RT, "InvocationID")), START_S,
@@ -292,10 +292,11 @@ def test_watchdog_kills_a_stopped_daemon_restart_brings_it_back_with_a_new_run_d
     assert resumed is not None and resumed > t_dog, "the drive never saw the new daemon's commands\n" + diag()
     gap = [u for t, u in rows if t < resumed]
     assert gap and all(u == 0.0 for u in gap)
-    print(f"\nsystemd watchdog: SIGSTOP -> 'Watchdog timeout' {(t_dog - t_stop) * 1e-9:.2f} s (WatchdogSec=2s), "
-          f"SIGSTOP -> restarted daemon RUNNING {(t_back - t_stop) * 1e-9:.1f} s; drive at U = 0 for "
-          f"{(resumed - t_stop) * 1e-9:.1f} s ({len(gap)} plant steps, all U = 0); old run {old_db.name}: "
-          f"{n_old} samples, integrity ok")
+    record_property("sigstop_to_watchdog_kill_s", round((t_dog - t_stop) * 1e-9, 2))
+    record_property("sigstop_to_restarted_running_s", round((t_back - t_stop) * 1e-9, 1))
+    record_property("drive_u0_gap_s", round((resumed - t_stop) * 1e-9, 2))
+    record_property("drive_u0_gap_steps", len(gap))
+    record_property("old_run_samples", n_old)
 
 
 def test_stop_leaves_the_safe_command_last_on_the_bus(running):

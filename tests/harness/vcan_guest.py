@@ -787,6 +787,7 @@ class VcanGuestPlugin:
         self.guest_meta: dict[str, Any] = {}
         self.n_vcan = 0
         self.n_native = 0
+        self.measured: list[tuple[str, list]] = []
         self._out = None
 
     # -- shared ---------------------------------------------------------------------------------
@@ -968,6 +969,8 @@ class VcanGuestPlugin:
         if isinstance(data.get("longrepr"), list):
             data["longrepr"] = tuple(data["longrepr"])  # skip reasons: (path, lineno, reason)
         rep = self.config.hook.pytest_report_from_serializable(config=self.config, data=data)
+        if rep.when == "call" and rep.user_properties:  # measurements a guest test recorded (record_property)
+            self.measured.append((rep.nodeid, list(rep.user_properties)))
         if rep.failed and self.run is not None:
             rep.sections.append((f"{self.kind} guest", f"ran in the QEMU guest; console log: {self.run.console_log}"))
         return rep
@@ -1025,6 +1028,9 @@ class VcanGuestPlugin:
         terminalreporter.write_line(line)
         if run.error:
             terminalreporter.write_line(f"{self.kind} guest error: {run.error}", red=True)
+        for nodeid, props in self.measured:
+            terminalreporter.write_line(f"{self.kind} guest measured: {nodeid.split('::')[-1]}: "
+                                        + ", ".join(f"{k}={v}" for k, v in props))
 
     def pytest_unconfigure(self, config):
         if self.run is not None and not self.run.finished:

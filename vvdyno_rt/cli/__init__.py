@@ -6,9 +6,6 @@ import argparse
 import importlib
 import sys
 
-from ..config import ConfigError
-from ..control.design import DesignError
-
 COMMANDS = ["design", "sim", "run", "emulate", "demo", "check", "replay", "verify", "report", "export"]
 
 
@@ -32,8 +29,8 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict]:
     return parser, modules
 
 
-# python-can imports asammdf (for MF4 logs) as soon as `can` is imported: ~1 s and native threads in every
-# process. Only export/report write MF4; everywhere else, and above all in the RT process, keep it out.
+# python-can imports asammdf (for MF4 logs) as soon as `can` is imported: ~0.5-1 s (it pulls in sympy and
+# pandas), native threads and ~100 MB more for mlockall in every process; in the TCG guest 10-20 s of a start. Only export/report write MF4; everywhere else, and above all in the RT process, keep it out.
 _NEED_ASAMMDF = {"export", "report"}
 
 
@@ -44,7 +41,10 @@ def _keep_asammdf_out(argv: list[str]) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    _keep_asammdf_out(sys.argv[1:] if argv is None else argv)
+    _keep_asammdf_out(sys.argv[1:] if argv is None else argv)  # before anything imports can
+    from ..config import ConfigError
+    from ..control.design import DesignError
+
     parser, modules = build_parser()
     args = parser.parse_args(argv)
     if not args.command:

@@ -22,6 +22,7 @@ from .common import add_config_options, load_controller, new_db_ok, print_json
 from .common_bus import add_bus_options, bus_overrides, open_codec_and_bus
 
 HELP = "run the real-time controller daemon on the CAN bus"
+LOGGER_READY_S = 60.0  # the logger process's start (imports) and the database's creation; ~1 s on a PC
 
 
 def add_arguments(p) -> None:
@@ -49,9 +50,6 @@ def run(args) -> int:
     db_path = None if args.no_db else str(args.db or default_db_path("run", args.db_dir or "runs"))
     if db_path and not new_db_ok(db_path, "run"):
         return 2
-    codec, bus = open_codec_and_bus(cfg, "run")
-    if bus is None:
-        return 1
     logger = None
     if db_path:
         from ..telemetry.logger import LoggerProcess
@@ -61,6 +59,20 @@ def run(args) -> int:
                 "dt_s": repr(cfg.loop.dt_s), "bus": f"{cfg.can.interface}:{cfg.can.channel}"}
         logger = LoggerProcess(db_path, meta, args.raw_log, cpus=None)
         logger.start()
+        # telemetry is part of the run: no bus, no command before the run database exists
+        why = logger.wait_ready(LOGGER_READY_S)
+        if why is not None:
+            logger.stop(timeout=5.0)
+            print(f"vvdyno-rt run: run database {db_path}: {why}", file=sys.stderr)
+            log.error("run_database_failed", db=db_path, error=why)
+            return 1
+    codec, bus = open_codec_and_bus(cfg, "run")
+    if bus is None:
+        if logger is not None:
+            logger.stop()
+            with RunDB(db_path, new=False) as db:
+                db.set_meta("outcome", "failed: the bus could not be opened")
+        return 1
     notifier = SdNotifier()
     rt = None
     daemon = None

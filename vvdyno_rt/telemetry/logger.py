@@ -120,6 +120,7 @@ def run_logger(
     columns: Sequence[str] = SAMPLE_COLUMNS,
     attach_timeout_s: float = 5.0,
     log: Callable[..., None] | None = None,
+    on_ready: Callable[[], None] | None = None,
 ) -> dict:
     """Drain the named rings into ``db_path`` (and ``raw_log_path``) until ``stop``; returns stats.
 
@@ -149,6 +150,8 @@ def run_logger(
             except Exception as ex:  # unknown suffix, missing extra (asammdf), bad path
                 db.event(0.0, "error", "raw_can_log_failed", {"path": str(raw_log_path), "error": repr(ex)})
                 log("raw_can_log_failed", path=str(raw_log_path), error=repr(ex))
+        if on_ready is not None:  # the database exists and holds the run's meta: the daemon may go on
+            on_ready()
 
         def drain_once() -> int:
             got = 0
@@ -327,6 +330,35 @@ class LoggerProcess:
         self._proc.stdin.write(json.dumps(cfg, default=str).encode() + b"\n")
         self._proc.stdin.flush()
 
+    def wait_ready(self, timeout: float) -> str | None:
+        """Block until the child has created the run database and written its meta. None when it has; else
+        why not (its error, its death, or the timeout). The daemon calls this before it opens the bus."""
+        proc = self._proc
+        if proc is None or proc.stdout is None:
+            return "logger not started"
+        end = time.monotonic() + timeout
+        while True:
+            left = end - time.monotonic()
+            if left <= 0:
+                return f"the logger did not create the run database within {timeout:g} s"
+            r, _, _ = select.select([proc.stdout], [], [], min(left, 0.5))
+            if not r:
+                if proc.poll() is not None:
+                    return f"the logger exited with status {proc.returncode} before creating the run database"
+                continue
+            line = proc.stdout.readline()
+            if not line:
+                proc.wait()
+                return f"the logger exited with status {proc.returncode} before creating the run database"
+            try:
+                msg = json.loads(line)
+            except ValueError:
+                continue
+            if msg.get("ready"):
+                return None
+            if "error" in msg:
+                return str(msg["error"])
+
     def is_alive(self) -> bool:
         return self._proc is not None and self._proc.poll() is None
 
@@ -460,6 +492,7 @@ def _main(argv: list[str] | None = None) -> int:
             commit_interval_s=float(cfg.get("commit_interval_s", 0.2)),
             columns=cfg.get("columns") or SAMPLE_COLUMNS,
             log=lambda ev, **kw: slog.info(ev, **kw),
+            on_ready=lambda: (result.write(json.dumps({"ready": True}) + "\n"), result.flush()),
         )
     except Exception as ex:
         slog.exception("logger_failed", error=repr(ex))
