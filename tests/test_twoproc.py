@@ -12,7 +12,7 @@ import can
 import numpy as np
 import pytest
 
-from twoproc import IN_GUEST, Probe, Rig, finish, kill_spawned, vvdyno
+from twoproc import IN_GUEST, Probe, Rig, diagnose, finish, kill_spawned, vvdyno
 from vvdyno_rt.emulator import read_truth
 from vvdyno_rt.rundb import read_events, read_meta, read_samples
 from vvdyno_rt.supervisor import State
@@ -63,6 +63,8 @@ def start_pair(rig: Rig, tmp_path, *, daemon_args=(), emu_args=(), cycle="us06",
     sets = rig.sets()
     if lockstep:  # the plant advances one period per DynoCommand; the daemon steps on each TorqueCell frame
         sets += ["--set", "can.rate_check_factor=null"]
+        if IN_GUEST:  # a TCG stall of either process is wall time, not a stale cell: the lockstep timeout's scale
+            sets += ["--set", "supervisor.stale_ms=1000"]
         emu_args = ["--mode", "lockstep", "--lockstep-timeout", "1.0", *emu_args]
         daemon_args = ["--trigger", "frame", *daemon_args]
     emu = vvdyno("emulate", *sets, *rig.bus_args(), "--cycle", cycle, "--truth", str(truth), "--json", *emu_args,
@@ -72,27 +74,18 @@ def start_pair(rig: Rig, tmp_path, *, daemon_args=(), emu_args=(), cycle="us06",
     return probe, emu, dmn, db, truth
 
 
-def logs(tmp_path) -> str:
-    out = []
-    for name in ("daemon.log", "emulator.log"):
-        p = tmp_path / name
-        if p.exists():
-            out.append(f"--- {name}\n" + p.read_text(errors="replace")[-3000:])
-    return "\n".join(out)
-
-
 def test_closed_loop_and_sigterm_last_command_safe(rig, tmp_path):
     """Closed loop on a US06 segment; tracking close to the offline sim; SIGTERM -> the last DynoCommand is safe.
     In the QEMU guest (Python ~20x slower, host-level stalls) the pair runs in lockstep, as the issue asks."""
     lockstep = IN_GUEST
     probe, emu, dmn, db, truth = start_pair(rig, tmp_path, daemon_args=["--autostart"], lockstep=lockstep)
     try:
-        assert probe.wait_state(RUNNING, 60 * SLOW), logs(tmp_path)
+        assert probe.wait_state(RUNNING, 60 * SLOW), diagnose(tmp_path, probe)
         t_run = 12.0 if not IN_GUEST else 20.0
         time.sleep(t_run)
-        assert probe.controller_state() == RUNNING, logs(tmp_path)
+        assert probe.controller_state() == RUNNING, diagnose(tmp_path, probe)
         rc, summary = finish(dmn, signal.SIGTERM, timeout=30 * SLOW)
-        assert rc == 0, logs(tmp_path)
+        assert rc == 0, diagnose(tmp_path, probe)
         time.sleep(0.3 * SLOW)
         cmds = probe.decoded("DynoCommand")
         # the daemon's last frame: U = 0, enable off; before it, enabled commands while RUNNING
@@ -103,7 +96,7 @@ def test_closed_loop_and_sigterm_last_command_safe(rig, tmp_path):
         assert erc == 0
     finally:
         probe.close()
-    assert summary["final_state"] == "STOPPING" and summary["fault"] == "NONE", summary
+    assert summary["final_state"] == "STOPPING" and summary["fault"] == "NONE", (summary, diagnose(tmp_path))
     # one samples row per tick, missing ticks only where overruns skipped deadlines
     s = read_samples(db)
     ticks = s["tick"].astype(int)
@@ -147,22 +140,22 @@ def test_sensor_stop_faults_within_5_periods_and_reset_recovers(hub_rig, tmp_pat
     rig = hub_rig
     probe, emu, dmn, db, truth = start_pair(rig, tmp_path, daemon_args=["--autostart"])
     try:
-        assert probe.wait_state(RUNNING, 60 * SLOW), logs(tmp_path)
+        assert probe.wait_state(RUNNING, 60 * SLOW), diagnose(tmp_path, probe)
         time.sleep(1.0)
         emu.send_signal(signal.SIGUSR1)  # the torque cell goes silent
-        assert probe.wait_state(FAULT, 10), logs(tmp_path)
+        assert probe.wait_state(FAULT, 10), diagnose(tmp_path, probe)
         time.sleep(0.5)
         cmds = probe.decoded("DynoCommand")
         assert cmds[-1][1]["DC_U"] == 0.0 and cmds[-1][1]["DC_Enable"] == 0
         # latched: the cell comes back, the fault stays
         emu.send_signal(signal.SIGUSR1)
         time.sleep(1.0)
-        assert probe.controller_state() == FAULT
+        assert probe.controller_state() == FAULT, diagnose(tmp_path, probe)
         # ControlRequest reset (edge) with enable -> WAIT_SENSORS -> READY -> RUNNING
         probe.send(probe.codec.encode_control_request(True, True))
         time.sleep(0.05)
         probe.send(probe.codec.encode_control_request(True, False))
-        assert probe.wait_state(RUNNING, 20), logs(tmp_path)
+        assert probe.wait_state(RUNNING, 20), diagnose(tmp_path, probe)
         rc, summary = finish(dmn)
         assert rc == 0
         finish(emu)
@@ -189,7 +182,7 @@ def test_sensor_stop_faults_within_5_periods_and_reset_recovers(hub_rig, tmp_pat
 def test_sigkill_daemon_emulator_goes_to_zero_within_timeout(rig, tmp_path):
     probe, emu, dmn, db, truth = start_pair(rig, tmp_path, daemon_args=["--autostart"])
     try:
-        assert probe.wait_state(RUNNING, 60 * SLOW), logs(tmp_path)
+        assert probe.wait_state(RUNNING, 60 * SLOW), diagnose(tmp_path, probe)
         time.sleep(3.0)
         dmn.kill()  # SIGKILL: no last frame from the daemon
         dmn.wait()
@@ -217,7 +210,7 @@ def test_bad_frames_are_counted_never_crash(hub_rig, tmp_path):
     probe, emu, dmn, db, truth = start_pair(rig, tmp_path, daemon_args=["--autostart"],
                                             emu_args=[])
     try:
-        assert probe.wait_state(RUNNING, 60 * SLOW), logs(tmp_path)
+        assert probe.wait_state(RUNNING, 60 * SLOW), diagnose(tmp_path, probe)
         cod = probe.codec
         tc = cod.messages["TorqueCell"]
         good = cod.encode_torque_cell(10.0, 5.0)
@@ -236,7 +229,7 @@ def test_bad_frames_are_counted_never_crash(hub_rig, tmp_path):
         finish(emu)
     finally:
         probe.close()
-    assert rc == 0, logs(tmp_path)
+    assert rc == 0, diagnose(tmp_path, probe)
     rx = summary["rx"]
     assert rx["bad_crc"] >= 5 and rx["bad_dlc"] >= 5, rx
     # unknown IDs: the hub delivers them (software), SocketCAN's kernel filters drop them before us

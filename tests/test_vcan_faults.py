@@ -17,7 +17,7 @@ import can
 import cantools
 import pytest
 
-from twoproc import IN_GUEST, Probe, Rig, finish, kill_spawned, vvdyno
+from twoproc import IN_GUEST, Probe, Rig, diagnose, finish, kill_spawned, vvdyno
 from vvdyno_rt.bus.codec import Codec, default_dbc_path
 from vvdyno_rt.bus.config import CanConfig
 from vvdyno_rt.supervisor import State
@@ -73,18 +73,15 @@ def safe_after(probe: Probe, t0: float, timeout: float) -> float | None:
         time.sleep(0.01)
 
 
-def assert_running(probe: Probe, what: str) -> None:
-    from vvdyno_rt.supervisor import Fault
-
-    st = probe.controller_state()
-    assert st == RUNNING, f"{what}: state {st}, fault {Fault(probe.fault_code() or 0).name}"
+def assert_running(probe: Probe, what: str, tmp_path) -> None:
+    assert probe.controller_state() == RUNNING, f"{what}: not RUNNING\n{diagnose(tmp_path, probe)}"
 
 
-def reset_to_running(probe: Probe, timeout: float) -> None:
+def reset_to_running(probe: Probe, timeout: float, tmp_path) -> None:
     probe.send(probe.codec.encode_control_request(True, True))
     time.sleep(0.05)
     probe.send(probe.codec.encode_control_request(True, False))
-    assert probe.wait_state(RUNNING, timeout), "no RUNNING after reset"
+    assert probe.wait_state(RUNNING, timeout), f"no RUNNING after reset\n{diagnose(tmp_path, probe)}"
 
 
 def test_interop_and_faults_on_vcan(rig, tmp_path, capsys):
@@ -104,7 +101,7 @@ def test_interop_and_faults_on_vcan(rig, tmp_path, capsys):
         dmn = vvdyno("run", *rig.sets(), *rig.bus_args(), "--db", str(tmp_path / "run.sqlite"), "--json",
                      log=tmp_path / "daemon.log")
         assert probe.wait_state(int(State.READY), 5 * ev) or probe.controller_state() is not None
-        reset_to_running(probe, ev)  # enable via ControlRequest (no --autostart here)
+        reset_to_running(probe, ev, tmp_path)  # enable via ControlRequest (no --autostart here)
         time.sleep(1.0 * slow)
         cod = Codec(CanConfig(interface="socketcan", channel=ch))
 
@@ -114,7 +111,7 @@ def test_interop_and_faults_on_vcan(rig, tmp_path, capsys):
         bad[0] ^= 0x5A
         cansend(ch, can.Message(arbitration_id=good.arbitration_id, data=bytes(bad), is_extended_id=False))
         time.sleep(0.5 * slow)
-        assert_running(probe, "after one bad-CRC frame")
+        assert_running(probe, "after one bad-CRC frame", tmp_path)
 
         # 2. a second sender on the TorqueCell ID: a stream with its own counter, three frames a period, kept
         # up (as a real second device would be) until the daemon's safe command shows or a timeout. A fixed
@@ -130,13 +127,13 @@ def test_interop_and_faults_on_vcan(rig, tmp_path, capsys):
         if times["second_sender_to_safe_s"] is None:
             times["second_sender_to_safe_s"] = safe_after(probe, t_second, 1.0 * slow)
         if probe.controller_state() == FAULT:
-            reset_to_running(probe, ev)
+            reset_to_running(probe, ev, tmp_path)
         time.sleep(0.5 * slow)
 
         # 3. the torque cell goes silent: safe command within 5 periods of the staleness limit
         t_mute = time.monotonic()
         emu.send_signal(signal.SIGUSR1)
-        assert probe.wait_state(FAULT, ev), "the silent torque cell did not fault the daemon"
+        assert probe.wait_state(FAULT, ev), f"the silent torque cell did not fault the daemon\n{diagnose(tmp_path, probe)}"
         times["sensor_stop_to_safe_s"] = safe_after(probe, t_mute, ev)
         # ... and, with the cell silent, cansend one valid frame several times: a repeated counter
         for _ in range(4):
@@ -144,19 +141,19 @@ def test_interop_and_faults_on_vcan(rig, tmp_path, capsys):
         time.sleep(0.3 * slow)
         emu.send_signal(signal.SIGUSR1)
         time.sleep(0.3 * slow)
-        reset_to_running(probe, ev)
+        reset_to_running(probe, ev, tmp_path)
 
         # 4. the interface goes down and comes back: fault, no crash, recovery after reset
         t_down = time.monotonic()
         subprocess.run(["ip", "link", "set", ch, "down"], check=True)
         time.sleep(0.3 * slow)
         subprocess.run(["ip", "link", "set", ch, "up"], check=True)
-        assert probe.wait_state(FAULT, ev), "link down did not fault the daemon"
+        assert probe.wait_state(FAULT, ev), f"link down did not fault the daemon\n{diagnose(tmp_path, probe)}"
         # no frame leaves while the link is down (the drive's own 10 ms timeout stops the dyno): the
         # reaction is read from the daemon's fault event below, on the shared monotonic clock
         t_down_mono = t_down
-        assert dmn.poll() is None and emu.poll() is None, "a process died on link down"
-        reset_to_running(probe, ev)
+        assert dmn.poll() is None and emu.poll() is None, f"a process died on link down\n{diagnose(tmp_path, probe)}"
+        reset_to_running(probe, ev, tmp_path)
 
         # 5. a flood of unknown IDs at 10x the nominal TorqueCell rate for 2 s: counted, loop on time
         gap_ms = max(0.1, 1000.0 / rig.rate_hz / 10.0)
@@ -164,12 +161,12 @@ def test_interop_and_faults_on_vcan(rig, tmp_path, capsys):
         subprocess.run([need("cangen"), ch, "-g", f"{gap_ms:g}", "-I", "7A5", "-L", "8", "-n", str(n_flood)],
                        check=True, timeout=5 * ev)
         time.sleep(0.5 * slow)
-        assert_running(probe, "after the flood of unknown IDs")
+        assert_running(probe, "after the flood of unknown IDs", tmp_path)
 
         # 6. SIGTERM: the last DynoCommand is safe
         rc, summary = finish(dmn, signal.SIGTERM, timeout=2 * ev)
         time.sleep(0.3 * slow)
-        assert rc == 0
+        assert rc == 0, diagnose(tmp_path, probe)
         last = probe.decoded("DynoCommand")[-1][1]
         assert last["DC_U"] == 0.0 and last["DC_Enable"] == 0
         finish(emu, signal.SIGTERM, timeout=2 * ev)

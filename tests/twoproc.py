@@ -111,6 +111,44 @@ def finish(proc: subprocess.Popen, sig: int | None = signal.SIGTERM, timeout: fl
     return proc.returncode, js
 
 
+def diagnose(tmp_path: Path, probe: "Probe | None" = None, db: Path | None = None) -> str:
+    """What a failing assertion about the daemon shows: its state and fault on the bus, the supervisor's
+    events (run database, else the daemon's own JSON log lines), and the tails of both processes' logs."""
+    from vvdyno_rt.supervisor import Fault, State
+
+    out = []
+    if probe is not None:
+        st, fc = probe.controller_state(), probe.fault_code()
+        out.append(f"bus: ControllerStatus state {State(st).name if st is not None else None}, fault "
+                   f"{Fault(fc).name if fc is not None else None} (code {fc}); "
+                   f"{len(probe.of('DynoCommand'))} DynoCommand frames seen")
+    db = db or (tmp_path / "run.sqlite")
+    evs: list[str] = []
+    if db.exists():
+        try:
+            from vvdyno_rt.rundb import read_events
+
+            evs = [f"  t={e[0]:.3f} {e[1]} {e[2]} {e[3]}" for e in read_events(db)][-15:]
+        except Exception as e:  # noqa: BLE001 - the logger may be mid-write
+            evs = [f"  (events unreadable: {e!r})"]
+    dlog = tmp_path / "daemon.log"
+    if not evs and dlog.exists():  # the daemon logs every supervisor event as a JSON line
+        for ln in dlog.read_text(errors="replace").splitlines():
+            try:
+                js = json.loads(ln)
+            except ValueError:
+                continue
+            if isinstance(js, dict) and js.get("event") in ("state", "fault", "fault_also", "reset"):
+                evs.append("  " + ln)
+        evs = evs[-15:]
+    out.append("supervisor events (last 15):\n" + ("\n".join(evs) or "  (none)"))
+    for name, n in (("daemon.log", 40), ("emulator.log", 20)):
+        p = tmp_path / name
+        if p.exists():
+            out.append(f"--- {name} (last {n} lines)\n" + "\n".join(p.read_text(errors="replace").splitlines()[-n:]))
+    return "\n".join(out)
+
+
 class Probe:
     """A third node on the bus: records every frame (with the monotonic time it arrived) and sends frames."""
 
