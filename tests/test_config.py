@@ -45,7 +45,7 @@ def test_layering_later_wins_and_set_wins_over_files(tmp_path):
     [
         ("controller:\n  feedback:\n    omega_n: 20\n", "controller.feedback.omega_n", "unknown key"),
         ("vehicle:\n  mass_kg: heavy\n", "vehicle.mass_kg", "valid number"),
-        ("vehicle:\n  mass_kg: -5\n", "vehicle.mass_kg", "greater than 0"),
+        ("vehicle:\n  mass_kg: -5\n", "vehicle.mass_kg", "expected 10 ≤ value ≤ 100000"),  # a mass has a physical range now
         ("controller:\n  feedback:\n    structure: parallel\n", "controller.feedback.structure", "'series' or 'paper'"),
         ("vehicle:\n  road_load: {kind: coastdown}\n", "vehicle.road_load", "coastdown road load needs"),
     ],

@@ -17,14 +17,40 @@ from pathlib import Path
 from typing import Annotated, Any, Literal, Union
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError, ValidationInfo, model_validator
+from pydantic_core import PydanticCustomError
 
 from .bus.config import CanConfig
 from .units import LBF_N, MPH_MPS, PSI_PA
 
-PosFloat = Annotated[float, Field(gt=0, allow_inf_nan=False)]
-NonNegFloat = Annotated[float, Field(ge=0, allow_inf_nan=False)]
-Finite = Annotated[float, Field(allow_inf_nan=False)]
+# Numbers are strict: a YAML int is fine for a float field (``mass_kg: 1500``), but a bool (``true``) or a
+# string (``'1500'``) is never turned into a number. Every quantity has an engineering range in its Field, so
+# ``mass_kg: 1e300`` is refused with the range it should be in.
+Finite = Annotated[float, Field(strict=True, allow_inf_nan=False)]
+PosFloat = Annotated[float, Field(strict=True, gt=0, allow_inf_nan=False)]
+NonNegFloat = Annotated[float, Field(strict=True, ge=0, allow_inf_nan=False)]
+StrictInt = Annotated[int, Field(strict=True)]
+StrictBool = Annotated[bool, Field(strict=True)]
+
+
+def Q(*, gt: float | None = None, ge: float | None = None, lt: float | None = None, le: float | None = None) -> Any:
+    """A finite float within an engineering range (strict: no bool, no string)."""
+    return Annotated[float, Field(strict=True, allow_inf_nan=False, gt=gt, ge=ge, lt=lt, le=le)]
+
+
+def I(*, ge: int | None = None, le: int | None = None) -> Any:
+    """An int within a range (strict: no bool, no float, no string)."""
+    return Annotated[int, Field(strict=True, ge=ge, le=le)]
+
+
+def _not_bool(v: Any) -> Any:
+    if isinstance(v, bool):
+        raise PydanticCustomError("strict_number", "expected a number, not a bool")
+    return v
+
+
+Sign = Annotated[Literal[-1, 1], BeforeValidator(_not_bool)]
+Name = Annotated[str, Field(strict=True, min_length=1, max_length=200)]
 
 
 class ConfigError(Exception):
@@ -39,14 +65,14 @@ class _Model(BaseModel):
 # Rig (the dyno as the controller believes it to be)
 # --------------------------------------------------------------------------------------------------
 class RigConfig(_Model):
-    j_dyno_kgm2: PosFloat = 0.2436
-    j_trans_kgm2: PosFloat = 0.0064
-    damping_nms_per_rad: NonNegFloat = 0.0667
-    efficiency: Annotated[float, Field(gt=0, le=1)] = 0.8
-    swash_time_constant_s: PosFloat = 0.18
-    dp_nominal_psi: PosFloat = 2100.0
+    j_dyno_kgm2: Q(ge=1e-5, le=1e4) = 0.2436
+    j_trans_kgm2: Q(ge=1e-5, le=1e4) = 0.0064
+    damping_nms_per_rad: Q(ge=0, le=1e3) = 0.0667
+    efficiency: Q(ge=0.05, le=1) = 0.8
+    swash_time_constant_s: Q(ge=1e-4, le=10) = 0.18
+    dp_nominal_psi: Q(ge=10, le=10_000) = 2100.0
     # D_max chosen so that K = eta * dP * D_max / (2 pi) = 116.78 N*m per unit U (eq. 10: a K / J = 2595)
-    displacement_max_cc_per_rev: PosFloat = 63.34
+    displacement_max_cc_per_rev: Q(ge=0.1, le=10_000) = 63.34
 
     @property
     def j_shaft_kgm2(self) -> float:
@@ -71,21 +97,21 @@ class RigConfig(_Model):
 # --------------------------------------------------------------------------------------------------
 class PhysicalRoadLoad(_Model):
     kind: Literal["physical"] = "physical"
-    crr: NonNegFloat = 0.010
-    cd_a_m2: NonNegFloat = 0.70
-    air_density_kg_m3: PosFloat = 1.2
+    crr: Q(ge=0, le=0.5) = 0.010
+    cd_a_m2: Q(ge=0, le=50) = 0.70
+    air_density_kg_m3: Q(ge=0.1, le=5) = 1.2
 
 
 class CoastdownRoadLoad(_Model):
     """Coastdown target coefficients F = A + B v + C v^2, in SI or in the customary units (not both)."""
 
     kind: Literal["coastdown"] = "coastdown"
-    a_n: NonNegFloat | None = None
-    b_n_per_mps: Finite | None = None
-    c_n_per_mps2: NonNegFloat | None = None
-    a_lbf: NonNegFloat | None = None
-    b_lbf_per_mph: Finite | None = None
-    c_lbf_per_mph2: NonNegFloat | None = None
+    a_n: Q(ge=0, le=1e5) | None = None
+    b_n_per_mps: Q(ge=-1e4, le=1e4) | None = None
+    c_n_per_mps2: Q(ge=0, le=1e3) | None = None
+    a_lbf: Q(ge=0, le=2.5e4) | None = None
+    b_lbf_per_mph: Q(ge=-2e3, le=2e3) | None = None
+    c_lbf_per_mph2: Q(ge=0, le=50) | None = None
 
     @model_validator(mode="after")
     def _one_unit_system(self) -> CoastdownRoadLoad:
@@ -118,13 +144,13 @@ RoadLoad = Annotated[Union[PhysicalRoadLoad, CoastdownRoadLoad], Field(discrimin
 
 
 class VehicleConfig(_Model):
-    name: str = "default-car"
-    mass_kg: PosFloat = 1500.0
-    wheel_radius_m: PosFloat = 0.30
-    final_drive_ratio: PosFloat = 4.0
-    rotating_inertia_kgm2: NonNegFloat = 0.0  # wheels + axles at the wheel, added as J / R_w^2 equivalent mass
-    grade_percent: Annotated[float, Field(ge=-30, le=30)] = 0.0
-    standstill_speed_mps: PosFloat = 0.1  # width of the smooth sign of the rolling terms near v = 0
+    name: Name = "default-car"
+    mass_kg: Q(ge=10, le=100_000) = 1500.0
+    wheel_radius_m: Q(ge=0.05, le=3) = 0.30
+    final_drive_ratio: Q(ge=0.1, le=50) = 4.0
+    rotating_inertia_kgm2: Q(ge=0, le=1e4) = 0.0  # wheels + axles at the wheel, added as J / R_w^2 equivalent mass
+    grade_percent: Q(ge=-30, le=30) = 0.0
+    standstill_speed_mps: Q(ge=1e-3, le=10) = 0.1  # width of the smooth sign of the rolling terms near v = 0
     road_load: RoadLoad = Field(default_factory=PhysicalRoadLoad)
 
     @property
@@ -148,27 +174,27 @@ class VehicleConfig(_Model):
 class PlantModel(_Model):
     """Second-order plant model P(s) = k / ((s + p1)(s + p2)) from U to w [rad/s]."""
 
-    k: PosFloat = 2835.0
-    p1: PosFloat = 5.6028
-    p2: PosFloat = 0.2972
+    k: Q(ge=1e-3, le=1e7) = 2835.0
+    p1: Q(ge=1e-4, le=1e4) = 5.6028
+    p2: Q(ge=1e-4, le=1e4) = 0.2972
 
 
 class ObserverConfig(_Model):
-    pole_rad_s: PosFloat = 500.0
-    order: Literal[2, 3] = 3  # 3 adds a torque-rate state (no lag on ramps)
+    pole_rad_s: Q(ge=1, le=1e5) = 500.0
+    order: Annotated[Literal[2, 3], BeforeValidator(_not_bool)] = 3  # 3 adds a torque-rate state (no lag on ramps)
 
 
 class FeedforwardConfig(_Model):
-    enabled: bool = True
-    lambda_rad_s: PosFloat = 300.0
-    damping_compensation: bool = True
-    pressure_compensation: bool = True
+    enabled: StrictBool = True
+    lambda_rad_s: Q(ge=0.1, le=1e5) = 300.0
+    damping_compensation: StrictBool = True
+    pressure_compensation: StrictBool = True
     k_source: Literal["model", "rig"] = "model"  # K from the feedback model (k J / p1) or from the rig's physics
-    prediction_s: NonNegFloat = 0.0  # T_veh extrapolated by this much (uses the 3rd observer state)
+    prediction_s: Q(ge=0, le=1) = 0.0  # T_veh extrapolated by this much (uses the 3rd observer state)
     # Adaptive torque gain per quadrant (pumping / motoring): moves the feedback's steady share into the
     # feedforward, so a wrong K or a mode-dependent efficiency stops costing tracking. 0 disables.
-    adapt_rate_per_s: NonNegFloat = 0.5
-    adapt_limits: tuple[PosFloat, PosFloat] = (0.7, 1.4)
+    adapt_rate_per_s: Q(ge=0, le=100) = 0.5
+    adapt_limits: tuple[Q(ge=0.01, le=1), Q(ge=1, le=100)] = (0.7, 1.4)
     # Actuator inversion: "model" keeps a model of the swashplate driven by the clamped command, so a
     # saturated command stays at its limit until the model has arrived (the fastest torque step the rig can
     # make); "tustin" is eq. 16 as a linear filter (the paper's; its overdrive dies with lambda).
@@ -178,25 +204,25 @@ class FeedforwardConfig(_Model):
 class FeedbackConfig(_Model):
     structure: Literal["series", "paper"] = "series"
     model: PlantModel = Field(default_factory=PlantModel)
-    omega_n_rad_s: PosFloat = 150.0
-    zeta: PosFloat = 1.0
-    prewarp_rad_s: PosFloat | None = None  # Tustin pre-warp frequency; default omega_n
-    kp_inner: PosFloat = 0.001  # structure 'paper': inner proportional loop gain [U per rad/s]
-    inner_model_num: Finite = 2.835  # structure 'paper': Gp = num / (s^2 + d1 s + d0) of eq. 11
-    inner_model_den: tuple[Finite, Finite] = (5.9, 4.5)
-    gain_override: PosFloat | None = None  # replaces the synthesized gain (158.7 reproduces eq. 19 as printed)
+    omega_n_rad_s: Q(ge=0.1, le=1e5) = 150.0
+    zeta: Q(ge=0.01, le=10) = 1.0
+    prewarp_rad_s: Q(ge=0.1, le=1e6) | None = None  # Tustin pre-warp frequency; default omega_n
+    kp_inner: Q(ge=1e-7, le=10) = 0.001  # structure 'paper': inner proportional loop gain [U per rad/s]
+    inner_model_num: Q(ge=-1e6, le=1e6) = 2.835  # structure 'paper': Gp = num / (s^2 + d1 s + d0) of eq. 11
+    inner_model_den: tuple[Q(ge=-1e6, le=1e6), Q(ge=-1e6, le=1e6)] = (5.9, 4.5)
+    gain_override: Q(ge=1e-6, le=1e6) | None = None  # replaces the synthesized gain (158.7 reproduces eq. 19 as printed)
     # Where the closed loop puts the model's slow (mechanical, ~0.3 rad/s) pole. null: C cancels it (the
     # paper's Youla design, T = T0 exactly), so a disturbance at the plant input decays at that pole's rate.
-    slow_pole_rad_s: PosFloat | None = 5.0
-    anti_windup: bool = True
+    slow_pole_rad_s: Q(ge=1e-4, le=1e4) | None = 5.0
+    anti_windup: StrictBool = True
     # Saturation recovery: the speed error built up while U was at its limit is handed back to the feedback
     # gently (time constant recovery_tau_s, at most recovery_torque_nm of extra dyno torque) instead of being
     # removed at the feedback's own rate with a torque overshoot. 0 / null: off.
-    recovery_tau_s: NonNegFloat = 0.3
-    recovery_torque_nm: PosFloat | None = 1.0
+    recovery_tau_s: Q(ge=0, le=100) = 0.3
+    recovery_torque_nm: Q(ge=1e-3, le=1e4) | None = 1.0
     # ... but a large speed error (a full tip-in the swashplate could not follow) is never handed back slower
     # than this time constant: the torque limit above gives way to |error| J / recovery_max_tau_s
-    recovery_max_tau_s: PosFloat = 1.0
+    recovery_max_tau_s: Q(ge=1e-3, le=1e4) = 1.0
 
     @model_validator(mode="after")
     def _override_needs_youla(self) -> FeedbackConfig:
@@ -206,10 +232,10 @@ class FeedbackConfig(_Model):
 
 
 class LimitsConfig(_Model):
-    u_min: Annotated[float, Field(ge=-1, le=1)] = -1.0
-    u_max: Annotated[float, Field(ge=-1, le=1)] = 1.0
-    u_rate_per_s: PosFloat | None = None
-    safe_u: Annotated[float, Field(ge=-1, le=1)] = 0.0
+    u_min: Q(ge=-1, le=1) = -1.0
+    u_max: Q(ge=-1, le=1) = 1.0
+    u_rate_per_s: Q(ge=1e-3, le=1e5) | None = None
+    safe_u: Q(ge=-1, le=1) = 0.0
 
     @model_validator(mode="after")
     def _ordered(self) -> LimitsConfig:
@@ -219,8 +245,8 @@ class LimitsConfig(_Model):
 
 
 class SensorsConfig(_Model):
-    torque_sign: Literal[-1, 1] = 1
-    torque_offset_nm: Finite = 0.0
+    torque_sign: Sign = 1
+    torque_offset_nm: Q(ge=-1e4, le=1e4) = 0.0
 
 
 class ControllerConfig(_Model):
@@ -232,36 +258,153 @@ class ControllerConfig(_Model):
 
 
 class LoopConfig(_Model):
-    rate_hz: Annotated[float, Field(gt=0, le=10000)] = 1000.0
+    rate_hz: Q(ge=10, le=20_000) = 1000.0
     trigger: Literal["timer", "frame"] = "timer"
-    spin_us: NonNegFloat = 0.0
-    status_every_n: Annotated[int, Field(ge=1)] = 10
-    rt_priority: Annotated[int, Field(ge=1, le=99)] = 80
-    cpu_affinity: list[int] | None = None
-    lock_memory: bool = True
-    cpu_dma_latency: bool = True
+    spin_us: Q(ge=0, le=10_000) = 0.0
+    status_every_n: I(ge=1, le=1_000_000) = 10
+    rt_priority: I(ge=1, le=99) = 80
+    cpu_affinity: Annotated[list[I(ge=0, le=4095)], Field(max_length=4096)] | None = None
+    lock_memory: StrictBool = True
+    cpu_dma_latency: StrictBool = True
 
     @property
     def dt_s(self) -> float:
         return 1.0 / self.rate_hz
 
 
+#: protective bounds of the supervisor limits: (field, unit, lower, upper). A value outside (a limit so loose
+#: it no longer protects) is refused unless the field is listed in supervisor.unsafe_acknowledge.
+SAFE_LIMITS: dict[str, tuple[str, float | None, float | None]] = {
+    "stale_ms": ("ms", None, 1000.0),
+    "overspeed_rpm": ("rpm", None, 12_000.0),
+    "torque_limit_nm": ("N m", None, 10_000.0),
+    "saturation_hold_s": ("s", None, 60.0),
+    "max_consecutive_overruns": ("periods", None, 1000),
+    "max_stall_periods": ("periods", None, 1000),
+    "e2e_error_limit": ("errors", None, 1000),
+    "e2e_window_s": ("s", 0.001, 60.0),
+    "safe_ramp_per_s": ("U/s", 0.5, None),
+}
+#: what supervisor.unsafe_acknowledge may name: the limits above, plus "e2e" (can.e2e: false, or one of our
+#: own messages in can.e2e_exempt) and "e2e_error_rate" (e2e_error_limit / e2e_window_s above the loop rate)
+UNSAFE_KEYS = (*SAFE_LIMITS, "e2e", "e2e_error_rate")
+UnsafeKey = Literal[
+    "stale_ms", "overspeed_rpm", "torque_limit_nm", "saturation_hold_s", "max_consecutive_overruns",
+    "max_stall_periods", "e2e_error_limit", "e2e_window_s", "safe_ramp_per_s", "e2e", "e2e_error_rate",
+]
+
+
 class SupervisorConfig(_Model):
-    stale_ms: PosFloat = 5.0
-    overspeed_rpm: PosFloat = 6000.0
-    torque_limit_nm: PosFloat = 1400.0
-    saturation_hold_s: PosFloat = 2.0
-    max_consecutive_overruns: Annotated[int, Field(ge=1)] = 20
+    """Safety limits. Each has a hard range (the Field) and a protective bound (SAFE_LIMITS): a limit beyond
+    its protective bound, like switching off E2E, is refused unless acknowledged in ``unsafe_acknowledge``."""
+
+    stale_ms: Q(ge=0.1, le=1e6) = 5.0
+    overspeed_rpm: Q(ge=1, le=1e6) = 6000.0
+    torque_limit_nm: Q(ge=0.1, le=1e7) = 1400.0
+    saturation_hold_s: Q(ge=1e-3, le=1e6) = 2.0
+    max_consecutive_overruns: I(ge=1, le=10**9) = 20
     # one loop stall of this many periods while RUNNING (50 ms at 1 kHz; the drive's own timeout is 10 ms): fault
-    max_stall_periods: Annotated[int, Field(ge=1)] = 50
-    e2e_error_limit: Annotated[int, Field(ge=1)] = 10  # E2E errors within e2e_window_s -> fault
-    e2e_window_s: PosFloat = 0.1
-    safe_ramp_per_s: PosFloat | None = None  # None: step to safe U at once
-    autostart: bool = False
+    max_stall_periods: I(ge=1, le=10**9) = 50
+    e2e_error_limit: I(ge=1, le=10**9) = 10  # E2E errors within e2e_window_s -> fault
+    e2e_window_s: Q(ge=1e-6, le=1e6) = 0.1
+    safe_ramp_per_s: Q(ge=1e-6, le=1e6) | None = None  # None: step to safe U at once
+    autostart: StrictBool = False
+    #: Protections knowingly weakened, e.g. ``[e2e, stale_ms]``: needed for ``can.e2e: false`` (or exempting
+    #: one of our own messages from E2E), for a supervisor limit beyond its protective bound (SAFE_LIMITS:
+    #: stale_ms <= 1000 ms, overspeed_rpm <= 12000, torque_limit_nm <= 10000, saturation_hold_s <= 60,
+    #: max_consecutive_overruns / max_stall_periods / e2e_error_limit <= 1000, 0.001 <= e2e_window_s <= 60,
+    #: safe_ramp_per_s >= 0.5) and ``e2e_error_rate`` for e2e_error_limit / e2e_window_s above the loop
+    #: rate. `vvdyno-rt check` prints a WARNING for each acknowledged setting (see unsafe_settings()).
+    unsafe_acknowledge: Annotated[list[UnsafeKey], Field(max_length=len(UNSAFE_KEYS))] = Field(default_factory=list)
+
+    @model_validator(mode="after")
+    def _protective(self, info: ValidationInfo) -> SupervisorConfig:
+        if not _defer_safety(info):
+            _raise_unsafe([(p, m) for p, m in _supervisor_violations(self, "supervisor.")])
+        return self
+
+
+def _defer_safety(info: ValidationInfo | None) -> bool:
+    ctx = getattr(info, "context", None) if info is not None else None
+    return bool(ctx and ctx.get("defer_safety"))
+
+
+def _raise_unsafe(violations: list[tuple[str, str]]) -> None:
+    if violations:
+        raise ValueError("; ".join(f"{p}: {m}" for p, m in violations))
+
+
+def _bound_text(unit: str, lo: float | None, hi: float | None) -> str:
+    if lo is not None and hi is not None:
+        return f"expected {lo:g} ≤ value ≤ {hi:g} {unit}"
+    return f"expected ≥ {lo:g} {unit}" if lo is not None else f"expected ≤ {hi:g} {unit}"
+
+
+def _supervisor_violations(s: SupervisorConfig, prefix: str, ack: Iterable[str] | None = None) -> list[tuple[str, str]]:
+    """(dotted path, message) for every limit beyond its protective bound that is not acknowledged."""
+    ack = set(s.unsafe_acknowledge if ack is None else ack)
+    out = []
+    for name, (unit, lo, hi) in SAFE_LIMITS.items():
+        v = getattr(s, name)
+        if v is None or name in ack:
+            continue
+        if (lo is not None and v < lo) or (hi is not None and v > hi):
+            out.append((prefix + name, f"{v:g} no longer protects ({_bound_text(unit, lo, hi)}); to run with it "
+                                       f"anyway add {name!r} to supervisor.unsafe_acknowledge"))
+    return out
+
+
+def _cross_violations(cfg: Config, acknowledged: bool = False) -> list[tuple[str, str, str]]:
+    """(dotted path, ack key, message) for the protections that span sections."""
+    out = []
+    can_cfg = cfg.can
+    if not can_cfg.e2e:
+        out.append(("can.e2e", "e2e", "E2E protection is off"))
+    else:
+        from .bus.config import OWN_MESSAGES
+
+        own = sorted(set(can_cfg.e2e_exempt) & set(OWN_MESSAGES))
+        if own:
+            out.append(("can.e2e_exempt", "e2e", f"our own messages {own} exempt from E2E"))
+    s = cfg.supervisor
+    rate = s.e2e_error_limit / s.e2e_window_s
+    if rate > cfg.loop.rate_hz:
+        out.append(("supervisor.e2e_error_limit", "e2e_error_rate",
+                    f"{s.e2e_error_limit} errors in {s.e2e_window_s:g} s tolerates {rate:g} E2E errors/s, more than "
+                    f"the loop rate (loop.rate_hz {cfg.loop.rate_hz:g}): a cell whose every frame fails never faults"))
+    return out
+
+
+def safety_violations(cfg: Config) -> list[tuple[str, str]]:
+    """(dotted path, message) for every weakened protection that is not acknowledged (empty: all fine)."""
+    ack = set(cfg.supervisor.unsafe_acknowledge)
+    out = _supervisor_violations(cfg.supervisor, "supervisor.")
+    for path, key, msg in _cross_violations(cfg):
+        if key not in ack:
+            out.append((path, f"{msg}; to run with it anyway add {key!r} to supervisor.unsafe_acknowledge"))
+    return out
+
+
+def unsafe_settings(cfg: Config) -> list[str]:
+    """One line per acknowledged unsafe setting (and autostart), for `check` warnings and the daemon's log."""
+    ack = set(cfg.supervisor.unsafe_acknowledge)
+    out = []
+    s = cfg.supervisor
+    for name, (unit, lo, hi) in SAFE_LIMITS.items():
+        v = getattr(s, name)
+        if name in ack and v is not None and ((lo is not None and v < lo) or (hi is not None and v > hi)):
+            out.append(f"supervisor.{name} = {v:g} is beyond its protective bound ({_bound_text(unit, lo, hi)}), "
+                       "acknowledged in supervisor.unsafe_acknowledge")
+    for path, key, msg in _cross_violations(cfg):
+        if key in ack:
+            out.append(f"{path}: {msg}, acknowledged in supervisor.unsafe_acknowledge")
+    if s.autostart:
+        out.append("supervisor.autostart: the daemon enters RUNNING without a ControlRequest")
+    return out
 
 
 class MetricsConfig(_Model):
-    derivative_cutoff_hz: PosFloat = 10.0  # zero-phase low-pass for the speed derivative of eq. 5
+    derivative_cutoff_hz: Q(ge=0.01, le=1e4) = 10.0  # zero-phase low-pass for the speed derivative of eq. 5
 
 
 class Config(_Model):
@@ -275,32 +418,40 @@ class Config(_Model):
     metrics: MetricsConfig = Field(default_factory=MetricsConfig)
     can: CanConfig = Field(default_factory=CanConfig)
 
+    @model_validator(mode="after")
+    def _protective(self, info: ValidationInfo) -> Config:
+        if not _defer_safety(info):
+            ack = set(self.supervisor.unsafe_acknowledge)
+            _raise_unsafe([(p, f"{m}; to run with it anyway add {k!r} to supervisor.unsafe_acknowledge")
+                           for p, k, m in _cross_violations(self) if k not in ack])
+        return self
+
 
 # --------------------------------------------------------------------------------------------------
 # Plant (emulator truth)
 # --------------------------------------------------------------------------------------------------
 class PlantShaft(_Model):
-    j_dyno_kgm2: PosFloat = 0.2436
-    j_trans_kgm2: PosFloat = 0.0064
-    damping_nms_per_rad: NonNegFloat = 0.0667
+    j_dyno_kgm2: Q(ge=1e-5, le=1e4) = 0.2436
+    j_trans_kgm2: Q(ge=1e-5, le=1e4) = 0.0064
+    damping_nms_per_rad: Q(ge=0, le=1e3) = 0.0667
 
 
 class PlantActuator(_Model):
-    swash_time_constant_s: PosFloat = 0.18
-    displacement_max_cc_per_rev: PosFloat = 63.34
-    efficiency_pumping: Annotated[float, Field(gt=0, le=1)] = 0.83  # dyno absorbing (T_dyno * w < 0)
-    efficiency_motoring: Annotated[float, Field(gt=0, le=1)] = 0.77  # dyno driving
-    u_min: Annotated[float, Field(ge=-1, le=1)] = -1.0
-    u_max: Annotated[float, Field(ge=-1, le=1)] = 1.0
-    command_timeout_ms: PosFloat = 10.0  # no DynoCommand for this long -> U = 0 (the drive's own watchdog)
+    swash_time_constant_s: Q(ge=1e-4, le=10) = 0.18
+    displacement_max_cc_per_rev: Q(ge=0.1, le=10_000) = 63.34
+    efficiency_pumping: Q(ge=0.05, le=1) = 0.83  # dyno absorbing (T_dyno * w < 0)
+    efficiency_motoring: Q(ge=0.05, le=1) = 0.77  # dyno driving
+    u_min: Q(ge=-1, le=1) = -1.0
+    u_max: Q(ge=-1, le=1) = 1.0
+    command_timeout_ms: Q(ge=0.1, le=10_000) = 10.0  # no DynoCommand for this long -> U = 0 (the drive's own watchdog)
 
 
 class PlantPressure(_Model):
-    nominal_psi: PosFloat = 2100.0
-    min_psi: PosFloat = 2000.0
-    max_psi: PosFloat = 2200.0
-    hpu_time_constant_s: PosFloat = 2.0  # the power unit pulls dP back to nominal
-    accumulator_psi_per_kj: NonNegFloat = 5.0  # dP rises with energy absorbed (charging), falls motoring
+    nominal_psi: Q(ge=10, le=10_000) = 2100.0
+    min_psi: Q(ge=10, le=10_000) = 2000.0
+    max_psi: Q(ge=10, le=10_000) = 2200.0
+    hpu_time_constant_s: Q(ge=1e-3, le=1e4) = 2.0  # the power unit pulls dP back to nominal
+    accumulator_psi_per_kj: Q(ge=0, le=1e4) = 5.0  # dP rises with energy absorbed (charging), falls motoring
 
     @model_validator(mode="after")
     def _band(self) -> PlantPressure:
@@ -310,28 +461,28 @@ class PlantPressure(_Model):
 
 
 class PlantTorqueCell(_Model):
-    noise_std_nm: NonNegFloat = 0.3
-    resolution_nm: NonNegFloat = 0.05
-    speed_resolution_rpm: NonNegFloat = 0.1
-    delay_samples: Annotated[int, Field(ge=0, le=100)] = 1
-    sign: Literal[-1, 1] = 1
-    offset_nm: Finite = 0.0
+    noise_std_nm: Q(ge=0, le=1e3) = 0.3
+    resolution_nm: Q(ge=0, le=1e3) = 0.05
+    speed_resolution_rpm: Q(ge=0, le=1e3) = 0.1
+    delay_samples: I(ge=0, le=100) = 1
+    sign: Sign = 1
+    offset_nm: Q(ge=-1e4, le=1e4) = 0.0
 
 
 class PlantPowertrain(_Model):
-    time_constant_s: PosFloat = 0.1
-    torque_limit_nm: PosFloat = 95.0
+    time_constant_s: Q(ge=1e-4, le=100) = 0.1
+    torque_limit_nm: Q(ge=0.1, le=1e5) = 95.0
 
 
 class PlantDriver(_Model):
     """PI virtual driver on the (scaled) cycle speed, as in the paper's Fig. 7."""
 
-    cycle: str = "udds"
-    speed_scale: Annotated[float, Field(gt=0, le=2)] = 0.65
-    min_speed_mps: NonNegFloat = 1.0
-    kp_n_per_mps: NonNegFloat = 3000.0  # force per speed error
-    ki_n_per_m: NonNegFloat = 600.0
-    preview_s: NonNegFloat = 0.3  # the driver looks this far ahead on the trace
+    cycle: Name = "udds"
+    speed_scale: Q(gt=0, le=2) = 0.65
+    min_speed_mps: Q(ge=0, le=50) = 1.0
+    kp_n_per_mps: Q(ge=0, le=1e7) = 3000.0  # force per speed error
+    ki_n_per_m: Q(ge=0, le=1e7) = 600.0
+    preview_s: Q(ge=0, le=60) = 0.3  # the driver looks this far ahead on the trace
 
 
 class PlantConfig(_Model):
@@ -344,7 +495,7 @@ class PlantConfig(_Model):
     powertrain: PlantPowertrain = Field(default_factory=PlantPowertrain)
     driver: PlantDriver = Field(default_factory=PlantDriver)
     vehicle: VehicleConfig | None = None  # the road the emulator compares against; None: the controller's
-    seed: int = 1
+    seed: I(ge=0, le=2**63 - 1) = 1
 
 
 # --------------------------------------------------------------------------------------------------
@@ -373,34 +524,131 @@ def _walk(d: dict, prefix: str) -> Iterable[str]:
             yield from _walk(v, prefix + str(k) + ".")
 
 
+#: a config file larger than this is refused before it is parsed (ours are a few kB)
+MAX_FILE_BYTES = 256 * 1024
+#: deeper YAML nesting is refused (ours is 4 levels; the composer would otherwise recurse without bound)
+MAX_DEPTH = 64
+#: an echoed input value is cut to this many characters
+MAX_ECHO = 80
+#: at most this many problems are listed (then "... and N more")
+MAX_ERRORS = 20
+
+
+class _StructureError(yaml.YAMLError):
+    """A document the strict loader refuses (alias, nesting, duplicate key): never downgraded to a string."""
+
+    def __init__(self, line: int | None, problem: str) -> None:
+        super().__init__(problem)
+        self.line, self.problem = line, problem
+
+
+class _StrictLoader(yaml.SafeLoader):
+    """SafeLoader that refuses aliases (config files need none, and they allow "billion laughs" expansion),
+    nesting deeper than MAX_DEPTH and duplicate keys at any level."""
+
+    def __init__(self, stream: str) -> None:
+        super().__init__(stream)
+        self._depth = 0
+
+    def compose_node(self, parent, index):  # type: ignore[override]
+        if self.check_event(yaml.AliasEvent):
+            ev = self.peek_event()
+            raise _StructureError(ev.start_mark.line + 1, f"YAML aliases (*{ev.anchor}) are not allowed in config "
+                                  "files: write the value out")
+        self._depth += 1
+        try:
+            if self._depth > MAX_DEPTH:
+                ev = self.peek_event()
+                raise _StructureError(ev.start_mark.line + 1, f"nesting deeper than {MAX_DEPTH} levels")
+            return super().compose_node(parent, index)
+        finally:
+            self._depth -= 1
+
+
+def _check_duplicates(node: yaml.Node, path: str) -> None:
+    if isinstance(node, yaml.MappingNode):
+        seen: dict[tuple[str, str], int] = {}
+        for k, v in node.value:
+            if not isinstance(k, yaml.ScalarNode):
+                raise _StructureError(k.start_mark.line + 1, f"{path or '(top level)'}: mapping keys must be plain scalars")
+            key = (k.tag, k.value)
+            dotted = f"{path}.{k.value}" if path else str(k.value)
+            if key in seen:
+                raise _StructureError(k.start_mark.line + 1, f"duplicate key {_short(dotted)} (first at line {seen[key]})")
+            seen[key] = k.start_mark.line + 1
+            _check_duplicates(v, dotted)
+    elif isinstance(node, yaml.SequenceNode):
+        for i, v in enumerate(node.value):
+            _check_duplicates(v, f"{path}[{i}]")
+
+
+def _strict_yaml(text: str) -> Any:
+    """Parse one YAML document strictly (see _StrictLoader); None for an empty document."""
+    loader = _StrictLoader(text)
+    try:
+        node = loader.get_single_node()
+        if node is None:
+            return None
+        _check_duplicates(node, "")
+        return loader.construct_document(node)
+    finally:
+        loader.dispose()
+
+
+def _short(v: Any, n: int = MAX_ECHO) -> str:
+    s = v if isinstance(v, str) else repr(v)
+    return s if len(s) <= n else s[: n - 3] + "..."
+
+
 def _read_yaml(path: Path) -> dict:
     try:
-        text = path.read_text()
+        with path.open("rb") as fh:
+            data = fh.read(MAX_FILE_BYTES + 1)
     except OSError as e:
         raise ConfigError(f"{path}: cannot read config file: {e.strerror or e}") from None
+    if len(data) > MAX_FILE_BYTES:
+        raise ConfigError(f"{path}: config file larger than {MAX_FILE_BYTES // 1024} KiB")
     try:
-        doc = yaml.safe_load(text)
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise ConfigError(f"{path}: not UTF-8 text (byte 0x{data[e.start]:02x} at offset {e.start})") from None
+    try:
+        doc = _strict_yaml(text)
+    except _StructureError as e:
+        raise ConfigError(f"{path}:{e.line}: {e.problem}") from None
     except yaml.YAMLError as e:
         mark = getattr(e, "problem_mark", None)
         where = f"{path}:{mark.line + 1}:{mark.column + 1}" if mark else str(path)
-        problem = getattr(e, "problem", None) or str(e)
-        raise ConfigError(f"{where}: invalid YAML: {problem}") from None
+        problem = getattr(e, "problem", None) or getattr(e, "reason", None) or str(e)
+        raise ConfigError(f"{where}: invalid YAML: {_short(problem, 200)}") from None
     if doc is None:
-        return {}
+        raise ConfigError(f"empty config file: {path} (expected a mapping of sections)")
     if not isinstance(doc, dict):
-        raise ConfigError(f"{path}: expected a mapping at the top level, got {type(doc).__name__}")
+        raise ConfigError(f"{path}: expected a mapping of sections at the top level, got {type(doc).__name__}")
+    if not doc:
+        raise ConfigError(f"empty config file: {path} (expected a mapping of sections, got {{}})")
+    bad = [k for k in doc if not isinstance(k, str)]
+    if bad:
+        raise ConfigError(f"{path}: section names must be strings, got {_short(bad[0])}")
     return doc
 
 
-def parse_set(item: str) -> tuple[list[str], Any]:
+def parse_set(item: str, label: str = "") -> tuple[list[str], Any]:
+    """``a.b.c=value`` -> (["a", "b", "c"], value); the value is a YAML scalar/flow (strict loader), a plain
+    string when it is not valid YAML. ``label`` is how errors name it (default ``--set ITEM``)."""
+    label = label or f"--set {item}"
     if "=" not in item:
-        raise ConfigError(f"--set {item!r}: expected dotted.path=value")
+        raise ConfigError(f"{_short(label)}: expected dotted.path=value")
     key, raw = item.split("=", 1)
     key = key.strip()
     if not key or any(not p for p in key.split(".")):
-        raise ConfigError(f"--set {item!r}: expected dotted.path=value")
+        raise ConfigError(f"{_short(label)}: expected dotted.path=value")
+    if len(raw) > MAX_FILE_BYTES:
+        raise ConfigError(f"{_short(label)}: value longer than {MAX_FILE_BYTES // 1024} KiB")
     try:
-        value = yaml.safe_load(raw) if raw.strip() else ""
+        value = _strict_yaml(raw) if raw.strip() else ""
+    except _StructureError as e:
+        raise ConfigError(f"{_short(label)}: {e.problem}") from None
     except yaml.YAMLError:
         value = raw
     return key.split("."), value
@@ -418,13 +666,72 @@ def _fmt_loc(loc: Sequence[Any]) -> str:
     return "".join(parts)
 
 
-def _source_of(path: str, origin: dict[str, str]) -> str:
+#: paths whose safety check also depends on other fields (their sources are named too)
+RELATED = {"supervisor.e2e_error_limit": ("supervisor.e2e_window_s", "loop.rate_hz"),
+           "can.e2e": ("supervisor.unsafe_acknowledge",), "can.e2e_exempt": ("supervisor.unsafe_acknowledge",)}
+
+
+def _source_of(path: str, origin: dict[str, str], related: Sequence[str] = ()) -> str:
+    """Where the value at ``path`` came from: the file or --set that set it (or a parent of it); for an error
+    about a whole section (a cross-field check), the sources of what was set below it."""
+    if related:
+        srcs = [s for s in dict.fromkeys(_source_of(q, origin) for q in (path, *related)) if s != "embedded defaults"]
+        return _short(", ".join(srcs), 200) if srcs else "embedded defaults"
     probe = path
     while probe:
         if probe in origin:
             return origin[probe]
         probe = probe.rpartition(".")[0]
+    below = list(dict.fromkeys(src for p, src in origin.items() if p.startswith(path + ".") or path == "(top level)"))
+    if below:
+        return _short(", ".join(below), 200)
     return "embedded defaults"
+
+
+_BOUND_ERRORS = {"greater_than": "gt", "greater_than_equal": "ge", "less_than": "lt", "less_than_equal": "le"}
+
+
+def _range_text(model: type[BaseModel], loc: Sequence[Any], ctx: dict) -> str:
+    """'expected 10 ≤ value ≤ 100000' from the field's declared range (or just the violated bound)."""
+    b: dict[str, Any] = {}
+    fi = _field_at(model, loc)
+    if fi is not None:
+        for m in _constraints(fi):
+            for k in ("gt", "ge", "lt", "le"):
+                if getattr(m, k, None) is not None:
+                    b[k] = getattr(m, k)
+    if not b:
+        b = {k: v for k, v in ctx.items() if k in ("gt", "ge", "lt", "le")}
+    lo = f"{b['ge']:g} ≤ " if "ge" in b else (f"{b['gt']:g} < " if "gt" in b else "")
+    hi = f" ≤ {b['le']:g}" if "le" in b else (f" < {b['lt']:g}" if "lt" in b else "")
+    return f"expected {lo}value{hi}" if lo and hi else ("expected " + (f"{lo}value" if lo else f"value{hi}"))
+
+
+def _constraints(fi: Any) -> list[Any]:
+    out = list(getattr(fi, "metadata", []) or [])
+    ann = getattr(fi, "annotation", None)
+    for a in getattr(ann, "__args__", ()) or ():
+        for m in getattr(a, "__metadata__", ()) or ():
+            out.extend(getattr(m, "metadata", []) or [])
+    return out
+
+
+def _field_at(model: type[BaseModel], loc: Sequence[Any]) -> Any:
+    if not loc or isinstance(loc[-1], int):
+        return None
+    cur: Any = model
+    for p in loc[:-1]:
+        if isinstance(p, int) or cur is None:
+            return None
+        if p in ("physical", "coastdown"):
+            cur = PhysicalRoadLoad if p == "physical" else CoastdownRoadLoad
+            continue
+        fields = getattr(cur, "model_fields", None)
+        if not fields or p not in fields:
+            return None
+        cur = _model_in(fields[p].annotation)
+    fields = getattr(cur, "model_fields", None) or {}
+    return fields.get(loc[-1])
 
 
 def _expected(err: dict, model: type[BaseModel], loc: Sequence[Any]) -> str:
@@ -433,8 +740,12 @@ def _expected(err: dict, model: type[BaseModel], loc: Sequence[Any]) -> str:
         fields = _fields_at(model, loc[:-1])
         return "unknown key" + (f" (expected one of: {', '.join(fields)})" if fields else "")
     msg = err.get("msg", "invalid value")
+    if typ in _BOUND_ERRORS:
+        msg = f"{msg} ({_range_text(model, loc, err.get('ctx') or {})})"
     if "input" in err and typ not in ("missing",):
-        return f"{msg}; got {err['input']!r}"
+        inp = err["input"]
+        shown = _short(f"{inp:g}" if isinstance(inp, float) else repr(inp))
+        return f"{msg}; got {shown}"
     return msg
 
 
@@ -470,8 +781,15 @@ def load(
     files: Sequence[str | Path] = (),
     sets: Sequence[str] = (),
     base: dict | None = None,
+    *,
+    set_prefix: str = "",
+    check_codec: bool = False,
 ) -> BaseModel:
-    """Embedded defaults <- each file in order <- each --set; validate; raise ConfigError on any problem."""
+    """Embedded defaults <- each file in order <- each --set; validate; raise ConfigError on any problem.
+
+    ``set_prefix``: how the --set items were given (``plant.`` for the plant config), for the messages.
+    ``check_codec``: also build the CAN codec (DBC file, signal map, E2E exemptions) so a bad catalogue is a
+    ConfigError now, not a traceback once the bus is open."""
     origin: dict[str, str] = {}
     # start from the embedded defaults as a document, so a partial override of a tagged union
     # (`--set vehicle.road_load.crr=0`) keeps its `kind`
@@ -480,30 +798,80 @@ def load(
         p = Path(f)
         doc = _deep_merge(doc, _read_yaml(p), origin, str(p))
     for item in sets:
-        keys, value = parse_set(item)
+        label = _short(f"--set {set_prefix}{item}", MAX_ECHO + 6)
+        keys, value = parse_set(item, label)
+        if len(keys) > MAX_DEPTH:
+            raise ConfigError(f"{label}: path deeper than {MAX_DEPTH} levels")
         over: dict = {}
         cur = over
         for k in keys[:-1]:
             cur = cur.setdefault(k, {})
         cur[keys[-1]] = value
-        doc = _deep_merge(doc, over, origin, f"--set {item}")
+        doc = _deep_merge(doc, over, origin, label)
+
+    def fail(problems: list[tuple[str, str]]) -> ConfigError:
+        lines = [f"{_source_of(path, origin, RELATED.get(path, ()))}: {path}: {what}" for path, what in problems[:MAX_ERRORS]]
+        if len(problems) > MAX_ERRORS:
+            lines.append(f"... and {len(problems) - MAX_ERRORS} more")
+        return ConfigError("invalid configuration:\n  " + "\n  ".join(lines))
+
     try:
-        return model.model_validate(doc)
+        cfg = model.model_validate(doc, context={"defer_safety": True})
     except ValidationError as e:
-        lines = []
+        problems = []
         for err in e.errors():
             loc = err.get("loc", ())
-            path = _fmt_loc(loc) or "(top level)"
-            lines.append(f"{_source_of(path, origin)}: {path}: {_expected(err, model, loc)}")
-        raise ConfigError("invalid configuration:\n  " + "\n  ".join(lines)) from None
+            problems.append((_fmt_loc(loc) or "(top level)", _expected(err, model, loc)))
+        raise fail(problems) from None
+    if isinstance(cfg, Config):
+        bad = safety_violations(cfg)
+        if bad:
+            raise fail(bad)
+        if check_codec:
+            problem = codec_problem(cfg)
+            if problem:
+                raise fail([problem])
+    return cfg
 
 
-def load_config(files: Sequence[str | Path] = (), sets: Sequence[str] = ()) -> Config:
-    return load(Config, files, sets)  # type: ignore[return-value]
+def codec_problem(cfg: Config) -> tuple[str, str] | None:
+    """(dotted path, message) when the CAN codec cannot be built from cfg.can (DBC missing, not a DBC, an
+    unknown message or signal in can.signals, an unknown can.e2e_exempt / can.data_ids entry), else None."""
+    import re
+
+    from .bus.codec import Codec
+
+    try:
+        Codec(cfg.can)
+    except (ValueError, OSError, KeyError) as e:
+        msg = str(e)
+        m = re.search(r"\bcan\.(signals\.(speed|torque)|e2e_exempt|data_ids)\b", msg)
+        if m and m.group(1).startswith("signals."):
+            path = f"can.{m.group(1)}.message" if "message" in msg else f"can.{m.group(1)}.signal"
+            if "cannot load DBC" in msg:
+                path = f"can.{m.group(1)}.dbc"
+        elif m:
+            path = "can.e2e_exempt"
+        elif "cannot load DBC" in msg and cfg.can.dbc is None:
+            for sub in ("speed", "torque"):
+                if getattr(cfg.can.signals, sub).dbc is not None and str(getattr(cfg.can.signals, sub).dbc) in msg:
+                    path = f"can.signals.{sub}.dbc"
+                    break
+            else:
+                path = "can.dbc"
+        else:
+            path = "can.dbc"
+        first = msg.strip().splitlines()[0] if msg.strip() else type(e).__name__
+        return path, _short(first, 300)
+    return None
 
 
-def load_plant(files: Sequence[str | Path] = (), sets: Sequence[str] = ()) -> PlantConfig:
-    return load(PlantConfig, files, sets)  # type: ignore[return-value]
+def load_config(files: Sequence[str | Path] = (), sets: Sequence[str] = (), *, check_codec: bool = False) -> Config:
+    return load(Config, files, sets, check_codec=check_codec)  # type: ignore[return-value]
+
+
+def load_plant(files: Sequence[str | Path] = (), sets: Sequence[str] = (), *, set_prefix: str = "") -> PlantConfig:
+    return load(PlantConfig, files, sets, set_prefix=set_prefix)  # type: ignore[return-value]
 
 
 def dump_yaml(cfg: BaseModel) -> str:
