@@ -596,7 +596,11 @@ def _strict_yaml(text: str) -> Any:
 
 
 def _short(v: Any, n: int = MAX_ECHO) -> str:
+    """v as a short, printable string (control characters escaped, cut to n characters)."""
     s = v if isinstance(v, str) else repr(v)
+    s = s[: n + 1]
+    if not s.isprintable():
+        s = "".join(c if c.isprintable() else repr(c)[1:-1] for c in s)
     return s if len(s) <= n else s[: n - 3] + "..."
 
 
@@ -847,9 +851,8 @@ def codec_problem(cfg: Config) -> tuple[str, str] | None:
         msg = str(e)
         m = re.search(r"\bcan\.(signals\.(speed|torque)|e2e_exempt|data_ids)\b", msg)
         if m and m.group(1).startswith("signals."):
-            path = f"can.{m.group(1)}.message" if "message" in msg else f"can.{m.group(1)}.signal"
-            if "cannot load DBC" in msg:
-                path = f"can.{m.group(1)}.dbc"
+            field = "dbc" if "cannot load DBC" in msg else ("signal" if ": signal " in msg else "message")
+            path = f"can.{m.group(1)}.{field}"
         elif m:
             path = "can.e2e_exempt"
         elif "cannot load DBC" in msg and cfg.can.dbc is None:

@@ -15,15 +15,25 @@ DBC uses. The SI value the controller sees is::
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Any, Literal
 
 import can
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, field_validator, model_validator
+from pydantic_core import PydanticCustomError
 
 __all__ = ["CanConfig", "SpeedSignalMap", "TorqueSignalMap", "CellSignals"]
 
 #: message names of our own catalogue (dbc/vvdyno.dbc)
 OWN_MESSAGES = ("TorqueCell", "DynoCommand", "ControlRequest", "DynoStatus", "ControllerStatus")
+
+
+def _not_bool(v: Any) -> Any:
+    if isinstance(v, bool):
+        raise PydanticCustomError("strict_number", "expected a number, not a bool")
+    return v
+
+
+Sign = Annotated[Literal[1, -1], BeforeValidator(_not_bool)]
 
 
 class _Model(BaseModel):
@@ -37,8 +47,9 @@ class SpeedSignalMap(_Model):
     message: str = "TorqueCell"
     signal: str = "TC_Speed"
     unit: Literal["rpm", "rad_s"] = Field("rpm", description="physical unit of the DBC signal")
-    sign: Literal[1, -1] = 1
-    offset_rad_s: float = Field(0.0, description="added after sign and unit conversion")
+    sign: Sign = 1
+    offset_rad_s: float = Field(0.0, strict=True, allow_inf_nan=False, ge=-1e4, le=1e4,
+                                description="added after sign and unit conversion")
 
 
 class TorqueSignalMap(_Model):
@@ -48,8 +59,9 @@ class TorqueSignalMap(_Model):
     message: str = "TorqueCell"
     signal: str = "TC_Torque"
     unit: Literal["N_m", "kN_m"] = "N_m"
-    sign: Literal[1, -1] = 1
-    offset_nm: float = Field(0.0, description="added after sign and unit conversion")
+    sign: Sign = 1
+    offset_nm: float = Field(0.0, strict=True, allow_inf_nan=False, ge=-1e5, le=1e5,
+                             description="added after sign and unit conversion")
 
 
 class CellSignals(_Model):
@@ -60,39 +72,39 @@ class CellSignals(_Model):
 class CanConfig(_Model):
     """CAN interface, catalogue, E2E and receive-side checking."""
 
-    interface: str = Field("virtual", description="python-can interface: virtual, socketcan, remote, pcan, ...")
-    channel: str = Field("vvdyno", description="vcan0 / can0, a virtual channel name, or ws://127.0.0.1:PORT/")
-    bitrate: int = Field(1_000_000, gt=0, description="bit/s, also used for the bus-load check")
+    interface: str = Field("virtual", max_length=64, description="python-can interface: virtual, socketcan, remote, pcan, ...")
+    channel: str = Field("vvdyno", min_length=1, max_length=256, description="vcan0 / can0, a virtual channel name, or ws://127.0.0.1:PORT/")
+    bitrate: int = Field(1_000_000, strict=True, ge=10_000, le=10_000_000, description="bit/s, also used for the bus-load check")
     dbc: Path | None = Field(None, description="message catalogue; None = the packaged dbc/vvdyno.dbc")
 
     # --- end-to-end protection (AUTOSAR E2E Profile 2) ---
-    e2e: bool = True
-    e2e_exempt: tuple[str, ...] = Field((), description="messages received without E2E (e.g. a foreign torque cell)")
-    data_ids: dict[str, tuple[int, ...]] = Field(
+    e2e: bool = Field(True, strict=True, description="off needs supervisor.unsafe_acknowledge: [e2e]")
+    e2e_exempt: tuple[str, ...] = Field((), max_length=256, description="messages received without E2E (e.g. a foreign torque cell)")
+    data_ids: dict[str, tuple[Annotated[int, Field(strict=True)], ...]] = Field(
         default_factory=dict,
         description="per message: the 16-entry Profile 2 DataIDList; overrides the DBC attribute VVE2EDataIDList",
     )
     max_lost_frames: int = Field(
-        3, ge=0, le=6,
+        3, strict=True, ge=0, le=6,
         description="counter gap of up to this many lost frames is accepted (and counted); a larger jump is rejected",
     )
     rate_check_factor: float | None = Field(
-        3.0, gt=1.0,
+        3.0, strict=True, allow_inf_nan=False, gt=1.0, le=100.0,
         description="arrival rate above this multiple of the DBC cycle time = second sender; None disables "
         "(lockstep / replay faster than real time)",
     )
-    rate_window_periods: int = Field(50, ge=4, description="rate-check window, in nominal periods")
+    rate_window_periods: int = Field(50, strict=True, ge=4, le=100_000, description="rate-check window, in nominal periods")
 
     # --- torque-cell signal mapping ---
     signals: CellSignals = CellSignals()
 
     # --- interface details ---
-    receive_own_messages: bool = False
-    kernel_filters: bool = Field(True, description="socketcan: kernel can_filters for the IDs we receive")
-    error_frames: bool = Field(True, description="socketcan: receive error frames")
-    rx_buffer_bytes: int | None = Field(None, gt=0, description="socketcan: SO_RCVBUF (the default holds a few hundred frames)")
-    drain_max_frames: int = Field(64, ge=1, description="frames handled per tick at most")
-    busload_warn_fraction: float = Field(0.5, gt=0.0, le=1.0, description="bus-load warning threshold (worst case)")
+    receive_own_messages: bool = Field(False, strict=True)
+    kernel_filters: bool = Field(True, strict=True, description="socketcan: kernel can_filters for the IDs we receive")
+    error_frames: bool = Field(True, strict=True, description="socketcan: receive error frames")
+    rx_buffer_bytes: int | None = Field(None, strict=True, ge=1, le=2**31 - 1, description="socketcan: SO_RCVBUF (the default holds a few hundred frames)")
+    drain_max_frames: int = Field(64, strict=True, ge=1, le=100_000, description="frames handled per tick at most")
+    busload_warn_fraction: float = Field(0.5, strict=True, allow_inf_nan=False, gt=0.0, le=1.0, description="bus-load warning threshold (worst case)")
 
     @field_validator("interface")
     @classmethod

@@ -8,6 +8,7 @@ import sys
 
 from ..bus.busload import bus_load_for_config
 from ..bus.codec import Codec
+from ..config import unsafe_settings
 from ..control.design import synthesize
 from ..rt import rtsetup
 from .common import add_config_options, load_controller, print_json
@@ -25,12 +26,8 @@ def add_arguments(p) -> None:
 
 def run(args) -> int:
     args.sets = list(args.sets) + bus_overrides(args)
-    cfg = load_controller(args)
-    try:
-        codec = Codec(cfg.can)
-    except (ValueError, OSError) as e:
-        print(f"vvdyno-rt check: {e}", file=sys.stderr)
-        return 2
+    cfg = load_controller(args, codec=True)  # a bad DBC / signal map / E2E exemption: ConfigError, exit 2
+    codec = Codec(cfg.can)
     load = bus_load_for_config(cfg.can)
     des = synthesize(cfg)
     disc = des.checks["discrete"]
@@ -43,7 +40,8 @@ def run(args) -> int:
                    "phase_margin_deg": disc["phase_margin_deg"], "gain_margin_db": disc["gain_margin_db"]},
         "loop": {"rate_hz": cfg.loop.rate_hz, "trigger": cfg.loop.trigger},
     }
-    warnings = []
+    # every protection knowingly weakened (supervisor.unsafe_acknowledge) and autostart
+    warnings = [f"unsafe setting: {s}" for s in unsafe_settings(cfg)]
     if load.warning:
         warnings.append(f"bus load {100 * load.total_worst:.1f} % worst case is above {100 * load.warn_fraction:.0f} %: "
                         "use 1 Mbit/s or CAN FD, or fewer 1 ms frames")

@@ -27,20 +27,19 @@ def split_sets(sets: list[str]) -> tuple[list[str], list[str]]:
     return ctl, pl
 
 
-def load_both(args: argparse.Namespace) -> tuple[Config, PlantConfig]:
+def load_both(args: argparse.Namespace, codec: bool = False) -> tuple[Config, PlantConfig]:
+    """The controller and the plant config; ``codec``: also check the CAN catalogue (commands that use the bus)."""
     ctl_sets, plant_sets = split_sets(args.sets)
-    cfg = load_config(args.config, ctl_sets)
-    pc = load_plant(getattr(args, "plant", []) or [], plant_sets)
+    cfg = load_config(args.config, ctl_sets, check_codec=codec)
+    pc = load_plant(getattr(args, "plant", []) or [], plant_sets, set_prefix="plant.")
     return cfg, pc
 
 
-def load_controller(args: argparse.Namespace) -> Config:
+def load_controller(args: argparse.Namespace, codec: bool = False) -> Config:
     ctl_sets, plant_sets = split_sets(args.sets)
     if plant_sets:
-        raise ConfigError(f"--set {plant_sets[0]!r}: this command has no plant config")
-    return load_config(args.config, ctl_sets)
-
-
+        raise ConfigError(f"--set plant.{plant_sets[0]}: this command has no plant config")
+    return load_config(args.config, ctl_sets, check_codec=codec)
 
 
 def print_json(obj) -> None:

@@ -43,7 +43,7 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
-    cfg, pc = load_both(args)  # validate everything before starting anything
+    cfg, pc = load_both(args, codec=True)  # validate everything (the DBC too) before starting anything
     if not args.duration > 0:
         print("vvdyno-rt demo: --duration must be > 0", file=sys.stderr)
         return 2

@@ -40,7 +40,7 @@ def add_arguments(p) -> None:
 
 def run(args) -> int:
     args.sets = list(args.sets) + bus_overrides(args)
-    cfg, pc = load_both(args)
+    cfg, pc = load_both(args, codec=True)
     if args.seed is not None:
         pc.seed = args.seed
     profile = None

@@ -34,7 +34,7 @@ def run(args) -> int:
     ctl_sets, plant_sets = split_sets(args.sets)
     if plant_sets:
         raise ConfigError(f"--set plant.{plant_sets[0]}: replay has no plant")
-    cfg = load(Config, args.config, ctl_sets, base=base)
+    cfg = load(Config, args.config, ctl_sets, base=base, check_codec=True)
     res = replay(cfg, read_log(args.log)).as_dict()
     res["log"] = args.log
     if args.json:

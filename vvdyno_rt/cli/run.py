@@ -10,7 +10,7 @@ import signal
 
 from .. import __version__
 from ..bus.factory import close_bus
-from ..config import dump_yaml
+from ..config import dump_yaml, unsafe_settings
 from ..logs import setup as log_setup
 from ..rt import rtsetup
 from ..rt.loop import Daemon
@@ -39,7 +39,9 @@ def add_arguments(p) -> None:
 def run(args) -> int:
     log = log_setup()
     args.sets = list(args.sets) + bus_overrides(args)
-    cfg = load_controller(args)  # ConfigError -> exit 2, nothing opened
+    cfg = load_controller(args, codec=True)  # ConfigError (also a bad DBC / signal map) -> exit 2, nothing opened
+    for s in unsafe_settings(cfg):
+        log.warning("unsafe_setting", setting=s)
     db_path = None if args.no_db else str(args.db or default_db_path("run"))
     if db_path and not new_db_ok(db_path, "run"):
         return 2

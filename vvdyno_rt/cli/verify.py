@@ -68,7 +68,7 @@ def run(args) -> int:
     if args.interface and args.interface != "remote" and not args.channel:
         print(f"{me}: --interface {args.interface} needs --channel (e.g. vcan0)", file=sys.stderr)
         return 2
-    cfg, pc = load_both(args)  # ConfigError -> exit 2
+    cfg, pc = load_both(args, codec=bool(getattr(args, "interface", None)))  # ConfigError -> exit 2
     try:
         rates = _rates(args.rates, "--rates")
         decel = _rates(args.decel_rates, "--decel-rates")

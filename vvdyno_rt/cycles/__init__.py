@@ -7,12 +7,13 @@ increasing times and non-negative finite speeds. Errors name the file and the li
 from __future__ import annotations
 
 import csv
+import io
 import math
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 
-from ..config import ConfigError
+from ..config import ConfigError, _short
 from ..units import MPH_MPS
 
 SHIPPED = {"udds": "udds.csv", "hwfet": "hwfet.csv", "us06": "us06.csv", "wltc3": "wltc3.csv"}
@@ -62,43 +63,67 @@ def _bisect(ts: tuple[float, ...], t: float) -> int:
     return lo
 
 
+#: a cycle file larger than this is refused (the shipped ones are < 40 kB; 1 Hz for 10 days is ~ 10 MB)
+MAX_CYCLE_BYTES = 16 * 1024 * 1024
+
+
 def read_csv(path: str | Path) -> tuple[list[float], list[float]]:
     p = Path(path)
     try:
-        fh = p.open(newline="")
+        with p.open("rb") as fh:
+            data = fh.read(MAX_CYCLE_BYTES + 1)
     except OSError as e:
         raise ConfigError(f"{p}: cannot read cycle file: {e.strerror or e}") from None
-    with fh:
-        reader = csv.reader(fh)
-        header = next(reader, None)
-        if header is None:
-            raise ConfigError(f"{p}:1: empty cycle file (expected a header `time_s,speed_mps`)")
-        header = [h.strip() for h in header]
-        if len(header) < 2 or header[0] != "time_s" or header[1] not in _UNITS:
-            raise ConfigError(f"{p}:1: expected header `time_s,speed_mps` (or speed_mph / speed_kmh), got {','.join(header)!r}")
-        factor = _UNITS[header[1]]
-        ts: list[float] = []
-        vs: list[float] = []
-        for row in reader:
-            line = reader.line_num
-            if not row or all(not c.strip() for c in row):
-                continue
-            if len(row) < 2:
-                raise ConfigError(f"{p}:{line}: expected 2 columns (time_s, {header[1]}), got {len(row)}")
-            try:
-                t, v = float(row[0]), float(row[1])
-            except ValueError:
-                raise ConfigError(f"{p}:{line}: expected numbers, got {row[0]!r}, {row[1]!r}") from None
-            if not (math.isfinite(t) and math.isfinite(v)):
-                raise ConfigError(f"{p}:{line}: time and speed must be finite")
-            if v < 0:
-                raise ConfigError(f"{p}:{line}: speed must be >= 0, got {v}")
-            if ts and t <= ts[-1]:
-                raise ConfigError(f"{p}:{line}: time must increase strictly ({t} after {ts[-1]})")
-            ts.append(t)
-            vs.append(v * factor)
+    if len(data) > MAX_CYCLE_BYTES:
+        raise ConfigError(f"{p}: cycle file larger than {MAX_CYCLE_BYTES // (1024 * 1024)} MiB")
+    try:
+        text = data.decode("utf-8-sig")
+    except UnicodeDecodeError as e:
+        raise ConfigError(f"{p}: not a UTF-8 text CSV (byte 0x{data[e.start]:02x} at offset {e.start})") from None
+    if "\x00" in text:
+        off = data.index(b"\x00")
+        raise ConfigError(f"{p}: not a text CSV (NUL byte at offset {off})")
+    reader = csv.reader(io.StringIO(text, newline=""))
+    try:
+        ts, vs = _rows(p, reader)
+    except csv.Error as e:
+        raise ConfigError(f"{p}:{reader.line_num}: malformed CSV: {_short(str(e))}") from None
     if len(ts) < 2:
         raise ConfigError(f"{p}: a cycle needs at least 2 rows, got {len(ts)}")
+    return ts, vs
+
+
+def _rows(p: Path, reader) -> tuple[list[float], list[float]]:
+    header = next(reader, None)
+    if header is None:
+        raise ConfigError(f"{p}:1: empty cycle file (expected a header `time_s,speed_mps`)")
+    header = [h.strip() for h in header]
+    if len(header) < 2 or header[0] != "time_s" or header[1] not in _UNITS:
+        raise ConfigError(f"{p}:1: expected header `time_s,speed_mps` (or speed_mph / speed_kmh), "
+                          f"got {_short(','.join(header))!r}")
+    factor = _UNITS[header[1]]
+    ts: list[float] = []
+    vs: list[float] = []
+    for row in reader:
+        line = reader.line_num
+        if not row or all(not c.strip() for c in row):
+            continue
+        if len(row) < 2:
+            raise ConfigError(f"{p}:{line}: expected 2 columns (time_s, {header[1]}), got {len(row)}")
+        try:
+            t, v = float(row[0]), float(row[1])
+        except ValueError:
+            raise ConfigError(f"{p}:{line}: expected numbers, got {_short(row[0])!r}, {_short(row[1])!r}") from None
+        if not (math.isfinite(t) and math.isfinite(v)):
+            raise ConfigError(f"{p}:{line}: time and speed must be finite")
+        if v < 0:
+            raise ConfigError(f"{p}:{line}: speed must be >= 0, got {v}")
+        if v * factor > 100.0:
+            raise ConfigError(f"{p}:{line}: speed {v:g} {header[1][6:]} is beyond any drive cycle (expected ≤ 100 m/s)")
+        if ts and t <= ts[-1]:
+            raise ConfigError(f"{p}:{line}: time must increase strictly ({t} after {ts[-1]})")
+        ts.append(t)
+        vs.append(v * factor)
     return ts, vs
 
 
