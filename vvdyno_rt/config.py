@@ -12,6 +12,7 @@ path and what was expected; the CLI turns it into exit status 2 before anything 
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import Annotated, Any, Literal, Union
@@ -565,6 +566,15 @@ class _StrictLoader(yaml.SafeLoader):
             self._depth -= 1
 
 
+# YAML 1.1 (PyYAML) reads `1e300` and `1e-5` (no dot) as strings; strict numbers would then refuse them as
+# text, so the strict loader reads them as floats, as YAML 1.2 does
+_StrictLoader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(r"^[-+]?(?:[0-9][0-9_]*)(?:\.[0-9_]*)?[eE][-+]?[0-9]+$"),
+    list("-+0123456789"),
+)
+
+
 def _check_duplicates(node: yaml.Node, path: str) -> None:
     if isinstance(node, yaml.MappingNode):
         seen: dict[tuple[str, str], int] = {}
@@ -681,6 +691,7 @@ def _source_of(path: str, origin: dict[str, str], related: Sequence[str] = ()) -
     if related:
         srcs = [s for s in dict.fromkeys(_source_of(q, origin) for q in (path, *related)) if s != "embedded defaults"]
         return _short(", ".join(srcs), 200) if srcs else "embedded defaults"
+    path = re.sub(r"(\[\d+\])+$", "", path)  # a list element: who set the list
     probe = path
     while probe:
         if probe in origin:
@@ -854,7 +865,7 @@ def codec_problem(cfg: Config) -> tuple[str, str] | None:
             field = "dbc" if "cannot load DBC" in msg else ("signal" if ": signal " in msg else "message")
             path = f"can.{m.group(1)}.{field}"
         elif m:
-            path = "can.e2e_exempt"
+            path = "can.data_ids" if any(repr(n) in msg for n in cfg.can.data_ids) else "can.e2e_exempt"
         elif "cannot load DBC" in msg and cfg.can.dbc is None:
             for sub in ("speed", "torque"):
                 if getattr(cfg.can.signals, sub).dbc is not None and str(getattr(cfg.can.signals, sub).dbc) in msg:
