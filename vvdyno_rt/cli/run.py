@@ -40,7 +40,7 @@ def run(args) -> int:
     log = log_setup()
     args.sets = list(args.sets) + bus_overrides(args)
     cfg = load_controller(args, codec=True)  # ConfigError (also a bad DBC / signal map) -> exit 2, nothing opened
-    for s in unsafe_settings(cfg):
+    for s in unsafe_settings(cfg) + (["--autostart: the daemon enters RUNNING without a ControlRequest"] if args.autostart else []):
         log.warning("unsafe_setting", setting=s)
     db_path = None if args.no_db else str(args.db or default_db_path("run"))
     if db_path and not new_db_ok(db_path, "run"):
