@@ -11,7 +11,7 @@ import sys
 
 from .. import __version__
 from ..bus.factory import close_bus
-from ..config import dump_yaml
+from ..config import dump_yaml, unsafe_settings
 from ..logs import setup as log_setup
 from ..rt import rtsetup
 from ..rt.loop import Daemon
@@ -43,7 +43,9 @@ def add_arguments(p) -> None:
 def run(args) -> int:
     log = log_setup()
     args.sets = list(args.sets) + bus_overrides(args)
-    cfg = load_controller(args)  # ConfigError -> exit 2, nothing opened
+    cfg = load_controller(args, codec=True)  # ConfigError (also a bad DBC / signal map) -> exit 2, nothing opened
+    for s in unsafe_settings(cfg) + (["--autostart: the daemon enters RUNNING without a ControlRequest"] if args.autostart else []):
+        log.warning("unsafe_setting", setting=s)
     if args.db and args.db_dir:
         print("vvdyno-rt run: --db and --db-dir: give one", file=sys.stderr)
         return 2
