@@ -146,6 +146,6 @@ def test_a_long_stall_faults_only_while_running():
     t += 0.05
     assert sv.update(t, **OK, enable=True, stalled_periods=50) == State.FAULT
     ev = [e for e in sv.drain_events() if e[2] == "fault"]
-    assert ev[-1][3] == {"fault": "OVERRUN", "stalled_ms": 50.0}
+    assert ev[-1][3] == {"fault": "OVERRUN", "code": 8, "stalled_ms": 50.0}
     sv2 = Supervisor(SupervisorConfig(), DT)
     assert sv2.update(0.0, **OK, stalled_periods=500) != State.FAULT

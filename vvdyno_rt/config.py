@@ -471,7 +471,7 @@ class PlantTorqueCell(_Model):
 
 
 class PlantPowertrain(_Model):
-    time_constant_s: Q(ge=1e-4, le=100) = 0.1
+    time_constant_s: Q(ge=1e-7, le=100) = 0.1  # verify response: a near-ideal step (1e-6 s)
     torque_limit_nm: Q(ge=0.1, le=1e5) = 95.0
 
 

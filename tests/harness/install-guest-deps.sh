@@ -3,7 +3,7 @@
 #
 #   - apt packages: qemu-system-x86 (the emulator), busybox-static (initramfs userland), can-utils
 #     (cansend/candump used by tests), iproute2 (ip link add ... type vcan), kmod (module autoload on
-#     native hosts).
+#     native hosts), systemd (booted as PID 1 in the systemd guest; the machines have 252 but do not run it).
 #   - the Debian linux-image-<ver>-amd64 package, fetched with `apt-get download` and unpacked with
 #     `dpkg -x` (NOT installed) into $VVDYNO_GUEST_CACHE/kernel/<ver>/ (default /var/cache/vvdyno-rt/guest).
 #
@@ -15,7 +15,7 @@
 set -euo pipefail
 
 CACHE="${VVDYNO_GUEST_CACHE:-/var/cache/vvdyno-rt/guest}"
-PKGS=(qemu-system-x86 busybox-static can-utils iproute2 kmod)
+PKGS=(qemu-system-x86 busybox-static can-utils iproute2 kmod systemd)
 
 log() { echo "install-guest-deps: $*" >&2; }
 

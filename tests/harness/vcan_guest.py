@@ -11,8 +11,12 @@ guest   otherwise, when ``qemu-system-x86_64``, a static busybox and an unpacked
         host as that item's result, so passes/failures/skips count as real tests.
 skip    neither: vcan tests are skipped with the reason.
 
+Tests marked ``systemd`` go the same way to a second guest that boots systemd 252 as PID 1 on an overlay of
+the host root (VVDYNO_SYSTEMD_MODE auto|guest|native|skip; native = install the units on THIS machine).
+
 Environment knobs:
   VVDYNO_VCAN_MODE          auto (default) | native | guest | skip
+  VVDYNO_REQUIRE_GUEST_TESTS  1: a vcan/systemd test that would skip fails instead (.ci/run sets it)
   VVDYNO_GUEST_CACHE        cache dir (default /var/cache/vvdyno-rt/guest): kernel/<ver>/ (from the
                             install script), initramfs/, jobs/ (per-run dir with console.log)
   VVDYNO_GUEST_KERNEL       kernel version to use (default: newest unpacked)
@@ -82,7 +86,7 @@ MARK_DONE = "vvdyno-guest: command done rc="
 PASS_ENV = ["PATH", "HOME", "USER", "LOGNAME", "LANG", "LC_ALL", "LC_CTYPE", "TZ", "PYTHONPATH",
             "PYTHONHASHSEED", "PYTHONWARNINGS", "PYTHONDONTWRITEBYTECODE", "PYTHONPYCACHEPREFIX",
             "VIRTUAL_ENV", "PYENV_ROOT", "PYENV_VERSION", "CI"]
-HARNESS_ENV = {"VVDYNO_VCAN_MODE", "VVDYNO_SYSTEMD_MODE", ENV_IN_GUEST, ENV_RESULT, ENV_NODEIDS, ENV_KIND}
+HARNESS_ENV = {"VVDYNO_VCAN_MODE", "VVDYNO_SYSTEMD_MODE", "VVDYNO_REQUIRE_GUEST_TESTS", ENV_IN_GUEST, ENV_RESULT, ENV_NODEIDS, ENV_KIND}
 
 
 def _env_int(name: str, default: int) -> int:
@@ -871,6 +875,8 @@ class VcanGuestPlugin:
             return
         d = self.mode()
         if d.mode == "skip":
+            if os.environ.get("VVDYNO_REQUIRE_GUEST_TESTS") == "1":  # CI (.ci/run): these tests must run
+                pytest.fail(f"{self.kind} tests cannot run here and VVDYNO_REQUIRE_GUEST_TESTS=1: {d.reason}")
             pytest.skip(d.reason)
         self.n_native += d.mode == "native"
 
