@@ -41,6 +41,8 @@ class Fault(IntEnum):
     OVERRUN = 8
     DYNO_FAULT = 9
     SECOND_CONTROLLER = 10  # another node sends DynoCommand on our bus
+    TELEMETRY = 11  # the logger process died, or the run database could not be written (disk full, I/O error)
+    CELL_IMPLAUSIBLE = 12  # torque-cell status bits, a step no shaft can make, repeated or back-in-time frames
 
 
 class Supervisor:
