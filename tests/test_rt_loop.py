@@ -1,56 +1,153 @@
-"""The daemon's tick (clock injected) on a python-can virtual bus: a long loop stall while RUNNING faults at
-once and the command goes safe (the drive ran without commands; catching up would slam the dyno)."""
+"""The daemon's tick (clock injected) on a python-can virtual bus: after any loop gap the first command is the
+safe one and the controller restarts bumplessly; a stall of max_stall_periods while RUNNING faults at once
+(the drive ran without commands; catching up would slam the dyno); a dead logger or a full telemetry ring is
+the TELEMETRY fault, with the safe command and the fault code on the bus."""
 
 import can
+import pytest
 
 from vvdyno_rt.bus.codec import Codec
 from vvdyno_rt.bus.config import CanConfig
 from vvdyno_rt.config import Config
+from vvdyno_rt.rt.clock import PeriodicSchedule
 from vvdyno_rt.rt.loop import Daemon
 from vvdyno_rt.supervisor import Fault, State
 
+PERIOD = 1_000_000
 
-def test_a_stall_longer_than_max_stall_periods_faults_and_commands_safe():
-    # the virtual bus stamps frames with the wall clock, and this test runs 300 ticks in milliseconds: no rate check
-    cfg = Config(can=CanConfig(interface="virtual", channel="stall", rate_check_factor=None))
-    feeder = can.Bus(interface="virtual", channel="stall-test", receive_own_messages=False)
-    bus = can.Bus(interface="virtual", channel="stall-test", receive_own_messages=False)
+
+class Bench:
+    """A Daemon on a virtual bus, fed a TorqueCell every period and a DynoStatus every 10, clock injected."""
+
+    def __init__(self, name: str, **daemon_kw):
+        # the virtual bus stamps frames with the wall clock and these tests run ticks in microseconds: no rate check
+        self.cfg = Config(can=CanConfig(interface="virtual", channel=name, rate_check_factor=None))
+        self.feeder = can.Bus(interface="virtual", channel=name, receive_own_messages=False)
+        self.bus = can.Bus(interface="virtual", channel=name, receive_own_messages=False)
+        self.codec, self.enc = Codec(self.cfg.can), Codec(self.cfg.can)
+        self.events: list[tuple] = []
+        self.d = Daemon(self.cfg, self.bus, self.codec, autostart=True,
+                        push_event=lambda *e: self.events.append(e), **daemon_kw)
+        self.d._measure_compute = False
+        self.now = 1_000_000_000
+        self.d.start(self.now)
+        self.n = 0
+        self.w = 100.0
+
+    def feed(self) -> None:
+        msgs = [*self.enc.encode_cell(self.w, 20.0)]
+        if self.n % 10 == 0:
+            msgs.append(self.enc.encode_dyno_status(1.45e7, 0.0, 0))
+        self.n += 1
+        for m in msgs:
+            m.timestamp = self.now * 1e-9
+            self.feeder.send(m)
+        while self.feeder.recv(0) is not None:
+            pass
+
+    def tick(self, gap_periods: int = 0) -> State:
+        self.now += (1 + gap_periods) * PERIOD
+        self.feed()
+        return self.d.tick(self.now, skipped=gap_periods)
+
+    def command(self) -> dict:
+        return self.codec.messages["DynoCommand"].decode(self.d.last_command.data)
+
+    def close(self) -> None:
+        self.feeder.shutdown()
+        self.bus.shutdown()
+
+
+@pytest.fixture
+def bench(request):
+    b = Bench(request.node.name[:40])
+    yield b
+    b.close()
+
+
+def test_a_stall_longer_than_max_stall_periods_faults_and_commands_safe(bench):
+    for _ in range(200):
+        state = bench.tick()
+    assert state == State.RUNNING
+    # a 60-period stall (> max_stall_periods = 50): FAULT at once, OVERRUN, and the command sent is the safe one
+    assert bench.tick(gap_periods=60) == State.FAULT
+    assert bench.d.sup.fault == Fault.OVERRUN and bench.d.sup.fault_detail == {"stalled_ms": 60.0}
+    cmd = bench.command()
+    assert cmd["DC_U"] == bench.cfg.controller.limits.safe_u and cmd["DC_Enable"] == 0
+
+
+@pytest.mark.parametrize("gap", [3, 30, 49])
+def test_the_first_command_after_a_gap_is_safe_then_the_controller_restarts_bumplessly(bench, gap):
+    for _ in range(200):
+        bench.tick()
+    bench.w = 160.0  # the shaft got away during the gap (the drive dropped to U = 0 on its own timeout)
+    assert bench.tick(gap_periods=gap) == State.READY
+    cmd = bench.command()
+    assert cmd["DC_U"] == 0.0 and cmd["DC_Enable"] == 0, cmd
+    ev = [e for e in bench.events + bench.d.sup.drain_events() if e[2] == "state"]
+    assert ev[-1][3]["reason"] == "gap" and ev[-1][3]["gap_ms"] == float(gap), ev
+    # next tick: RUNNING again, restarted from the shaft (w_v = w): the feedback starts from zero error, no
+    # catch-up slam (the review's repro: u_fb -1.77 and U = -1 on the first tick after a 200 ms SIGSTOP)
+    assert bench.tick() == State.RUNNING
+    assert bench.d.ctl.w_v == pytest.approx(bench.w, abs=1.0)
+    assert abs(bench.d.ctl.u_fb) < 0.02, bench.d.ctl.u_fb
+
+
+def test_a_gap_shorter_than_gap_safe_periods_carries_on(bench):
+    for _ in range(200):
+        bench.tick()
+    assert bench.tick(gap_periods=2) == State.RUNNING
+    assert bench.command()["DC_Enable"] == 1
+
+
+def test_a_late_wake_up_is_a_gap_not_only_lateness():
+    """The repro of the review: SIGSTOP while asleep -> the schedule woke 200 periods late; it must say so."""
+    clock = [0]
+
+    class Sleeper:  # the process was stopped inside the sleep: it wakes 200 ms after the deadline
+        use_clock_nanosleep = False
+
+        def sleep_until(self, d):
+            clock[0] = d + 200 * PERIOD + 1234
+
+    s = PeriodicSchedule(PERIOD, clock=lambda: clock[0])
+    s._sleeper = Sleeper()
+    s.start(0)
+    late = s.wait()
+    assert late == 200 * PERIOD + 1234  # the jitter statistics keep the full lateness
+    assert s.last_skipped == 200 and s.missed_deadlines == 200 and s.overruns == 1 and s.consecutive_overruns == 1
+    assert s.deadline_ns == 202 * PERIOD  # the grid moved on: no burst of catch-up ticks
+    s._sleeper = type("On", (), {"sleep_until": lambda self, d: clock.__setitem__(0, d)})()
+    s.wait()
+    assert s.last_skipped == 0 and s.consecutive_overruns == 0
+
+
+@pytest.mark.parametrize("how", ["logger died", "ring full"])
+def test_telemetry_loss_is_the_telemetry_fault_with_the_safe_command(how):
+    alive = [True]
+    pushed = [0]
+
+    def push(_values):
+        pushed[0] += 1
+        return not (how == "ring full" and pushed[0] > 250)
+
+    b = Bench("telemetry-" + how.replace(" ", "-"), push_sample=push,
+              telemetry_alive=(lambda: alive[0]) if how == "logger died" else None)
     try:
-        codec, enc = Codec(cfg.can), Codec(cfg.can)
-        d = Daemon(cfg, bus, codec, autostart=True)
-        d._measure_compute = False
-        now = 1_000_000_000
-        d.start(now)
-        period = 1_000_000
-
-        n = [0]
-
-        def feed(now_ns):  # TorqueCell every period, DynoStatus every 10 (their DBC cycle times)
-            msgs = [*enc.encode_cell(100.0, 20.0)] + ([enc.encode_dyno_status(1.45e7, 0.0, 0)] if n[0] % 10 == 0 else [])
-            n[0] += 1
-            for m in msgs:
-                m.timestamp = now_ns * 1e-9
-                feeder.send(m)
-            while feeder.recv(0) is not None:
-                pass
-
-        state = None
-        for _ in range(200):
-            now += period
-            feed(now)
-            state = d.tick(now)
-        assert state == State.RUNNING
-        # a 30-period stall: still RUNNING
-        now += 31 * period
-        feed(now)
-        assert d.tick(now, skipped=30) == State.RUNNING
-        # a 60-period stall (> max_stall_periods = 50): FAULT, OVERRUN, and the command sent is the safe one
-        now += 61 * period
-        feed(now)
-        assert d.tick(now, skipped=60) == State.FAULT
-        assert d.sup.fault == Fault.OVERRUN and d.sup.fault_detail == {"stalled_ms": 60.0}
-        cmd = codec.messages["DynoCommand"].decode(d.last_command.data)
-        assert cmd["DC_U"] == cfg.controller.limits.safe_u and cmd["DC_Enable"] == 0
+        for _ in range(240):
+            assert b.tick() in (State.WAIT_SENSORS, State.READY, State.RUNNING)
+        assert b.d.sup.state == State.RUNNING
+        alive[0] = False
+        states = [b.tick() for _ in range(30)]
+        assert states[-1] == State.FAULT and b.d.sup.fault == Fault.TELEMETRY, (states, b.d.sup.fault)
+        assert states.index(State.FAULT) <= 2 * b.cfg.loop.status_every_n
+        cmd = b.command()
+        assert cmd["DC_U"] == 0.0 and cmd["DC_Enable"] == 0
+        # and the automation system sees why: ControllerStatus carries code 11
+        b.d._send = lambda m, _s=b.d._send: (setattr(b, "last_status", m) if m.arbitration_id == 0x030 else None, _s(m))[1]
+        for _ in range(b.cfg.loop.status_every_n + 1):
+            b.tick()
+        st = b.codec.messages["ControllerStatus"].decode(b.last_status.data, decode_choices=False)
+        assert st["CS_FaultCode"] == int(Fault.TELEMETRY) == 11 and st["CS_State"] == int(State.FAULT)
     finally:
-        feeder.shutdown()
-        bus.shutdown()
+        b.close()

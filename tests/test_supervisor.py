@@ -142,7 +142,12 @@ def test_a_long_stall_faults_only_while_running():
     U = 0) -- a fault while RUNNING; shorter stalls and stalls before RUNNING are not."""
     sv, t = running()
     t += DT
-    assert sv.update(t, **OK, enable=True, stalled_periods=49) == State.RUNNING
+    # shorter than a stall: not a fault, but the first command after the gap is the safe one (READY for a tick)
+    assert sv.update(t, **OK, enable=True, stalled_periods=49) == State.READY
+    assert sv.command(0.7) == 0.0
+    t += DT
+    assert sv.update(t, **OK, enable=True) == State.RUNNING and sv.started  # bumpless restart
+    assert sv.update(t + DT, **OK, enable=True, stalled_periods=2) == State.RUNNING  # < gap_safe_periods
     t += 0.05
     assert sv.update(t, **OK, enable=True, stalled_periods=50) == State.FAULT
     ev = [e for e in sv.drain_events() if e[2] == "fault"]

@@ -285,6 +285,8 @@ def test_watchdog_kills_a_stopped_daemon_restart_brings_it_back_with_a_new_run_d
     finally:
         con.close()
     assert n_old > 0.5 * RATE_HZ and meta.get("config_yaml"), (n_old, sorted(meta))
+    # how it ended, written by ExecStopPost (vvdyno-rt finalize) from systemd's SERVICE_RESULT
+    assert "watchdog" in meta.get("outcome", ""), meta.get("outcome")
     # the emulated drive through the gap: U = 0 from its own timeout until the new daemon drives it again
     timeout_ns = int(3 * 1e9 / RATE_HZ) + int(2e9 / RATE_HZ)  # the drive's timeout + the last command in flight
     rows = _truth_rows(truth, t_stop + timeout_ns)
@@ -297,6 +299,7 @@ def test_watchdog_kills_a_stopped_daemon_restart_brings_it_back_with_a_new_run_d
     record_property("drive_u0_gap_s", round((resumed - t_stop) * 1e-9, 2))
     record_property("drive_u0_gap_steps", len(gap))
     record_property("old_run_samples", n_old)
+    record_property("old_run_outcome", meta.get("outcome"))
 
 
 def test_stop_leaves_the_safe_command_last_on_the_bus(running):

@@ -123,6 +123,19 @@ def test_overflow_recorded_in_meta(tmp_path):
     assert read_samples(db)["tick"].tolist() == list(range(64))
 
 
+def test_wait_ready_reports_an_uncreatable_database_and_a_created_one(tmp_path):
+    lp = LoggerProcess("/proc/vvdyno-no-such-dir/run.db")  # /proc refuses even root
+    lp.start()
+    why = lp.wait_ready(30.0)
+    lp.stop(timeout=5)
+    assert why is not None and "No such file" in why, why
+    ok = LoggerProcess(tmp_path / "run.db", {"mode": "t"})
+    ok.start()
+    assert ok.wait_ready(30.0) is None
+    assert read_meta(tmp_path / "run.db")["mode"] == "t"  # meta is in before the daemon goes on
+    ok.stop()
+
+
 def test_stop_is_prompt(tmp_path):
     lp = LoggerProcess(tmp_path / "run.db")
     lp.start()
@@ -168,6 +181,8 @@ def test_producer_death_drains_and_closes_db(tmp_path):
             break
         time.sleep(0.05)
     assert '"stop_reason": "eof"' in meta["logger_stats"], meta
+    # the daemon could not say how its run ended: the logger does
+    assert meta["outcome"] == "killed: the daemon died without stopping (eof); 2000 samples recorded", meta
     assert read_samples(db)["tick"].tolist() == list(range(2000))
     assert [e[2] for e in read_events(db)] == ["last_words"]
 

@@ -229,7 +229,8 @@ def test_bad_frames_are_counted_never_crash(hub_rig, tmp_path):
         finish(emu)
     finally:
         probe.close()
-    assert rc == 0, diagnose(tmp_path, probe)
+    # a latched fault at the end is exit status 3 (run.EXIT_FAULT)
+    assert rc == (0 if summary["fault"] == "NONE" else 3), (rc, summary["fault"], diagnose(tmp_path, probe))
     rx = summary["rx"]
     assert rx["bad_crc"] >= 5 and rx["bad_dlc"] >= 5, rx
     # unknown IDs: the hub delivers them (software), SocketCAN's kernel filters drop them before us
@@ -251,3 +252,76 @@ def test_bad_config_exits_2_and_sends_nothing(hub_rig, tmp_path):
         assert probe.of("DynoCommand") == [] and probe.of("ControllerStatus") == []
     finally:
         probe.close()
+
+
+def _logger_pid(daemon_pid: int) -> int:
+    """The daemon's logger child (python -m vvdyno_rt.telemetry.logger)."""
+    from pathlib import Path
+
+    for tid in Path(f"/proc/{daemon_pid}/task").iterdir():
+        for pid in (tid / "children").read_text().split():
+            if "vvdyno_rt.telemetry.logger" in Path(f"/proc/{pid}/cmdline").read_bytes().decode(errors="replace"):
+                return int(pid)
+    raise AssertionError(f"no logger child of {daemon_pid}")
+
+
+def test_a_killed_logger_is_the_telemetry_fault_and_a_nonzero_exit(hub_rig, tmp_path):
+    """The review's repro: SIGKILL of the logger left the daemon RUNNING, exit 0, 38 % of the ticks and
+    'stopped: SIGTERM'. Now: TELEMETRY fault (code 11 on the bus), safe command, exit 3, meta says so."""
+    import os
+
+    from vvdyno_rt.supervisor import Fault
+
+    probe, emu, dmn, db, truth = start_pair(hub_rig, tmp_path, daemon_args=["--autostart"])
+    try:
+        assert probe.wait_state(RUNNING, 60 * SLOW), diagnose(tmp_path, probe)
+        time.sleep(1.0)
+        os.kill(_logger_pid(dmn.pid), signal.SIGKILL)
+        t_kill = time.monotonic()
+        assert probe.wait_state(FAULT, 5), diagnose(tmp_path, probe)
+        t_fault = next(t for t, d in probe.decoded("ControllerStatus") if t > t_kill and d["CS_State"] == FAULT)
+        assert probe.fault_code() == int(Fault.TELEMETRY), diagnose(tmp_path, probe)
+        cmds = [d for t, d in probe.decoded("DynoCommand") if t > t_fault]
+        assert cmds and all(d["DC_Enable"] == 0 and d["DC_U"] == 0.0 for d in cmds), cmds[:3]
+        rc, summary = finish(dmn)
+        finish(emu)
+    finally:
+        probe.close()
+    assert rc == 3 and summary["fault"] == "TELEMETRY", (rc, summary.get("fault"), diagnose(tmp_path))
+    meta = read_meta(db)
+    assert meta["outcome"] == "stopped: SIGTERM; fault TELEMETRY latched", meta.get("outcome")
+    print(f"\nlogger SIGKILL -> TELEMETRY fault on the bus after {(t_fault - t_kill) * 1e3:.0f} ms")
+
+
+def test_sigstop_of_the_daemon_then_the_first_command_is_the_safe_one(hub_rig, tmp_path):
+    """The review's repro: kill -STOP; sleep 0.2; kill -CONT -> the first DynoCommand after SIGCONT was
+    U = -1, enable 1. Now: the first command after the gap is the safe one, and a gap of max_stall_periods
+    (200 on the hub rig) is the OVERRUN fault; a 20 ms gap comes back to RUNNING with a bumpless restart."""
+    from vvdyno_rt.supervisor import Fault
+
+    probe, emu, dmn, db, truth = start_pair(hub_rig, tmp_path, daemon_args=["--autostart"])
+    try:
+        assert probe.wait_state(RUNNING, 60 * SLOW), diagnose(tmp_path, probe)
+        time.sleep(1.0)
+        out = {}
+        for pause in (0.02, 0.3):  # the hub rig's stall fault is at 200 periods (HUB_STALL)
+            dmn.send_signal(signal.SIGSTOP)
+            time.sleep(pause)
+            t_cont = time.monotonic()
+            dmn.send_signal(signal.SIGCONT)
+            time.sleep(0.3)
+            first = next((d for t, d in probe.decoded("DynoCommand") if t > t_cont), None)
+            assert first is not None, diagnose(tmp_path, probe)
+            assert first["DC_Enable"] == 0 and first["DC_U"] == 0.0, (pause, first, diagnose(tmp_path, probe))
+            out[pause] = probe.controller_state()
+            if pause < 0.1:
+                assert probe.wait_state(RUNNING, 5), diagnose(tmp_path, probe)
+        assert out[0.3] == FAULT and probe.fault_code() == int(Fault.OVERRUN), diagnose(tmp_path, probe)
+        rc, summary = finish(dmn)
+        finish(emu)
+    finally:
+        probe.close()
+    assert rc == 3 and summary["fault"] == "OVERRUN", (rc, summary.get("fault"))
+    ev = read_events(db)
+    gaps = [e for e in ev if e[2] == "state" and e[3].get("reason") == "gap"]
+    assert gaps and gaps[0][3]["gap_ms"] >= 15.0, ev[-10:]

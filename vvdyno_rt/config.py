@@ -306,6 +306,9 @@ class SupervisorConfig(_Model):
     max_consecutive_overruns: I(ge=1, le=10**9) = 20
     # one loop stall of this many periods while RUNNING (50 ms at 1 kHz; the drive's own timeout is 10 ms): fault
     max_stall_periods: I(ge=1, le=10**9) = 50
+    # a loop gap (late wake-up, skipped periods, SIGSTOP) of this many periods while RUNNING: the first command
+    # after it is the safe one (READY for that tick), then the controller restarts bumplessly from the shaft
+    gap_safe_periods: I(ge=1, le=100) = 3
     e2e_error_limit: I(ge=1, le=10**9) = 10  # E2E errors within e2e_window_s -> fault
     e2e_window_s: Q(ge=1e-6, le=1e6) = 0.1
     safe_ramp_per_s: Q(ge=1e-6, le=1e6) | None = None  # None: step to safe U at once

@@ -108,6 +108,8 @@ class Supervisor:
         foreign_commands: int = 0,
         enable: bool = False,
         reset: bool = False,
+        telemetry_ok: bool = True,
+        telemetry_detail: dict | None = None,
     ) -> State:
         self.started = False
         st = self.state
@@ -139,6 +141,9 @@ class Supervisor:
             # one stall this long: the drive ran without commands (its own timeout put it at U = 0) and the
             # shaft got away from w_v; carrying on would slam the dyno to catch up. Latched, operator reset.
             self.trip(now, Fault.OVERRUN, stalled_ms=round(stalled_periods * self.dt * 1e3, 3))
+        elif not telemetry_ok:
+            # the run is its record: a dead logger, a write error or a full disk is a fault, not silent loss
+            self.trip(now, Fault.TELEMETRY, **(telemetry_detail or {}))
         elif self._e2e_bucket > self.cfg.e2e_error_limit:
             self.trip(now, Fault.E2E, errors_total=e2e_errors_total)
         elif st != State.WAIT_SENSORS and not fresh:
@@ -155,6 +160,12 @@ class Supervisor:
             self.trip(now, Fault.SECOND_CONTROLLER, frames=int(foreign_commands))
         self._foreign_seen = foreign_commands
         if self.state == State.FAULT:
+            return self.state
+        if st == State.RUNNING and stalled_periods >= self.cfg.gap_safe_periods:
+            # a gap shorter than a stall fault: whatever the controller computed across it (the shaft moved while
+            # the drive held or dropped the command) must not go out. This tick's command is the safe one; the
+            # enable (or autostart) takes it back to RUNNING next tick with a bumpless restart of the controller.
+            self._to(now, State.READY, reason="gap", gap_ms=round(stalled_periods * self.dt * 1e3, 3))
             return self.state
         if st == State.RUNNING:
             self._sat_s = self._sat_s + self.dt if saturated else 0.0

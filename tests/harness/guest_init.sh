@@ -15,8 +15,9 @@
 #      with the host's /bin/sh; stage2 runs the tests and powers off.
 #   systemd mode (vvdyno_mode=systemd): the host root over 9p is the read-only lower layer of an overlayfs
 #      with a tmpfs upper (the guest may install units and write /etc, /var, /opt without touching the
-#      host), the run's job dir is bind-mounted through so results reach the host, the runner units in
-#      $vvdyno_job/units/ are copied into /etc/systemd/system, and systemd 252 boots as PID 1 into
+#      host), the run's job dir is bind-mounted through so results reach the host, the files in
+#      $vvdyno_job/root/ (the runner units; a tmpfiles override so boot does not empty /tmp, where a
+#      checkout may live) are copied over the overlay's root, and systemd 252 boots as PID 1 into
 #      vvdyno-guest.target, whose one service runs stage2.sh (vcan0 is left to the units under test).
 # Kernel command line: vvdyno_job=<host dir of this run>  vvdyno_9pcache=<none|loose|mmap>
 #                      vvdyno_tmp=<tmpfs|host>  vvdyno_mode=<plain|systemd>
@@ -62,8 +63,7 @@ if [ "$mode" = systemd ]; then
     [ -f "/lower$job/stage2.sh" ] || die "no $job/stage2.sh on the host root"
     mount --bind "/lower$job" "/mnt$job" || die "bind mount of the job dir"
     mount -t tmpfs -o mode=0755 tmpfs /mnt/run || die "tmpfs on /run"
-    mkdir -p /mnt/etc/systemd/system
-    for u in "/mnt$job"/units/*; do cp "$u" /mnt/etc/systemd/system/ || die "cp $u"; done
+    cp -a "/mnt$job/root/." /mnt/ || die "copy of the guest's files (runner units, tmpfiles override)"
     mount --move /proc /mnt/proc || die "move /proc"
     mount --move /sys /mnt/sys || die "move /sys"
     mount --move /dev /mnt/dev || die "move /dev"

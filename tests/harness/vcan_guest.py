@@ -646,9 +646,14 @@ def start_guest(argv: list[str], cwd: str, extra_env: dict[str, str] | None = No
         env["TMPDIR"] = "/run/tmp"  # guest-private tmpfs; /tmp is the host's (see guest_init.sh)
     (job / "stage2.sh").write_text(_stage2_script(run, cwd, env, kind))
     if kind == "systemd":
-        (job / "units").mkdir()
+        unitdir = job / "root" / "etc" / "systemd" / "system"
+        unitdir.mkdir(parents=True)
         for name, text in _systemd_units(job).items():
-            (job / "units" / name).write_text(text)
+            (unitdir / name).write_text(text)
+        # Debian's tmp.conf says "D /tmp": systemd-tmpfiles --boot would empty /tmp (in the overlay only, but a
+        # checkout or interpreter under /tmp would vanish for the tests); keep /tmp as the host has it
+        (job / "root" / "etc" / "tmpfiles.d").mkdir(parents=True)
+        (job / "root" / "etc" / "tmpfiles.d" / "tmp.conf").write_text("d /tmp 1777 root root -\n")
     secmodel = "passthrough" if os.geteuid() == 0 else "none"
     cmdline = (f"console=ttyS0 panic=-1 quiet mitigations=off vvdyno_job={job} vvdyno_9pcache={p9cache} "
                f"vvdyno_tmp={tmpmode} vvdyno_mode={'systemd' if kind == 'systemd' else 'plain'} "

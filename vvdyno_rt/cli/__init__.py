@@ -6,7 +6,7 @@ import argparse
 import importlib
 import sys
 
-COMMANDS = ["design", "sim", "run", "emulate", "demo", "check", "replay", "verify", "report", "export"]
+COMMANDS = ["design", "sim", "run", "emulate", "demo", "check", "replay", "verify", "report", "export", "finalize"]
 
 
 def build_parser() -> tuple[argparse.ArgumentParser, dict]:

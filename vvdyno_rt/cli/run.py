@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import datetime as _dt
 import signal
+import sqlite3
 import sys
 
 from .. import __version__
@@ -22,6 +23,7 @@ from .common import add_config_options, load_controller, new_db_ok, print_json
 from .common_bus import add_bus_options, bus_overrides, open_codec_and_bus
 
 HELP = "run the real-time controller daemon on the CAN bus"
+EXIT_FAULT = 3  # the run ended with a latched fault (its name in the journal's stop line and in meta.outcome)
 LOGGER_READY_S = 60.0  # the logger process's start (imports) and the database's creation; ~1 s on a PC
 
 
@@ -86,6 +88,7 @@ def run(args) -> int:
             push_frame=logger.push_frame if (logger and args.raw_log) else None,
             push_event=logger.event if logger else None,
             log_event=lambda t, level, event, detail: getattr(log, level, log.info)(event, t_s=round(t, 4), **detail),
+            telemetry_alive=logger.is_alive if logger else None,
             notifier=notifier,
             autostart=True if args.autostart else None,
             trigger=args.trigger,
@@ -109,17 +112,28 @@ def run(args) -> int:
         if rt is not None:
             rt.close()
         logsum = logger.stop() if logger else None
+        fault = summary.get("fault", "NONE") if summary else "NONE"
+        outcome = f"stopped: {daemon.stop_reason or 'error'}" if daemon is not None else "failed: start-up"
+        if fault != "NONE":
+            outcome += f"; fault {fault} latched"
         if db_path and daemon is not None:
-            with RunDB(db_path, new=False) as db:
-                db.set_meta("t0_monotonic_ns", str(daemon.t0_ns))
-                db.set_meta("outcome", f"stopped: {daemon.stop_reason or 'error'}")
-                db.set_meta("daemon_summary", summary)
-                if logsum is not None:
-                    db.set_meta("logger_summary", logsum)
+            try:
+                with RunDB(db_path, new=False) as db:
+                    db.set_meta("t0_monotonic_ns", str(daemon.t0_ns))
+                    db.set_meta("outcome", outcome)
+                    db.set_meta("daemon_summary", summary)
+                    if logsum is not None:
+                        db.set_meta("logger_summary", logsum)
+            except (sqlite3.Error, OSError) as e:  # disk full, I/O error: say so, and the exit says it too
+                log.error("run_database_failed", db=db_path, error=repr(e), outcome=outcome)
+                summary["db_error"] = repr(e)
     summary["db"] = db_path
     summary["stop_reason"] = daemon.stop_reason
+    summary["outcome"] = outcome
     log.info("stop", reason=daemon.stop_reason, ticks=summary.get("ticks"), overruns=summary.get("overruns"),
-             final_state=summary.get("final_state"), fault=summary.get("fault"))
+             final_state=summary.get("final_state"), fault=fault, outcome=outcome)
     if args.json:
         print_json(summary)
-    return 0
+    if fault != "NONE":
+        return EXIT_FAULT
+    return 1 if "db_error" in summary else 0

@@ -95,7 +95,8 @@ class PeriodicSchedule:
 
     Overrun: if ``wait()`` is entered at or after the deadline it was about to sleep to (the tick's
     work ran past it), the overrun is counted and the schedule skips *forward on the grid* to the first
-    deadline still in the future and sleeps to it. Missed deadlines are never caught up in a burst;
+    deadline still in the future and sleeps to it. A wake-up a period or more after its deadline (the
+    process was stopped or starved while asleep) skips the grid points it slept through the same way. Missed deadlines are never caught up in a burst;
     ``last_skipped`` says how many grid points were dropped (so the tick's dt is
     ``(1 + last_skipped) * period``). ``consecutive_overruns`` resets on the first on-time tick; the
     supervisor faults when it reaches its configured N.
@@ -195,8 +196,22 @@ class PeriodicSchedule:
         self.last_lateness_ns = late
         if late > self.max_lateness_ns:
             self.max_lateness_ns = late
+        period = self.period_ns
+        if late >= period:
+            # woken a period or more late (a stall in the sleep: SIGSTOP, a host hiccup): the grid points slept
+            # through are missed deadlines like those of an overrun, and this tick stands for the last of them
+            k = late // period
+            d += k * period
+            self.missed_deadlines += k
+            self.last_skipped += k
+            if self.last_skipped == k:  # not already counted as an overrun on entry
+                self.overruns += 1
+                c = self.consecutive_overruns + 1
+                self.consecutive_overruns = c
+                if c > self.max_consecutive_overruns:
+                    self.max_consecutive_overruns = c
         self.ticks += 1
-        self.deadline_ns = d + self.period_ns
+        self.deadline_ns = d + period
         return late
 
     @property

@@ -68,6 +68,7 @@ class Daemon:
         push_frame=None,  # callable(can.Message, is_rx) -> bool, for the raw CAN log
         push_event=None,  # callable(t_s, level, event, detail) -> bool
         log_event=None,  # callable(t_s, level, event, detail): the supervisor's events to the journal (rare)
+        telemetry_alive=None,  # callable() -> bool, e.g. LoggerProcess.is_alive; polled every status period
         notifier=None,  # rt.sdnotify.SdNotifier or None
         autostart: bool | None = None,
         trigger: str | None = None,
@@ -90,6 +91,7 @@ class Daemon:
         self.push_frame = push_frame
         self.push_event = push_event
         self.log_event = log_event
+        self.telemetry_alive = telemetry_alive
         self.notifier = notifier
         self.stats = LoopStats()
         self._max_samples = max_lateness_samples
@@ -132,6 +134,8 @@ class Daemon:
         self._last_status_ns = 0
         self._cell_seq_seen = 0
         self._bus_error_this_tick = False
+        self._telemetry_ok = True
+        self._telemetry_detail: dict | None = None
         # systemd watchdog: a ping every WatchdogSec / 2, sent only from a healthy tick; a due ping that meets an
         # overrun or a bus error goes out on the next healthy tick (not a whole period later, which would
         # reach WatchdogSec after one unlucky overrun)
@@ -198,6 +202,8 @@ class Daemon:
             foreign_commands=rx.dyno_command_seq,  # we never receive our own: any is a second controller
             enable=bool(cr.enable) if cr is not None else False,
             reset=rx.take_reset(),
+            telemetry_ok=self._telemetry_ok,
+            telemetry_detail=self._telemetry_detail,
         )
         self._bus_error_this_tick = False
         if sup.started:
@@ -210,6 +216,12 @@ class Daemon:
             u_ctl = cfg.controller.limits.safe_u
         u = sup.command(u_ctl)
         # ------------------------------------------------------------ write
+        late_send = self._late_send_ns
+        if late_send and running and time.monotonic_ns() - now >= late_send:
+            # stopped or starved between the wake-up and here (SIGSTOP mid-tick): this U is stale, it must not
+            # be the first command after the gap; the schedule sees the gap next tick (READY, bumpless restart)
+            u, running = cfg.controller.limits.safe_u, False
+            flags |= FLAG_OVERRUN
         cmd = codec.encode_dyno_command(u, running)
         if not self._send(cmd):
             flags |= FLAG_BUS_ERROR
@@ -217,6 +229,9 @@ class Daemon:
         self.last_command = cmd
         if tick % cfg.loop.status_every_n == 0 or (not running and now - self._last_status_ns > 10_000_000):
             self._last_status_ns = now
+            if self._telemetry_ok and self.telemetry_alive is not None and not self.telemetry_alive():
+                self._telemetry_ok = False
+                self._telemetry_detail = {"reason": "logger process died"}
             self._send(codec.encode_controller_status(ctl.w_v, ctl.t_veh_hat, int(state), int(sup.fault)))
             for ev in sup.drain_events():
                 self._event(*ev)
@@ -241,9 +256,13 @@ class Daemon:
             period_us, comp_us, _NAN, _NAN, _NAN, _NAN,
         )):
             stats.telemetry_drops += 1
+            if self._telemetry_ok:  # the ring is full: the logger is not keeping up (or gone): samples are lost
+                self._telemetry_ok = False
+                self._telemetry_detail = {"reason": "telemetry ring full", "tick": tick}
         return state
 
     _measure_compute = True
+    _late_send_ns = 0  # run() sets it: a tick whose send comes this late after its wake-up sends the safe command
 
     # ------------------------------------------------------------------ the loop
     def run(self, duration_s: float | None = None) -> dict:
@@ -257,6 +276,8 @@ class Daemon:
         sched.start(t0)
         frame_trigger = self.trigger == "frame"
         recv_timeout_ns = int(cfg.supervisor.stale_ms * 1e6)
+        if not frame_trigger:  # the torque cell is the clock in frame mode: its gaps are staleness
+            self._late_send_ns = cfg.supervisor.gap_safe_periods * self.period_ns
         handler = self.handler
         tick = self.tick
         while True:

@@ -202,6 +202,10 @@ def run_logger(
         if events is not None:
             overflows["events"] = events.overflows
         stats = dict(counts, stop_reason=reason)
+        if reason in ("eof", "producer_dead"):
+            # the daemon went away without stopping us (SIGKILL, a crash): it will not write how the run ended
+            db.set_meta("outcome", f"killed: the daemon died without stopping ({reason}); "
+                                   f"{counts['samples']} samples recorded")
         db.set_meta("ring_overflows", overflows)
         db.set_meta("logger_stats", stats)
         log("logger_done", overflows=overflows, **stats)
