@@ -33,9 +33,11 @@ class Bench:
         self.d.start(self.now)
         self.n = 0
         self.w = 100.0
+        # the cell reads the road load at w: the virtual vehicle cruises at w, a steady state for the loop
+        self.t = self.d.ctl.vehicle.road.torque(self.w)
 
     def feed(self) -> None:
-        msgs = [*self.enc.encode_cell(self.w, 20.0)]
+        msgs = [*self.enc.encode_cell(self.w, self.t)]
         if self.n % 10 == 0:
             msgs.append(self.enc.encode_dyno_status(1.45e7, 0.0, 0))
         self.n += 1
@@ -78,9 +80,13 @@ def test_a_stall_longer_than_max_stall_periods_faults_and_commands_safe(bench):
 
 @pytest.mark.parametrize("gap", [3, 30, 49])
 def test_the_first_command_after_a_gap_is_safe_then_the_controller_restarts_bumplessly(bench, gap):
-    for _ in range(200):
+    for _ in range(1500):
         bench.tick()
-    bench.w = 160.0  # the shaft got away during the gap (the drive dropped to U = 0 on its own timeout)
+    bench.d.ctl.theta = [1.2, 0.9]  # as if learned on this rig (a fresh start would begin again at 1, 1)
+    for _ in range(300):
+        bench.tick()
+    u_before, theta = bench.d.ctl.u, list(bench.d.ctl.theta)
+    bench.w = 100.5  # the shaft moved during the gap (the drive held or dropped the command)
     assert bench.tick(gap_periods=gap) == State.READY
     cmd = bench.command()
     assert cmd["DC_U"] == 0.0 and cmd["DC_Enable"] == 0, cmd
@@ -91,6 +97,9 @@ def test_the_first_command_after_a_gap_is_safe_then_the_controller_restarts_bump
     assert bench.tick() == State.RUNNING
     assert bench.d.ctl.w_v == pytest.approx(bench.w, abs=1.0)
     assert abs(bench.d.ctl.u_fb) < 0.02, bench.d.ctl.u_fb
+    # the inversion resumes from the swashplate where it was (near the last command), the learned gains kept
+    assert abs(bench.command()["DC_U"] - u_before) < 0.1, (bench.command(), u_before)
+    assert bench.d.ctl.theta == pytest.approx(theta, abs=1e-3) and theta[0] > 1.15
 
 
 def test_a_gap_shorter_than_gap_safe_periods_carries_on(bench):

@@ -69,6 +69,8 @@ class Supervisor:
         self._u_out = safe_u
         self._ramp = (cfg.safe_ramp_per_s * dt) if cfg.safe_ramp_per_s else math.inf
         self.started = False  # True on the tick RUNNING is entered (the loop resets the controller bumplessly)
+        self.resumed = False  # ... and it is a resume after a loop gap (the controller keeps what it learned)
+        self._after_gap = False
 
     # ------------------------------------------------------------------ transitions
     def _to(self, now: float, state: State, level: str = "info", **detail) -> None:
@@ -80,6 +82,7 @@ class Supervisor:
         """Enter FAULT (latched). The first fault is kept; later ones are logged as events only."""
         if self.state == State.STOPPING:
             return
+        self._after_gap = False
         if self.state != State.FAULT:
             self.fault = fault
             self.fault_detail = detail
@@ -111,7 +114,7 @@ class Supervisor:
         telemetry_ok: bool = True,
         telemetry_detail: dict | None = None,
     ) -> State:
-        self.started = False
+        self.started = self.resumed = False
         st = self.state
         reset_edge = reset and not self._reset_prev
         self._reset_prev = reset
@@ -166,6 +169,7 @@ class Supervisor:
             # the drive held or dropped the command) must not go out. This tick's command is the safe one; the
             # enable (or autostart) takes it back to RUNNING next tick with a bumpless restart of the controller.
             self._to(now, State.READY, reason="gap", gap_ms=round(stalled_periods * self.dt * 1e3, 3))
+            self._after_gap = True
             return self.state
         if st == State.RUNNING:
             self._sat_s = self._sat_s + self.dt if saturated else 0.0
@@ -183,6 +187,7 @@ class Supervisor:
                 self._sat_s = 0.0
                 self._to(now, State.RUNNING)
                 self.started = True
+                self.resumed, self._after_gap = self._after_gap, False
         return self.state
 
     def command(self, u_controller: float) -> float:

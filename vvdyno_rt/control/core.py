@@ -89,18 +89,24 @@ class Controller:
         self.u = self.safe_u
         self.flags = 0
 
-    def reset(self, w: float, t_meas_raw: float, dp_pa: float, u_now: float | None = None) -> None:
+    def reset(self, w: float, t_meas_raw: float, dp_pa: float, u_now: float | None = None,
+              resume: bool = False) -> None:
         """Bumpless start: w_v = w, observer at (w, T_meas); the inversion starts from the swashplate at u_now (the
-        safe command unless given), the Tustin filter at its steady state."""
+        safe command unless given), the Tustin filter at its steady state. resume: after a loop gap of a few
+        periods the swashplate is where the inversion's model has it (the drive held or had just dropped the
+        last command), and the learned torque gains stay (the rig did not change)."""
         t_meas = self.t_sign * t_meas_raw - self.t_offset
         self.observer.reset(w, t_meas)
         self.vehicle.reset(w)
+        if resume and u_now is None:
+            u_now = getattr(self.ff.inv, "x", None)  # the model inversion's swashplate (None: Tustin, steady state)
         self.u = self.safe_u if u_now is None else u_now
         self.ff.reset(t_meas, self.vehicle.road.torque(w), w, dp_pa, x_now=self.u)
         self.fb.reset(w)
         self.rec_delta = 0.0
         self.rec_hold = None
-        self.theta = [1.0, 1.0]
+        if not resume:
+            self.theta = [1.0, 1.0]
         self.t_veh_hat, self.w_v = t_meas, w
         self.flags = 0
 

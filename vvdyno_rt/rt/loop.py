@@ -207,7 +207,7 @@ class Daemon:
         )
         self._bus_error_this_tick = False
         if sup.started:
-            ctl.reset(w, t_meas, dp)
+            ctl.reset(w, t_meas, dp, resume=sup.resumed)  # resumed: after a gap (the swashplate near where it was)
         running = state == State.RUNNING
         if running:
             u_ctl = ctl.step(w, t_meas, dp)
