@@ -153,7 +153,10 @@ class RxFrame(NamedTuple):
 class RxStats:
     """Receive counters. ``rejected`` is the sum of the REJECT_CATEGORIES."""
 
-    __slots__ = REJECT_CATEGORIES + ("accepted", "lost_frames", "counter_gaps")
+    #: cell_* (torque-cell messages only, counted by :class:`RxState`): frames the E2E check accepted but that
+    #: are not used as a measurement -- status bits set, a step no shaft can make, the first frame after a gap
+    __slots__ = REJECT_CATEGORIES + ("accepted", "lost_frames", "counter_gaps",
+                                     "cell_status_bad", "cell_step_bad", "cell_gap_dropped")
 
     def __init__(self) -> None:
         for name in self.__slots__:
@@ -304,7 +307,7 @@ class RxChecker:
     """Receive-side checks and decoding of one message (one arbitration ID)."""
 
     __slots__ = ("kind", "name", "message", "frame_id", "is_extended", "length", "decode",
-                 "data_ids", "extract", "stats", "max_gap", "_h1", "_h2", "_h3",
+                 "data_ids", "extract", "stats", "max_gap", "_h1", "_h2", "_h3", "_last", "last_gap",
                  "_win_len", "_win_limit", "_win_t0", "_win_n")
 
     def __init__(self, kind: str, message, data_ids: tuple[int, ...] | None,
@@ -333,6 +336,8 @@ class RxChecker:
     def reset(self) -> None:
         """Forget the counter history and the rate window (e.g. after a long silence)."""
         self._h1 = self._h2 = self._h3 = -1
+        self._last = None  # the payload of the frame that set _h1 (a reference, not a copy)
+        self.last_gap = 0  # frames lost just before the last accepted frame (0: it continued the sequence)
         self._win_t0 = -math.inf
         self._win_n = 0
 
@@ -351,11 +356,18 @@ class RxChecker:
                 st.bad_crc += 1
                 return None
             h1 = self._h1
+            self.last_gap = 0
             if h1 >= 0:
                 d = (c - h1) & 0x0F
                 if d == 0:
-                    st.repeated_counter += 1
+                    # the same frame again is a repetition; the same counter with other contents is a second
+                    # sender (e.g. a forger sending the next counter just before the genuine frame)
+                    if data == self._last:
+                        st.repeated_counter += 1
+                    else:
+                        st.second_sender += 1
                     return None
+                self._last = data
                 h2 = self._h2
                 h3 = self._h3
                 self._h3 = h2
@@ -371,8 +383,10 @@ class RxChecker:
                         return None
                     st.lost_frames += d - 1
                     st.counter_gaps += 1
+                    self.last_gap = d - 1
             else:
                 self._h1 = c
+                self._last = data
         if self._win_limit:
             ts = msg.timestamp
             if ts > 0.0:
@@ -703,17 +717,42 @@ class RxState:
 
     ``*_seq`` counters increase by one per accepted frame (``cell_seq`` per complete pair):
     the supervisor measures staleness by when they last changed, on its own clock.
+
+    Torque-cell plausibility: a cell frame the E2E check accepted is still not used as a measurement (the
+    previous sample stays, as for a missing frame) when its TC_Status has any bit set (speed invalid, torque
+    invalid, overload; reserved), when it is the first frame after a counter gap (a frame whose counter jumped
+    ahead is as likely a replayed old frame as a genuine one after lost frames: the sequence must continue
+    before values are used again), or -- with ``cell_limits`` -- when speed or torque moved further from the
+    last used sample than a shaft can in the time between them (``cell_limits`` = (rad/s per s, N*m per s,
+    speed margin rad/s, torque margin N*m, nominal period s); the time is the frame spacing, at least the
+    nominal period per cell frame seen since). Each is counted here (``cell_status_bad`` with the bits in
+    ``cell_status_bits``, ``cell_step_bad``, ``cell_gap_dropped``) and in the checker's :class:`RxStats`;
+    :meth:`cell_sequence_errors` sums the cell frames the counter check rejected (repeated, jump, second
+    sender / counter conflict). The supervisor faults on them past a limit.
     """
 
     __slots__ = ("check", "cell", "cell_status", "cell_seq", "cell_timestamp", "_sp", "_tq",
+                 "cell_status_bad", "cell_status_bits", "cell_step_bad", "cell_gap_dropped", "_by_id",
+                 "_cell_checkers", "_lim", "_dw", "_dtq", "_mw", "_mtq", "_period", "_ref_w", "_ref_t",
+                 "_ref_ts", "_since",
                  "_cell_taken", "dyno_status", "dyno_status_seq", "dyno_command", "dyno_command_seq",
                  "controller_status", "controller_status_seq", "control_request", "control_request_seq",
                  "reset_requested")
 
-    def __init__(self, codec: Codec) -> None:
+    def __init__(self, codec: Codec,
+                 cell_limits: tuple[float, float, float, float, float] | None = None) -> None:
         self.check = codec.check
         self.cell: tuple[float, float] | None = None  # newest complete (speed_rad_s, torque_nm)
         self.cell_status = 0
+        self.cell_status_bad = self.cell_status_bits = self.cell_step_bad = self.cell_gap_dropped = 0
+        self._by_id = codec._rx_by_id
+        self._cell_checkers = tuple(c for c in codec.checkers.values() if c.kind is KIND_CELL)
+        self._lim = cell_limits is not None
+        self._dw, self._dtq, self._mw, self._mtq, self._period = (
+            cell_limits if cell_limits is not None else (math.inf, math.inf, 0.0, 0.0, 1e-3))
+        self._ref_w = self._ref_t = math.nan  # the last sample used (nan: none yet)
+        self._ref_ts = 0.0
+        self._since = 0  # torque-carrying cell frames since that sample
         self.cell_seq = 0
         self.cell_timestamp = 0.0
         self._sp: float | None = None
@@ -735,16 +774,7 @@ class RxState:
             return
         kind, v = f.kind, f.values
         if kind is KIND_CELL:
-            if v.speed_rad_s is not None:
-                self._sp = v.speed_rad_s
-            if v.torque_nm is not None:
-                self._tq = v.torque_nm
-            if self._sp is not None and self._tq is not None:
-                self.cell = (self._sp, self._tq)
-                self.cell_status = v.status
-                self._sp = self._tq = None
-                self.cell_seq += 1
-                self.cell_timestamp = f.timestamp
+            self._cell(msg, v, f.timestamp)
         elif kind is KIND_DYNO_STATUS:
             self.dyno_status = v
             self.dyno_status_seq += 1
@@ -759,6 +789,52 @@ class RxState:
             self.control_request_seq += 1
             if v.reset:
                 self.reset_requested = True
+
+    def _cell(self, msg: can.Message, v: CellRx, ts: float) -> None:
+        if v.torque_nm is not None:
+            self._since += 1
+        chk = self._by_id.get(msg.arbitration_id)
+        if v.status:
+            self.cell_status_bad += 1
+            self.cell_status_bits = v.status
+            if chk is not None:
+                chk.stats.cell_status_bad += 1
+            return
+        if chk is not None and chk.last_gap:
+            self.cell_gap_dropped += 1
+            chk.stats.cell_gap_dropped += 1
+            return
+        if v.speed_rad_s is not None:
+            self._sp = v.speed_rad_s
+        if v.torque_nm is not None:
+            self._tq = v.torque_nm
+        sp, tq = self._sp, self._tq
+        if sp is None or tq is None:
+            return
+        self._sp = self._tq = None
+        if self._lim and self._ref_w == self._ref_w:
+            el = self._since * self._period
+            rts = self._ref_ts
+            if ts > 0.0 and rts > 0.0 and ts - rts > el:
+                el = ts - rts
+            if abs(sp - self._ref_w) > self._dw * el + self._mw or abs(tq - self._ref_t) > self._dtq * el + self._mtq:
+                self.cell_step_bad += 1
+                if chk is not None:
+                    chk.stats.cell_step_bad += 1
+                return
+        self._ref_w, self._ref_t, self._ref_ts, self._since = sp, tq, ts, 0
+        self.cell = (sp, tq)
+        self.cell_status = v.status
+        self.cell_seq += 1
+        self.cell_timestamp = ts
+
+    def cell_sequence_errors(self) -> int:
+        """Cell frames the counter check rejected: repeated counter, counter jump, second sender / conflict."""
+        n = 0
+        for c in self._cell_checkers:
+            st = c.stats
+            n += st.repeated_counter + st.counter_jump + st.second_sender
+        return n
 
     def take_cell(self) -> tuple[float, float] | None:
         """The newest complete pair if it is new since the last call, else None."""
