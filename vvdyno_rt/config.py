@@ -285,13 +285,21 @@ SAFE_LIMITS: dict[str, tuple[str, float | None, float | None]] = {
     "e2e_error_limit": ("errors", None, 1000),
     "e2e_window_s": ("s", 0.001, 60.0),
     "safe_ramp_per_s": ("U/s", 0.5, None),
+    "cell_implausible_limit": ("frames", None, 1000),
+    "cell_implausible_window_s": ("s", 0.001, 60.0),
+    "cell_torque_slew_nm_per_ms": ("N m/ms", None, 1000.0),
+    "cell_torque_margin_nm": ("N m", None, 200.0),
+    "cell_accel_factor": ("", None, 20.0),
+    "cell_speed_margin_rpm": ("rpm", None, 1000.0),
 }
 #: what supervisor.unsafe_acknowledge may name: the limits above, plus "e2e" (can.e2e: false, or one of our
 #: own messages in can.e2e_exempt) and "e2e_error_rate" (e2e_error_limit / e2e_window_s above the loop rate)
 UNSAFE_KEYS = (*SAFE_LIMITS, "e2e", "e2e_error_rate")
 UnsafeKey = Literal[
     "stale_ms", "overspeed_rpm", "torque_limit_nm", "saturation_hold_s", "max_consecutive_overruns",
-    "max_stall_periods", "e2e_error_limit", "e2e_window_s", "safe_ramp_per_s", "e2e", "e2e_error_rate",
+    "max_stall_periods", "e2e_error_limit", "e2e_window_s", "safe_ramp_per_s", "cell_implausible_limit",
+    "cell_implausible_window_s", "cell_torque_slew_nm_per_ms", "cell_torque_margin_nm", "cell_accel_factor",
+    "cell_speed_margin_rpm", "e2e", "e2e_error_rate",
 ]
 
 
@@ -310,11 +318,26 @@ class SupervisorConfig(_Model):
     e2e_window_s: Q(ge=1e-6, le=1e6) = 0.1
     safe_ramp_per_s: Q(ge=1e-6, le=1e6) | None = None  # None: step to safe U at once
     autostart: StrictBool = False
+    # torque-cell plausibility (fault CELL_IMPLAUSIBLE). A cell frame is not used when its TC_Status has a bit
+    # set, or when speed or torque moved further from the last used sample than a shaft can: |dT| >
+    # cell_torque_slew_nm_per_ms * dt_ms + cell_torque_margin_nm (the default admits the verify response
+    # procedure's near-ideal steps, ~50-100 N*m in one period, refuses a ~150 N*m one), |dw| > cell_accel_factor
+    # * (torque_limit_nm + rig K) / J_shaft * dt + cell_speed_margin_rpm. Status frames, step frames and cell
+    # frames the counter check rejected (replayed, conflicting counters) each fill a leaky bucket of
+    # cell_implausible_limit within cell_implausible_window_s -> fault (reason status / step / sequence).
+    cell_implausible_limit: I(ge=1, le=10**9) = 5
+    cell_implausible_window_s: Q(ge=1e-6, le=1e6) = 1.0
+    cell_torque_slew_nm_per_ms: Q(ge=1e-3, le=1e7) = 120.0
+    cell_torque_margin_nm: Q(ge=0, le=1e7) = 5.0
+    cell_accel_factor: Q(ge=1, le=1e6) = 2.0
+    cell_speed_margin_rpm: Q(ge=0, le=1e6) = 1.0
     #: Protections knowingly weakened, e.g. ``[e2e, stale_ms]``: needed for ``can.e2e: false`` (or exempting
     #: one of our own messages from E2E), for a supervisor limit beyond its protective bound (SAFE_LIMITS:
     #: stale_ms <= 1000 ms, overspeed_rpm <= 12000, torque_limit_nm <= 10000, saturation_hold_s <= 60,
     #: max_consecutive_overruns / max_stall_periods / e2e_error_limit <= 1000, 0.001 <= e2e_window_s <= 60,
-    #: safe_ramp_per_s >= 0.5) and ``e2e_error_rate`` for e2e_error_limit / e2e_window_s above the loop
+    #: safe_ramp_per_s >= 0.5, cell_implausible_limit <= 1000, 0.001 <= cell_implausible_window_s <= 60,
+    #: cell_torque_slew_nm_per_ms <= 1000, cell_torque_margin_nm <= 200, cell_accel_factor <= 20,
+    #: cell_speed_margin_rpm <= 1000) and ``e2e_error_rate`` for e2e_error_limit / e2e_window_s above the loop
     #: rate. `vvdyno-rt check` prints a WARNING for each acknowledged setting (see unsafe_settings()).
     unsafe_acknowledge: Annotated[list[UnsafeKey], Field(max_length=len(UNSAFE_KEYS))] = Field(default_factory=list)
 

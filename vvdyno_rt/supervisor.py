@@ -7,7 +7,8 @@ READY         sensors fresh, dyno held at the safe command; enable (ControlReque
 RUNNING       the controller's command goes out; enable dropped -> READY
 FAULT         any fault: stale torque cell, E2E errors above the limit, overspeed, torque out of range,
               non-finite values, saturation held too long, bus error / interface down, repeated overruns or one long stall,
-              dyno drive fault bits, a second controller sending DynoCommand. The command goes to the safe value (at once, or ramped). Latched:
+              dyno drive fault bits, a second controller sending DynoCommand, an implausible torque cell (status
+              bits, steps no shaft can make, replayed / conflicting frames: CELL_IMPLAUSIBLE). The command goes to the safe value (at once, or ramped). Latched:
               only a reset request (rising edge) leaves it, back to WAIT_SENSORS.
 STOPPING      shutdown: safe command, nothing leaves it.
 """
@@ -45,6 +46,18 @@ class Fault(IntEnum):
     CELL_IMPLAUSIBLE = 12  # torque-cell status bits, a step no shaft can make, repeated or back-in-time frames
 
 
+def cell_step_limits(cfg: SupervisorConfig, j_shaft_kgm2: float, k_nm_per_u: float,
+                     dt: float) -> tuple[float, float, float, float, float]:
+    """The torque cell's physical step limits for :class:`~vvdyno_rt.bus.codec.RxState` (``cell_limits``):
+    (max |dw/dt| rad/s^2, max |dT/dt| N*m/s, speed margin rad/s, torque margin N*m, nominal period s).
+    The shaft cannot accelerate faster than all the torque on it allows: the cell's range (torque_limit_nm) plus
+    the dyno's full displacement (K N*m per unit U at nominal pressure), over the shaft inertia, times
+    cell_accel_factor for pressure above nominal and the like."""
+    dw = cfg.cell_accel_factor * (cfg.torque_limit_nm + k_nm_per_u) / j_shaft_kgm2
+    return (dw, cfg.cell_torque_slew_nm_per_ms * 1e3, cfg.cell_speed_margin_rpm * RPM_RAD_S,
+            cfg.cell_torque_margin_nm, dt)
+
+
 class Supervisor:
     def __init__(self, cfg: SupervisorConfig, dt: float, safe_u: float = 0.0, fresh_ticks: int = 10):
         self.cfg = cfg
@@ -65,6 +78,11 @@ class Supervisor:
         self._e2e_leak = cfg.e2e_error_limit / cfg.e2e_window_s * dt
         self._e2e_seen = 0
         self._foreign_seen = 0
+        # torque-cell plausibility: one leaky bucket per reason (status, step, sequence)
+        self._cell_leak = cfg.cell_implausible_limit / cfg.cell_implausible_window_s * dt
+        self._cell_seen = [0, 0, 0]
+        self._cell_bucket = [0.0, 0.0, 0.0]
+        self._status_bad_t = -math.inf  # when the last status-bad cell frame was seen
         self._reset_prev = False
         self._u_out = safe_u
         self._ramp = (cfg.safe_ramp_per_s * dt) if cfg.safe_ramp_per_s else math.inf
@@ -108,6 +126,10 @@ class Supervisor:
         foreign_commands: int = 0,
         enable: bool = False,
         reset: bool = False,
+        cell_status_bad: int = 0,
+        cell_status_bits: int = 0,
+        cell_step_bad: int = 0,
+        cell_sequence_bad: int = 0,
     ) -> State:
         self.started = False
         st = self.state
@@ -120,6 +142,7 @@ class Supervisor:
         self._e2e_seen = e2e_errors_total
         self._e2e_bucket = max(0.0, self._e2e_bucket + max(new_e2e, 0) - self._e2e_leak)
         fresh = sensor_age_s <= self.stale_s
+        cell_reason = self._cell_plausibility(now, st, cell_status_bad, cell_step_bad, cell_sequence_bad)
         if st == State.FAULT:
             if reset_edge:
                 self.events.append((now, "info", "reset", {"fault": self.fault.name}))
@@ -128,6 +151,7 @@ class Supervisor:
                 self._fresh = 0
                 self._sat_s = 0.0
                 self._e2e_bucket = 0.0
+                self._cell_bucket[0] = self._cell_bucket[1] = self._cell_bucket[2] = 0.0
                 self._to(now, State.WAIT_SENSORS)
             return self.state
         # faults that apply in every active state
@@ -141,8 +165,14 @@ class Supervisor:
             self.trip(now, Fault.OVERRUN, stalled_ms=round(stalled_periods * self.dt * 1e3, 3))
         elif self._e2e_bucket > self.cfg.e2e_error_limit:
             self.trip(now, Fault.E2E, errors_total=e2e_errors_total)
+        elif cell_reason is not None:
+            self._trip_cell(now, cell_reason, cell_status_bits, cell_status_bad, cell_step_bad, cell_sequence_bad)
         elif st != State.WAIT_SENSORS and not fresh:
-            self.trip(now, Fault.STALE_SENSOR, age_ms=round(sensor_age_s * 1000.0, 3))
+            if now - self._status_bad_t <= self.stale_s:  # frames arrive, but flagged invalid: not a silent cell
+                self._trip_cell(now, "status", cell_status_bits, cell_status_bad, cell_step_bad, cell_sequence_bad,
+                                age_ms=round(sensor_age_s * 1000.0, 3))
+            else:
+                self.trip(now, Fault.STALE_SENSOR, age_ms=round(sensor_age_s * 1000.0, 3))
         elif fresh and not (math.isfinite(w) and math.isfinite(t_meas)):
             self.trip(now, Fault.NONFINITE)
         elif fresh and abs(w) > self.overspeed:
@@ -173,6 +203,39 @@ class Supervisor:
                 self._to(now, State.RUNNING)
                 self.started = True
         return self.state
+
+    # ------------------------------------------------------------------ torque-cell plausibility
+    _CELL_REASONS = ("status", "step", "sequence")
+
+    def _cell_plausibility(self, now: float, st: State, status_bad: int, step_bad: int,
+                           sequence_bad: int) -> str | None:
+        """Fill the three leaky buckets (cell_implausible_limit within cell_implausible_window_s) with the new
+        counts; the reason whose bucket overflowed, else None. Status frames count once sensors were fresh
+        (a cell that reports invalid while starting up keeps the supervisor in WAIT_SENSORS, not FAULT)."""
+        seen, bucket, leak = self._cell_seen, self._cell_bucket, self._cell_leak
+        limit = self.cfg.cell_implausible_limit
+        reason = None
+        for i, total in ((0, status_bad), (1, step_bad), (2, sequence_bad)):
+            new = total - seen[i]
+            seen[i] = total
+            if new < 0 or (i == 0 and st == State.WAIT_SENSORS):
+                new = 0
+            elif i == 0 and new:
+                self._status_bad_t = now
+            b = bucket[i] + new - leak
+            b = b if b > 0.0 else 0.0
+            bucket[i] = b
+            if b > limit and reason is None:
+                reason = self._CELL_REASONS[i]
+        return reason
+
+    def _trip_cell(self, now: float, reason: str, bits: int, status_bad: int, step_bad: int, sequence_bad: int,
+                   **extra) -> None:
+        detail = {"reason": reason, "status_frames": int(status_bad), "step_frames": int(step_bad),
+                  "sequence_frames": int(sequence_bad), **extra}
+        if reason == "status":
+            detail["bits"] = int(bits)
+        self.trip(now, Fault.CELL_IMPLAUSIBLE, **detail)
 
     def command(self, u_controller: float) -> float:
         """The U to send: the controller's while RUNNING, else the safe value (stepped or ramped)."""

@@ -20,7 +20,7 @@ import numpy as np
 from ..bus.codec import Codec, DrainStats, RxState, drain
 from ..config import Config
 from ..control.core import FLAG_SAT_HIGH, FLAG_SAT_LOW, Controller
-from ..supervisor import State, Supervisor
+from ..supervisor import State, Supervisor, cell_step_limits
 from .clock import PeriodicSchedule
 
 FLAG_NO_NEW_CELL = 1 << 8  # this tick ran on a held (not new) torque-cell sample
@@ -84,7 +84,7 @@ class Daemon:
         if autostart is not None:
             sup_cfg.autostart = autostart
         self.sup = Supervisor(sup_cfg, self.dt, safe_u=cfg.controller.limits.safe_u)
-        self.rx = RxState(codec)
+        self.rx = RxState(codec, cell_step_limits(sup_cfg, cfg.rig.j_shaft_kgm2, cfg.rig.k_nm_per_u, self.dt))
         self.drain_stats = DrainStats()
         self.push_sample = push_sample
         self.push_frame = push_frame
@@ -198,6 +198,10 @@ class Daemon:
             foreign_commands=rx.dyno_command_seq,  # we never receive our own: any is a second controller
             enable=bool(cr.enable) if cr is not None else False,
             reset=rx.take_reset(),
+            cell_status_bad=rx.cell_status_bad,
+            cell_status_bits=rx.cell_status_bits,
+            cell_step_bad=rx.cell_step_bad,
+            cell_sequence_bad=rx.cell_sequence_errors(),
         )
         self._bus_error_this_tick = False
         if sup.started:
