@@ -9,6 +9,11 @@ Modes
   lockstep  the plant advances one period per DynoCommand it receives (deterministic on slow machines;
             the daemon runs with the frame trigger); without commands it still advances, at U = 0, every
             `lockstep_timeout_s`, so a dead controller shows as a dyno at rest, not a frozen one.
+Command conflict: as a real drive's safety would, the drive latches off when it sees DynoCommand from two
+senders (its E2E checker counts a second sender: interleaved counters, one counter with two contents, excess
+rate): U = 0 whatever the commands say, DynoStatus fault bit 6 (DS_FAULT_COMMAND_CONFLICT) set. The latch
+clears only when no conflict was seen for `latch_clear_s` (1 s) and the newest command is a valid enable-off
+one (the controller, itself in FAULT, commands enable off; a reset needs enable low, as on a real drive).
 With `hold`, the plant stands still (publishing) until the first enabled DynoCommand (verification over the
 bus: the procedure's time 0 is where the controller takes over). A `t_veh_profile` replaces the driver.
 Truth (w, T_veh, T_dyno, cycle speed, applied U) is kept per step and written every `flush_every_s` (small
@@ -29,6 +34,8 @@ from .cycles import Cycle, load_cycle
 from .plant.emulator import Plant
 from .rt.clock import PeriodicSchedule
 
+DS_FAULT_COMMAND_CONFLICT = 1 << 6  # DynoStatus DS_FaultBits bit6: latched off on a second DynoCommand sender
+
 TRUTH_COLUMNS = ("k", "t_mono_ns", "t_s", "w_true_rad_s", "t_veh_true_nm", "t_dyno_true_nm", "v_cycle_mps", "u_applied", "dp_pa")
 
 
@@ -47,6 +54,7 @@ class Emulator:
         flush_every_s: float = 0.1,
         t_veh_profile=None,
         hold: bool = False,
+        latch_clear_s: float = 1.0,
     ):
         self.dt = cfg.loop.dt_s
         self.plant = Plant(plant_cfg, cfg.vehicle, self.dt, cycle)
@@ -78,6 +86,14 @@ class Emulator:
         self.send_errors = 0
         self.steps = 0
         self.schedule: PeriodicSchedule | None = None
+        # the drive's command-conflict latch
+        self._dc_stats = codec.checkers["DynoCommand"].stats
+        self._conflicts_seen = 0
+        self._conflict_ns = 0
+        self.latch_clear_ns = int(latch_clear_s * 1e9)
+        self.latched = False
+        self.latches = 0  # times the drive latched off
+        self.latched_steps = 0  # steps run at U = 0 because of the latch
 
     def request_stop(self, *_: object) -> None:
         self.stop_requested = True
@@ -98,7 +114,24 @@ class Emulator:
             for m in self.codec.encode_cell(w, t):
                 self._send(m)
         if (self.steps + self.held_publishes) % 10 == 0:
-            self._send(self.codec.encode_dyno_status(dp, self.plant.actuator.d, 0))
+            self._send(self.codec.encode_dyno_status(dp, self.plant.actuator.d,
+                                                     DS_FAULT_COMMAND_CONFLICT if self.latched else 0))
+
+    def _conflict_latch(self, now_ns: int, fresh: bool) -> bool:
+        """Update the command-conflict latch after receiving; True while the drive is latched off. `fresh`: the
+        newest command is valid and within the drive's timeout."""
+        n = self._dc_stats.second_sender
+        if n != self._conflicts_seen:
+            self._conflicts_seen = n
+            self._conflict_ns = now_ns
+            if not self.latched:
+                self.latched = True
+                self.latches += 1
+        elif self.latched and fresh and now_ns - self._conflict_ns >= self.latch_clear_ns:
+            cmd = self.rx.dyno_command
+            if cmd is not None and not cmd.enable:
+                self.latched = False
+        return self.latched
 
     def _record(self, now_ns: int) -> None:
         p = self.plant
@@ -138,6 +171,9 @@ class Emulator:
             self.commands += self.rx.dyno_command_seq - seq0
             last_cmd_ns = now_ns
         cmd = self.rx.dyno_command
+        if self._conflict_latch(now_ns, cmd is not None and now_ns - last_cmd_ns <= self.timeout_ns):
+            self.latched_steps += 1
+            return 0.0, last_cmd_ns
         if cmd is None or now_ns - last_cmd_ns > self.timeout_ns or not cmd.enable:
             if cmd is not None and now_ns - last_cmd_ns > self.timeout_ns:
                 self.timeouts += 1
@@ -165,7 +201,11 @@ class Emulator:
                     if msg is not None:
                         self.rx(msg)
                 now = clock()
-                if self.rx.dyno_command_seq != seq0:
+                if self._conflict_latch(now, self.rx.dyno_command_seq != seq0):
+                    self.commands += self.rx.dyno_command_seq - seq0
+                    self.latched_steps += 1
+                    self.u_applied = 0.0
+                elif self.rx.dyno_command_seq != seq0:
                     self.commands += self.rx.dyno_command_seq - seq0
                     cmd = self.rx.dyno_command
                     self.u_applied = cmd.u if cmd.enable else 0.0
@@ -185,7 +225,7 @@ class Emulator:
                 self.u_applied, last_cmd_ns = self._newest_command(now, last_cmd_ns)
                 if self.hold:
                     cmd = self.rx.dyno_command
-                    if cmd is None or not cmd.enable or now - last_cmd_ns > self.timeout_ns:
+                    if cmd is None or not cmd.enable or now - last_cmd_ns > self.timeout_ns or self.latched:
                         self.held_publishes += 1
                         self._publish()
                         continue
@@ -208,6 +248,9 @@ class Emulator:
             "overruns": self.schedule.overruns if self.schedule is not None else 0,
             "w_rad_s": self.plant.shaft.w,
             "held_publishes": self.held_publishes,
+            "latches": self.latches,
+            "latched_steps": self.latched_steps,
+            "latched": self.latched,
         }
 
 
