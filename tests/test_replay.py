@@ -7,6 +7,8 @@ import sys
 
 import pytest
 
+from twoproc import HUB_STALE_MS, RT_OK
+
 from vvdyno_rt.cli import main
 
 
@@ -17,8 +19,11 @@ def recorded(tmp_path_factory):
     for ext in ("blf", "asc"):
         db = d / f"run-{ext}.sqlite"
         log = d / f"run.{ext}"
+        # without SCHED_FIFO (a normal user) the hub pair's staleness limit scales as in tests/twoproc.py
+        slack = [] if RT_OK else ["--set", f"supervisor.stale_ms={HUB_STALE_MS}"]
         cp = subprocess.run([sys.executable, "-m", "vvdyno_rt", "demo", "--duration", "4", "--cycle", "us06",
-                             "--db", str(db), "--raw-log", str(log), "--json"], capture_output=True, text=True, timeout=180)
+                             "--db", str(db), "--raw-log", str(log), "--json", *slack], capture_output=True, text=True,
+                            timeout=180)
         assert cp.returncode == 0, cp.stderr[-3000:]
         out[ext] = (db, log, json.loads(cp.stdout))
     return out

@@ -7,6 +7,7 @@ import shutil
 import signal
 import socket
 import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -26,8 +27,8 @@ def unit(path: Path) -> configparser.ConfigParser:
 
 @pytest.mark.skipif(shutil.which("systemd-analyze") is None, reason="systemd-analyze not installed on this machine")
 def test_systemd_analyze_verify_every_unit(tmp_path):
-    exe = shutil.which("vvdyno-rt")
-    assert exe, "vvdyno-rt is not installed (pip install -e .)"
+    exe = shutil.which("vvdyno-rt") or str(Path(sys.executable).with_name("vvdyno-rt"))  # a venv not on PATH
+    assert Path(exe).is_file(), "vvdyno-rt is not installed (pip install -e .)"
     for u in UNITS:
         # the units name the documented install path; verify them against where it is installed here
         (tmp_path / u.name).write_text(u.read_text().replace(INSTALL_PATH, exe))
@@ -61,7 +62,7 @@ def test_notify_protocol_ready_watchdog_stopping(tmp_path):
     import sys
 
     sys.path.insert(0, str(Path(__file__).parent))
-    from twoproc import Rig, finish, kill_spawned, vvdyno
+    from twoproc import HUB_STALE_MS, Rig, finish, kill_spawned, vvdyno
     from vvdyno_rt.bus.hub import CanHub
 
     sock_path = tmp_path / "notify.sock"
@@ -71,7 +72,7 @@ def test_notify_protocol_ready_watchdog_stopping(tmp_path):
     hub = CanHub("notify", rt_priority=60)
     url = hub.start()
     try:
-        rig = Rig("remote", url, stale_ms=25.0)
+        rig = Rig("remote", url, stale_ms=HUB_STALE_MS)
         emu = vvdyno("emulate", *rig.sets(), *rig.bus_args(), log=tmp_path / "emu.log")
         env_keep = dict(os.environ)
         os.environ["NOTIFY_SOCKET"] = str(sock_path)

@@ -170,7 +170,7 @@ def test_producer_death_drains_and_closes_db(tmp_path):
     env["PYTHONPATH"] = os.pathsep.join(p for p in (str(ROOT), env.get("PYTHONPATH")) if p)
     cp = subprocess.run([sys.executable, "-c", _DYING_PRODUCER, str(db)], env=env, capture_output=True, timeout=30)
     assert cp.returncode == -9
-    deadline = time.monotonic() + 15
+    deadline = time.monotonic() + 60  # a bound for a step that never happens, not a timing claim
     meta = {}
     while time.monotonic() < deadline:
         try:

@@ -12,7 +12,7 @@ import can
 import numpy as np
 import pytest
 
-from twoproc import IN_GUEST, Probe, Rig, diagnose, finish, kill_spawned, vvdyno
+from twoproc import HUB_STALE_MS, IN_GUEST, Probe, Rig, diagnose, finish, kill_spawned, vvdyno
 from vvdyno_rt.emulator import read_truth
 from vvdyno_rt.rundb import read_events, read_meta, read_samples
 from vvdyno_rt.supervisor import State
@@ -38,7 +38,7 @@ def _make_rig(kind, request, tmp_path):
         url = hub.start()
         # the hub is a websocket relay, not a real-time transport: its delivery gaps reach ~17 ms under load,
         # so it runs with a 25 ms staleness limit; the literal "5 periods" is checked on SocketCAN (vcan)
-        yield Rig("remote", url, stale_ms=25.0)
+        yield Rig("remote", url, stale_ms=HUB_STALE_MS)
         hub.stop()
     else:
         rate = 100.0 if IN_GUEST else 1000.0

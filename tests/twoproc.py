@@ -21,6 +21,24 @@ from vvdyno_rt.bus.config import CanConfig
 IN_GUEST = os.environ.get("VVDYNO_IN_GUEST") == "1"
 
 
+def _rt_capable() -> bool:
+    """Can this user's processes get SCHED_FIFO (root, or an RT rlimit)? Without it the emulator, the daemon
+    and the relay compete with everything else on the machine for the CPU."""
+    try:
+        pol, par = os.sched_getscheduler(0), os.sched_getparam(0)
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+        os.sched_setscheduler(0, pol, par)
+        return True
+    except (OSError, AttributeError):
+        return False
+
+
+RT_OK = _rt_capable()
+# the hub pair's staleness limit: 25 ms with SCHED_FIFO (its delivery gaps reach ~17 ms under load); without
+# it (a normal user) a busy machine delays a process by tens of ms, which is scheduling, not a stale cell
+HUB_STALE_MS = 25.0 if RT_OK else 100.0
+
+
 # The 1 kHz tuning (omega_n 150, lambda 300) has a GM of 2.5 dB at 100 Hz: the loop rings and saturates. At the
 # guest's 100 Hz: omega_n 40 (GM 9.9 dB, PM 46 deg), lambda 60, observer poles 100 rad/s (sim: U saturated 0.2 %).
 LOW_RATE_TUNING = ["controller.feedback.omega_n_rad_s=40", "controller.feedforward.lambda_rad_s=60",

@@ -17,7 +17,7 @@ from .. import metrics as M
 from ..config import load_config
 from ..emulator import merge_truth
 from ..procs import spawn, stop
-from ..rundb import read_meta, read_samples
+from ..rundb import read_events, read_meta, read_samples
 from ..sim import default_db_path
 from .common import add_config_options, load_both, print_json, print_table, new_db_ok
 from .common_bus import vcan0_exists
@@ -69,8 +69,9 @@ def run(args) -> int:
         extra_sets += HUB_SETS
     if args.mode == "lockstep":
         extra_sets += ["supervisor.stale_ms=500", "can.rate_check_factor=null", "loop.trigger=frame"]
-    common = [a for c in args.config for a in ("-c", c)] + [a for s in args.sets for a in ("--set", s)]
-    common += [a for s in extra_sets for a in ("--set", s)]
+    # the transport's settings first, the user's --set after them (later wins)
+    common = [a for c in args.config for a in ("-c", c)] + [a for s in extra_sets for a in ("--set", s)]
+    common += [a for s in args.sets for a in ("--set", s)]
     bus = ["--interface", iface, "--channel", chan]
     plant_opts = [a for f in getattr(args, "plant", []) for a in ("--plant", f)]
     cyc = ["--cycle", args.cycle] if args.cycle else []
@@ -92,7 +93,7 @@ def run(args) -> int:
             time.sleep(0.05)
         d_rc, d_out = stop(daemon, 20.0)
         e_rc, e_out = stop(emu, 10.0)
-        if d_rc != 0 or e_rc != 0:
+        if d_rc not in (0, 3) or e_rc != 0:  # 3: the run ended with a latched fault (reported below)
             tail = (work / "daemon.log").read_text(errors="replace")[-3000:] + (work / "emulator.log").read_text(errors="replace")[-2000:]
             print(f"vvdyno-rt demo: daemon exit {d_rc}, emulator exit {e_rc}\n{tail}", file=sys.stderr)
             return 1
@@ -100,7 +101,7 @@ def run(args) -> int:
         emu_summary = json.loads(e_out.strip().splitlines()[-1])
         meta = read_meta(db)
         merged = merge_truth(db, truth, int(meta["t0_monotonic_ns"]))
-        rc = 0
+        rc = 0 if summary.get("fault", "NONE") == "NONE" else 3
     finally:
         for p in (daemon, emu):
             if p is not None and p.poll() is None:
@@ -108,7 +109,7 @@ def run(args) -> int:
         if hub is not None:
             hub.stop()
     # metrics over the RUNNING part, same keys as sim --json
-    run_cfg = load_config(args.config, [s for s in args.sets if not s.startswith("plant.")] + extra_sets)
+    run_cfg = load_config(args.config, extra_sets + [s for s in args.sets if not s.startswith("plant.")])
     s = read_samples(db)
     running = s["state"] == 2
     dt = run_cfg.loop.dt_s
@@ -142,6 +143,10 @@ def run(args) -> int:
         "emulator_timeout_steps": emu_summary.get("timeout_steps"),
         "wall_s": wall,
     })
+    faults = [e for e in read_events(db) if e[2] == "fault"]
+    if faults:
+        m["fault_t_s"] = round(faults[0][0], 3)
+        m["fault_detail"] = faults[0][3]
     if args.json:
         print_json(m)
     else:
@@ -149,4 +154,11 @@ def run(args) -> int:
         print_table(m, ["speed_track_rms_rpm", "torque_err_std_nm", "torque_err_true_std_nm", "road_fidelity_rms_rpm",
                         "driver_err_std_rpm", "period_jitter_p50_us", "period_jitter_p99_us", "period_jitter_p999_us",
                         "overruns", "compute_p99_us", "frames_missed", "fault"])
+    # the verdict, last: completed, or the fault that ended the RUNNING part (the metrics cover only that part)
+    if rc == 3 and faults:
+        f = faults[0]
+        print(f"demo: FAULT {f[3].get('fault')} (code {f[3].get('code')}) at t = {f[0]:.3f} s of {args.duration:g}; "
+              f"metrics cover the {m['running_steps']} RUNNING ticks before it", file=sys.stderr if args.json else sys.stdout)
+    elif rc == 0:
+        print(f"demo: completed {args.duration:g} s without a fault", file=sys.stderr if args.json else sys.stdout)
     return rc
