@@ -9,6 +9,7 @@ from vvdyno_rt.supervisor import Fault, State, Supervisor
 
 DT = 1e-3
 OK = dict(sensor_age_s=0.001, w=100.0, t_meas=20.0)
+SLOW = dict(sensor_age_s=0.001, w=1.0, t_meas=2.0)  # 9.5 rpm: below reset_max_speed_rpm (50)
 
 
 def running(**cfg) -> tuple[Supervisor, float]:
@@ -105,19 +106,147 @@ def test_reset_needs_a_rising_edge_and_returns_to_wait_sensors():
     sv.update(t, **{**OK, "sensor_age_s": 1.0})
     assert sv.state == State.FAULT
     t += DT
-    sv.update(t, **OK, reset=True)
+    sv.update(t, **SLOW, reset=True)  # the cause (a stale cell) has cleared and the shaft is slow
     assert sv.state == State.WAIT_SENSORS and sv.fault == Fault.NONE
     # holding reset high does nothing more; the next fault needs a new edge
     for _ in range(20):
         t += DT
-        sv.update(t, **OK, reset=True)
+        sv.update(t, **SLOW, reset=True)
     assert sv.state == State.READY
-    sv.update(t + DT, **OK, reset=True, enable=True)
+    sv.update(t + DT, **SLOW, reset=True, enable=True)
     assert sv.state == State.RUNNING
-    sv.update(t + 2 * DT, **{**OK, "sensor_age_s": 1.0}, reset=True)
+    sv.update(t + 2 * DT, **{**SLOW, "sensor_age_s": 1.0}, reset=True)
     assert sv.state == State.FAULT
-    sv.update(t + 3 * DT, **OK, reset=True)
+    sv.update(t + 3 * DT, **SLOW, reset=True)
     assert sv.state == State.FAULT  # no edge
+
+
+# ----------------------------------------------------------------------------- enable expiry (review item 3)
+
+
+def test_enable_not_refreshed_expires_running_to_ready_with_the_safe_command():
+    """Reproduction: one enable request used to hold RUNNING forever. Now it is fresh for enable_timeout_ms
+    after the request that carried it (enable_seq counts accepted requests): RUNNING -> READY, safe U."""
+    sv = Supervisor(SupervisorConfig(enable_timeout_ms=100.0), DT, safe_u=0.0)
+    t = 0.0
+    for _ in range(20):
+        t += DT
+        sv.update(t, **OK, enable_seq=0)
+    t += DT
+    assert sv.update(t, **OK, enable=True, enable_seq=1) == State.RUNNING  # one request
+    assert sv.command(0.6) == 0.6
+    t_req = t
+    while t < t_req + 0.099:  # the same request, not refreshed: still within the timeout
+        t += DT
+        assert sv.update(t, **OK, enable=True, enable_seq=1) == State.RUNNING
+    for _ in range(3):
+        t += DT
+        sv.update(t, **OK, enable=True, enable_seq=1)
+    assert sv.state == State.READY and sv.command(0.6) == 0.0
+    ev = [e for e in sv.drain_events() if e[2] in ("enable_expired", "state")]
+    assert ev[-2][2] == "enable_expired" and ev[-1][3]["reason"] == "enable_expired"
+    # a stale enable does not start it again; a fresh request (refresh) does
+    t += DT
+    assert sv.update(t, **OK, enable=True, enable_seq=1) == State.READY
+    t += DT
+    assert sv.update(t, **OK, enable=True, enable_seq=2) == State.RUNNING
+
+
+def test_refreshed_enable_keeps_running_and_autostart_is_unaffected():
+    sv = Supervisor(SupervisorConfig(enable_timeout_ms=100.0), DT)
+    t, seq = 0.0, 0
+    for i in range(1000):
+        t += DT
+        if i % 50 == 0:
+            seq += 1  # a refresh every 50 ms
+        sv.update(t, **OK, enable=True, enable_seq=seq)
+    assert sv.state == State.RUNNING
+    sv2 = Supervisor(SupervisorConfig(autostart=True, enable_timeout_ms=10.0), DT)
+    for i in range(1000):
+        sv2.update(i * DT, **OK, enable_seq=0)
+    assert sv2.state == State.RUNNING
+
+
+# ----------------------------------------------------------------------------- reset rule (review item 3)
+
+
+def _fault(fault_inputs: dict, **cfg) -> tuple[Supervisor, float]:
+    sv, t = running(**cfg)
+    t += DT
+    sv.update(t, **{**OK, **fault_inputs})
+    assert sv.state == State.FAULT
+    sv.drain_events()
+    return sv, t
+
+
+def _refused(sv: Supervisor) -> list[str]:
+    return [e[3]["reason"] for e in sv.drain_events() if e[2] == "reset_refused"]
+
+
+def test_reset_refused_while_the_shaft_is_fast_then_accepted_when_slow():
+    """Reproduction: a reset cleared a latched fault whatever the shaft did. Now |w| < reset_max_speed_rpm."""
+    sv, t = _fault({"sensor_age_s": 1.0})
+    t += DT
+    sv.update(t, **OK, reset=True)  # 100 rad/s = 955 rpm
+    assert sv.state == State.FAULT and sv.fault == Fault.STALE_SENSOR
+    assert "rpm" in _refused(sv)[0]
+    t += DT
+    sv.update(t, **OK)
+    t += DT
+    sv.update(t, **SLOW, reset=True)
+    assert sv.state == State.WAIT_SENSORS
+
+
+@pytest.mark.parametrize("fault_inputs, persisting, cleared", [
+    ({"sensor_age_s": 1.0}, {"sensor_age_s": 1.0}, {}),
+    ({"w": 1000.0}, {"w": 1000.0}, {}),  # overspeed: still fast (and beyond the reset speed)
+    ({"t_meas": 5000.0}, {"t_meas": 5000.0}, {}),
+    ({"bus_ok": False}, {"bus_ok": False}, {}),
+    ({"dyno_fault_bits": 4}, {"dyno_fault_bits": 4}, {}),
+    ({"foreign_commands": 1}, {"foreign_commands": 2}, {"foreign_commands": 2}),
+])
+def test_reset_refused_while_the_cause_persists(fault_inputs, persisting, cleared):
+    sv, t = _fault(fault_inputs)
+    fault = sv.fault
+    t += DT
+    sv.update(t, **{**SLOW, **persisting}, reset=True)
+    assert sv.state == State.FAULT and sv.fault == fault
+    assert _refused(sv), fault
+    # the cause gone (a second controller: quiet for reset_quiet_ms): the next reset edge is accepted
+    for _ in range(150):
+        t += DT
+        sv.update(t, **{**SLOW, **cleared})
+    t += DT
+    sv.update(t, **{**SLOW, **cleared}, reset=True)
+    assert sv.state == State.WAIT_SENSORS, (fault, _refused(sv))
+
+
+def test_reset_refused_while_e2e_errors_persist():
+    sv, t = _fault({"e2e_errors_total": 50})
+    errors = 50
+    for _ in range(5):
+        t += DT
+        errors += 5  # the bad frames keep coming
+        sv.update(t, **SLOW, e2e_errors_total=errors, reset=True)
+        sv.update(t, **SLOW, e2e_errors_total=errors)
+    assert sv.state == State.FAULT and any("E2E" in r for r in _refused(sv))
+    for _ in range(1000):  # the bucket drains (10 errors per 0.1 s)
+        t += DT
+        sv.update(t, **SLOW, e2e_errors_total=errors)
+    sv.update(t + DT, **SLOW, e2e_errors_total=errors, reset=True)
+    assert sv.state == State.WAIT_SENSORS
+
+
+def test_refused_control_requests_are_events_rate_limited_and_change_nothing():
+    sv, t = running()
+    sv.drain_events()
+    for i in range(1, 3001):  # 3 s of refused requests, one a tick
+        t += DT
+        sv.update(t, **OK, enable=True, control_refused=(i, "MAC wrong (forged or wrong key)"))
+    assert sv.state == State.RUNNING
+    ev = [e for e in sv.drain_events() if e[2] == "control_refused"]
+    assert 3 <= len(ev) <= 4 and ev[0][3]["reason"].startswith("MAC wrong")  # the first, then one a second
+    assert sum(e[3]["refused"] for e in ev) == ev[-1][3]["total"]
 
 
 def test_safe_ramp():

@@ -285,13 +285,17 @@ SAFE_LIMITS: dict[str, tuple[str, float | None, float | None]] = {
     "e2e_error_limit": ("errors", None, 1000),
     "e2e_window_s": ("s", 0.001, 60.0),
     "safe_ramp_per_s": ("U/s", 0.5, None),
+    "enable_timeout_ms": ("ms", None, 5000.0),
+    "reset_max_speed_rpm": ("rpm", None, 500.0),
 }
 #: what supervisor.unsafe_acknowledge may name: the limits above, plus "e2e" (can.e2e: false, or one of our
-#: own messages in can.e2e_exempt) and "e2e_error_rate" (e2e_error_limit / e2e_window_s above the loop rate)
-UNSAFE_KEYS = (*SAFE_LIMITS, "e2e", "e2e_error_rate")
+#: own messages in can.e2e_exempt), "e2e_error_rate" (e2e_error_limit / e2e_window_s above the loop rate) and
+#: "control_auth" (can.control_auth: false, unauthenticated ControlRequests accepted)
+UNSAFE_KEYS = (*SAFE_LIMITS, "e2e", "e2e_error_rate", "control_auth")
 UnsafeKey = Literal[
     "stale_ms", "overspeed_rpm", "torque_limit_nm", "saturation_hold_s", "max_consecutive_overruns",
-    "max_stall_periods", "e2e_error_limit", "e2e_window_s", "safe_ramp_per_s", "e2e", "e2e_error_rate",
+    "max_stall_periods", "e2e_error_limit", "e2e_window_s", "safe_ramp_per_s", "enable_timeout_ms",
+    "reset_max_speed_rpm", "e2e", "e2e_error_rate", "control_auth",
 ]
 
 
@@ -310,12 +314,18 @@ class SupervisorConfig(_Model):
     e2e_window_s: Q(ge=1e-6, le=1e6) = 0.1
     safe_ramp_per_s: Q(ge=1e-6, le=1e6) | None = None  # None: step to safe U at once
     autostart: StrictBool = False
+    # RUNNING needs an authenticated enable refreshed at least this often (ControlRequest), else READY
+    enable_timeout_ms: Q(ge=1, le=1e6) = 500.0
+    # a FAULT reset is accepted only with the fault's cause gone and the shaft slower than this
+    reset_max_speed_rpm: Q(ge=0, le=1e6) = 50.0
+    # ... and, for faults without a measured cause (second controller, overrun), none seen for this long
+    reset_quiet_ms: Q(ge=0, le=60_000) = 100.0
     #: Protections knowingly weakened, e.g. ``[e2e, stale_ms]``: needed for ``can.e2e: false`` (or exempting
     #: one of our own messages from E2E), for a supervisor limit beyond its protective bound (SAFE_LIMITS:
     #: stale_ms <= 1000 ms, overspeed_rpm <= 12000, torque_limit_nm <= 10000, saturation_hold_s <= 60,
     #: max_consecutive_overruns / max_stall_periods / e2e_error_limit <= 1000, 0.001 <= e2e_window_s <= 60,
-    #: safe_ramp_per_s >= 0.5) and ``e2e_error_rate`` for e2e_error_limit / e2e_window_s above the loop
-    #: rate. `vvdyno-rt check` prints a WARNING for each acknowledged setting (see unsafe_settings()).
+    #: safe_ramp_per_s >= 0.5, enable_timeout_ms <= 5000, reset_max_speed_rpm <= 500), ``e2e_error_rate`` for
+    #: e2e_error_limit / e2e_window_s above the loop rate and ``control_auth`` for can.control_auth: false. `vvdyno-rt check` prints a WARNING for each acknowledged setting (see unsafe_settings()).
     unsafe_acknowledge: Annotated[list[UnsafeKey], Field(max_length=len(UNSAFE_KEYS))] = Field(default_factory=list)
 
     @model_validator(mode="after")
@@ -367,6 +377,9 @@ def _cross_violations(cfg: Config, acknowledged: bool = False) -> list[tuple[str
         own = sorted(set(can_cfg.e2e_exempt) & set(OWN_MESSAGES))
         if own:
             out.append(("can.e2e_exempt", "e2e", f"our own messages {own} exempt from E2E"))
+    if not can_cfg.control_auth:
+        out.append(("can.control_auth", "control_auth", "ControlRequest authentication is off: anyone on the bus "
+                    "can enable the dyno and reset faults"))
     s = cfg.supervisor
     rate = s.e2e_error_limit / s.e2e_window_s
     if rate > cfg.loop.rate_hz:
@@ -682,7 +695,8 @@ def _fmt_loc(loc: Sequence[Any]) -> str:
 
 #: paths whose safety check also depends on other fields (their sources are named too)
 RELATED = {"supervisor.e2e_error_limit": ("supervisor.e2e_window_s", "loop.rate_hz"),
-           "can.e2e": ("supervisor.unsafe_acknowledge",), "can.e2e_exempt": ("supervisor.unsafe_acknowledge",)}
+           "can.e2e": ("supervisor.unsafe_acknowledge",), "can.e2e_exempt": ("supervisor.unsafe_acknowledge",),
+           "can.control_auth": ("supervisor.unsafe_acknowledge",)}
 
 
 def _source_of(path: str, origin: dict[str, str], related: Sequence[str] = ()) -> str:

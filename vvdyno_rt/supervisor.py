@@ -3,12 +3,16 @@
     WAIT_SENSORS -> READY -> RUNNING -> FAULT (latched until reset) ;  STOPPING on SIGTERM (final)
 
 WAIT_SENSORS  until the torque cell is fresh (and the dyno status, when required) for `fresh_ticks` ticks
-READY         sensors fresh, dyno held at the safe command; enable (ControlRequest or --autostart) -> RUNNING
-RUNNING       the controller's command goes out; enable dropped -> READY
+READY         sensors fresh, dyno held at the safe command; a fresh enable (ControlRequest or --autostart) -> RUNNING
+RUNNING       the controller's command goes out; enable dropped, or not refreshed for enable_timeout_ms -> READY
 FAULT         any fault: stale torque cell, E2E errors above the limit, overspeed, torque out of range,
               non-finite values, saturation held too long, bus error / interface down, repeated overruns or one long stall,
               dyno drive fault bits, a second controller sending DynoCommand. The command goes to the safe value (at once, or ramped). Latched:
-              only a reset request (rising edge) leaves it, back to WAIT_SENSORS.
+              only a reset request (rising edge) leaves it, back to WAIT_SENSORS -- accepted only when the fault's
+              cause has cleared and |w| < reset_max_speed_rpm (cause_cleared); a refused reset is an event.
+
+ControlRequests are authenticated in the codec (bus/codec.py ControlAuth); the ones it refused are reported
+here as rate-limited "control_refused" events (they never change the state).
 STOPPING      shutdown: safe command, nothing leaves it.
 """
 
@@ -69,6 +73,17 @@ class Supervisor:
         self._u_out = safe_u
         self._ramp = (cfg.safe_ramp_per_s * dt) if cfg.safe_ramp_per_s else math.inf
         self.started = False  # True on the tick RUNNING is entered (the loop resets the controller bumplessly)
+        # enable / reset / refused requests (see _enable_fresh, cause_cleared, _control_refused_events)
+        self.enable_timeout_s = cfg.enable_timeout_ms / 1000.0
+        self.reset_max_speed = cfg.reset_max_speed_rpm * RPM_RAD_S
+        self.reset_quiet_s = cfg.reset_quiet_ms / 1000.0
+        self._enable_seq = -1
+        self._enable_t = -math.inf  # when the last enable request (enable = 1) arrived
+        self._t_foreign = -math.inf  # last tick a foreign DynoCommand was seen
+        self._t_overrun = -math.inf  # last tick with overruns or a stall
+        self._refused_seen = 0
+        self._refused_event_t = -math.inf
+        self._refused_event_n = 0
 
     # ------------------------------------------------------------------ transitions
     def _to(self, now: float, state: State, level: str = "info", **detail) -> None:
@@ -108,20 +123,37 @@ class Supervisor:
         foreign_commands: int = 0,
         enable: bool = False,
         reset: bool = False,
+        enable_seq: int | None = None,
+        control_refused: tuple[int, str] = (0, ""),
     ) -> State:
+        """``enable`` is the newest accepted ControlRequest's enable bit and ``enable_seq`` the count of accepted
+        ControlRequests: the enable is fresh for enable_timeout_ms after the request that carried it (without
+        ``enable_seq`` every tick's ``enable`` counts as a new request). ``control_refused``: (requests the codec
+        refused so far, the last reason)."""
         self.started = False
         st = self.state
         reset_edge = reset and not self._reset_prev
         self._reset_prev = reset
         if st == State.STOPPING:
             return st
+        self._control_refused_events(now, control_refused)
+        enable = self._enable_fresh(now, enable, enable_seq)
+        if foreign_commands > self._foreign_seen:
+            self._t_foreign = now
+        if consecutive_overruns or stalled_periods:
+            self._t_overrun = now
         # E2E errors: a leaky bucket of e2e_error_limit within e2e_window_s
         new_e2e = e2e_errors_total - self._e2e_seen
         self._e2e_seen = e2e_errors_total
         self._e2e_bucket = max(0.0, self._e2e_bucket + max(new_e2e, 0) - self._e2e_leak)
         fresh = sensor_age_s <= self.stale_s
         if st == State.FAULT:
-            if reset_edge:
+            self._foreign_seen = foreign_commands  # a reset is judged on the frames after it (reset_quiet_ms)
+            why = self.cause_cleared(now, fresh=fresh, w=w, t_meas=t_meas, bus_ok=bus_ok,
+                                     dyno_fault_bits=dyno_fault_bits) if reset_edge else None
+            if reset_edge and why is not None:
+                self.events.append((now, "warning", "reset_refused", {"fault": self.fault.name, "reason": why}))
+            elif reset_edge:
                 self.events.append((now, "info", "reset", {"fault": self.fault.name}))
                 self.fault = Fault.NONE
                 self.fault_detail = {}
@@ -162,7 +194,11 @@ class Supervisor:
                 self.trip(now, Fault.SATURATION, held_s=round(self._sat_s, 3))
                 return self.state
             if not (enable or self.autostart):
-                self._to(now, State.READY, reason="disabled")
+                if self._enable_expired:
+                    self.events.append((now, "warning", "enable_expired",
+                                        {"age_ms": round((now - self._enable_t) * 1e3, 1),
+                                         "timeout_ms": self.cfg.enable_timeout_ms}))
+                self._to(now, State.READY, reason="enable_expired" if self._enable_expired else "disabled")
         elif st == State.WAIT_SENSORS:
             self._fresh = self._fresh + 1 if fresh else 0
             if self._fresh >= self.fresh_ticks:
@@ -173,6 +209,58 @@ class Supervisor:
                 self._to(now, State.RUNNING)
                 self.started = True
         return self.state
+
+    # ------------------------------------------------------------------ enable, reset, refused requests
+    def _enable_fresh(self, now: float, enable: bool, enable_seq: int | None) -> bool:
+        """The enable as the state machine sees it: requested, and refreshed within enable_timeout_ms."""
+        if enable_seq is None or enable_seq != self._enable_seq:  # a new accepted request (or no seq: every tick)
+            if enable_seq is not None:
+                self._enable_seq = enable_seq
+            if enable:
+                self._enable_t = now
+        self._enable_expired = bool(enable) and now - self._enable_t > self.enable_timeout_s
+        return bool(enable) and not self._enable_expired
+
+    _enable_expired = False
+
+    def cause_cleared(self, now: float, *, fresh: bool, w: float, t_meas: float, bus_ok: bool = True,
+                      dyno_fault_bits: int = 0) -> str | None:
+        """None when a reset of the latched fault may be accepted now, else why not: the torque cell must be
+        fresh (the speed known), the shaft slower than reset_max_speed_rpm, and the fault's own cause gone."""
+        f = self.fault
+        if not fresh:
+            return "torque cell not fresh (speed unknown)"
+        if not math.isfinite(w) or not math.isfinite(t_meas):
+            return "non-finite measurement"
+        if abs(w) >= self.reset_max_speed:
+            return f"shaft at {abs(w) / RPM_RAD_S:.0f} rpm, reset only below {self.cfg.reset_max_speed_rpm:g} rpm"
+        if f == Fault.E2E and self._e2e_bucket >= self.cfg.e2e_error_limit:
+            return "E2E errors still above the limit"
+        if f == Fault.OVERSPEED and abs(w) > self.overspeed:
+            return "still overspeed"
+        if f == Fault.TORQUE_RANGE and abs(t_meas) > self.torque_limit:
+            return "torque still out of range"
+        if f == Fault.BUS and not bus_ok:
+            return "bus still failing"
+        if f == Fault.DYNO_FAULT and dyno_fault_bits:
+            return f"dyno fault bits still set (0x{int(dyno_fault_bits):02X})"
+        if f == Fault.SECOND_CONTROLLER and now - self._t_foreign < self.reset_quiet_s:
+            return f"a foreign DynoCommand within the last {self.cfg.reset_quiet_ms:g} ms"
+        if f == Fault.OVERRUN and now - self._t_overrun < self.reset_quiet_s:
+            return f"an overrun or stall within the last {self.cfg.reset_quiet_ms:g} ms"
+        return None
+
+    def _control_refused_events(self, now: float, control_refused: tuple[int, str]) -> None:
+        """An event for the first refused ControlRequest, then at most one a second (with the count since)."""
+        n, reason = control_refused
+        if n > self._refused_seen:
+            self._refused_event_n += n - self._refused_seen
+            self._refused_seen = n
+            if now - self._refused_event_t >= 1.0:
+                self.events.append((now, "warning", "control_refused",
+                                    {"reason": reason, "refused": self._refused_event_n, "total": n}))
+                self._refused_event_t = now
+                self._refused_event_n = 0
 
     def command(self, u_controller: float) -> float:
         """The U to send: the controller's while RUNNING, else the safe value (stepped or ramped)."""

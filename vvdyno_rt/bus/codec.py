@@ -22,6 +22,8 @@ builds no dicts of its own (cantools' decode returns one).
 from __future__ import annotations
 
 import math
+import threading
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any, NamedTuple
@@ -31,7 +33,7 @@ import cantools
 from cantools.autosar.end_to_end import compute_profile2_crc
 
 from . import e2e
-from .config import OWN_MESSAGES, CanConfig
+from .config import OWN_MESSAGES, CanConfig, read_control_key
 
 __all__ = [
     "Codec",
@@ -44,6 +46,9 @@ __all__ = [
     "DynoCommandRx",
     "ControllerStatusRx",
     "ControlRequestRx",
+    "ControlAuth",
+    "ControlClient",
+    "ControlRequestChecker",
     "TxStats",
     "DrainStats",
     "drain",
@@ -85,6 +90,8 @@ REJECT_CATEGORIES = (
     "error_frame",
     "remote_frame",
     "decode_error",
+    "auth_failed",  # ControlRequest: MAC wrong (forged, or no key configured)
+    "freshness_failed",  # ControlRequest: freshness not above the last accepted one / outside the window (replay)
 )
 
 _REPO_DBC = Path(__file__).resolve().parents[2] / "dbc" / "vvdyno.dbc"
@@ -395,11 +402,127 @@ class RxChecker:
         return values
 
 
+class ControlRequestChecker(RxChecker):
+    """RxChecker of ControlRequest: after E2E and decoding, the SecOC-style authentication (only here, on the
+    rare ControlRequest frame, never per tick). A refused frame is moved from ``accepted`` to ``auth_failed`` or
+    ``freshness_failed``; ``refused`` counts them and ``refused_reason`` tells the last one."""
+
+    __slots__ = ("auth", "required", "refused", "refused_reason")
+
+    def __init__(self, kind: str, message, data_ids, extract, cfg: CanConfig, auth: ControlAuth | None) -> None:
+        super().__init__(kind, message, data_ids, extract, cfg)
+        self.auth = auth
+        self.required = cfg.control_auth
+        self.refused = 0
+        self.refused_reason = ""
+
+    def check(self, msg: can.Message):
+        values = RxChecker.check(self, msg)
+        if values is None or not self.required:
+            return values
+        auth = self.auth
+        if auth is None:
+            why, reason = "auth_failed", "no control key configured (can.control_key_file)"
+        else:
+            why = auth.verify(msg.data)
+            if why is None:
+                return values
+            reason = "MAC wrong (forged or wrong key)" if why == "auth_failed" else "freshness not above the last accepted / outside the window (replay)"
+        st = self.stats
+        st.accepted -= 1
+        setattr(st, why, getattr(st, why) + 1)
+        self.refused += 1
+        self.refused_reason = reason
+        return None
+
+
 def _finite(*xs: float) -> bool:
     for x in xs:
         if x != x or x in (math.inf, -math.inf):
             return False
     return True
+
+
+# --------------------------------------------------------------------------- ControlRequest authentication
+
+#: SecOC data ID of ControlRequest (its CAN ID), the first two bytes of the MAC input
+SECOC_DATA_ID = 0x0018
+FRESHNESS_BITS = 24  # truncated freshness value on the wire, bytes 2..4
+MAC_BYTES = 3  # truncated MAC on the wire, bytes 5..7
+_FV_MOD = 1 << FRESHNESS_BITS
+_FV_MASK = _FV_MOD - 1
+_FV_HALF = _FV_MOD >> 1
+
+
+def _now_ms() -> int:
+    return time.time_ns() // 1_000_000
+
+
+class ControlAuth:
+    """AUTOSAR SecOC-style authentication of ControlRequest (see the DBC comment of ControlRequest).
+
+    MAC = AES-128-CMAC(key, data ID (2 bytes) || byte 1 || full freshness value (8 bytes)), truncated to its
+    first 3 bytes (frame bytes 5..7). Freshness value = milliseconds since the Unix epoch (sender's clock), on the
+    wire its low 24 bits (bytes 2..4); the receiver rebuilds the full value nearest its own clock, and accepts it
+    only strictly above the last accepted one and within ``window_ms`` of its clock. ``clock_ms`` is injectable
+    (tests); ``last`` is the last accepted full freshness value."""
+
+    __slots__ = ("_algo", "window_ms", "clock_ms", "last")
+
+    def __init__(self, key: bytes, window_ms: float = 1000.0, clock_ms: Callable[[], int] | None = None) -> None:
+        from cryptography.hazmat.primitives.ciphers import algorithms
+
+        if len(key) != 16:
+            raise ValueError(f"ControlRequest key: AES-128 needs 16 bytes, got {len(key)}")
+        self._algo = algorithms.AES(bytes(key))
+        self.window_ms = float(window_ms)
+        self.clock_ms = clock_ms or _now_ms
+        self.last = 0
+
+    def mac(self, byte1: int, freshness: int) -> bytes:
+        from cryptography.hazmat.primitives.cmac import CMAC
+
+        c = CMAC(self._algo)
+        c.update(SECOC_DATA_ID.to_bytes(2, "big") + bytes((byte1 & 0xFF,)) + (freshness & (2**64 - 1)).to_bytes(8, "big"))
+        return c.finalize()[:MAC_BYTES]
+
+    def verify(self, data: bytes | bytearray) -> str | None:
+        """None when the frame is authentic and fresh (``last`` advances), else the refusal category
+        ("auth_failed" / "freshness_failed")."""
+        from cryptography.hazmat.primitives.constant_time import bytes_eq
+
+        now = self.clock_ms()
+        wire = data[2] | (data[3] << 8) | (data[4] << 16)
+        fv = (now & ~_FV_MASK) | wire
+        if fv - now > _FV_HALF:
+            fv -= _FV_MOD
+        elif now - fv > _FV_HALF:
+            fv += _FV_MOD
+        if fv < 0 or not bytes_eq(self.mac(data[1], fv), bytes(data[5:5 + MAC_BYTES])):
+            return "auth_failed"
+        if fv <= self.last or abs(fv - now) > self.window_ms:
+            return "freshness_failed"
+        self.last = fv
+        return None
+
+
+class ControlClient:
+    """The automation system's side: authenticated ControlRequest frames with a strictly increasing freshness
+    value (``max(now_ms, last + 1)``). Thread-safe (a refresher thread and a reset may share one client).
+
+    ``key`` None sends unauthenticated frames (MAC 0), which a daemon with ``can.control_auth`` refuses."""
+
+    def __init__(self, codec: "Codec", key: bytes | None, clock_ms: Callable[[], int] | None = None) -> None:
+        self.codec = codec
+        self.key = key
+        self.clock_ms = clock_ms or _now_ms
+        self.freshness = 0
+        self._lock = threading.Lock()
+
+    def request(self, enable: bool, reset: bool = False) -> can.Message:
+        with self._lock:
+            self.freshness = max(self.clock_ms(), self.freshness + 1)
+            return self.codec.encode_control_request(enable, reset, key=self.key, freshness=self.freshness)
 
 
 # --------------------------------------------------------------------------- the codec
@@ -459,7 +582,7 @@ class Codec:
         self._add_rx(KIND_DYNO_STATUS, M["DynoStatus"], self._extract_dyno_status)
         self._add_rx(KIND_DYNO_COMMAND, M["DynoCommand"], self._extract_dyno_command)
         self._add_rx(KIND_CONTROLLER_STATUS, M["ControllerStatus"], self._extract_controller_status)
-        self._add_rx(KIND_CONTROL_REQUEST, M["ControlRequest"], self._extract_control_request)
+        self._add_control_request_rx(M["ControlRequest"])
         known = set(self.messages) | {m.name for m in cell_msgs}
         stray = sorted(unknown_exempt - known)
         if stray:
@@ -526,6 +649,19 @@ class Codec:
         self.checkers[message.name] = rx
         self._rx_by_id[message.frame_id] = rx
 
+    def _add_control_request_rx(self, message) -> None:
+        cfg = self.cfg
+        other = self._rx_by_id.get(message.frame_id)
+        if other is not None:
+            raise ValueError(f"CAN ID 0x{message.frame_id:X} is used by both {other.name} and {message.name}")
+        auth = None
+        if cfg.control_auth and cfg.control_key_file is not None:
+            auth = ControlAuth(read_control_key(cfg.control_key_file), cfg.control_freshness_window_ms)
+        rx = ControlRequestChecker(KIND_CONTROL_REQUEST, message, self._data_ids_for(message),
+                                   self._extract_control_request, cfg, auth)
+        self.checkers[message.name] = rx
+        self._rx_by_id[message.frame_id] = rx
+
     @staticmethod
     def _cell_extract(s_name, sp_k, sp_off, t_name, tq_k, tq_off, st_name):
         def extract(d: dict) -> CellRx | None:
@@ -580,12 +716,24 @@ class Codec:
         v["CS_FaultCode"] = int(_clamp(fault_code, self._lim_fault, st))
         return tx.frame()
 
-    def encode_control_request(self, enable: bool, reset: bool) -> can.Message:
+    def encode_control_request(self, enable: bool, reset: bool, *, key: bytes | None = None,
+                               freshness: int = 0) -> can.Message:
+        """ControlRequest; with ``key`` authenticated (SecOC-style MAC over the frame and the full 64-bit
+        ``freshness``, ms since the epoch, which must increase per frame: see :class:`ControlClient`, which
+        keeps it). Without a key the MAC bytes are 0 (refused by a daemon with can.control_auth)."""
         tx = self._tx_cr
         v = tx.values
         v["CR_Enable"] = 1 if enable else 0
         v["CR_ResetFault"] = 1 if reset else 0
-        return tx.frame()
+        v["CR_Freshness"] = int(freshness) & _FV_MASK
+        v["CR_MAC"] = 0
+        msg = tx.frame()
+        if key is not None:
+            data = msg.data
+            data[5:5 + MAC_BYTES] = ControlAuth(key).mac(data[1], int(freshness))
+            if tx.data_ids is not None:
+                data[0] = compute_profile2_crc(data, tx.data_ids[data[1] & 0x0F])
+        return msg
 
     def encode_torque_cell(self, speed_rad_s: float, torque_nm: float, status: int = 0) -> can.Message:
         """Our TorqueCell frame (emulator side), whatever ``can.signals`` maps."""
@@ -708,7 +856,7 @@ class RxState:
     __slots__ = ("check", "cell", "cell_status", "cell_seq", "cell_timestamp", "_sp", "_tq",
                  "_cell_taken", "dyno_status", "dyno_status_seq", "dyno_command", "dyno_command_seq",
                  "controller_status", "controller_status_seq", "control_request", "control_request_seq",
-                 "reset_requested")
+                 "reset_requested", "_cr_checker")
 
     def __init__(self, codec: Codec) -> None:
         self.check = codec.check
@@ -728,6 +876,13 @@ class RxState:
         self.control_request: ControlRequestRx | None = None
         self.control_request_seq = 0
         self.reset_requested = False  # latched until take_reset()
+        self._cr_checker = codec.checkers.get("ControlRequest")
+
+    @property
+    def control_refused(self) -> tuple[int, str]:
+        """(ControlRequests refused by authentication / freshness so far, the last reason)."""
+        c = self._cr_checker
+        return (c.refused, c.refused_reason) if isinstance(c, ControlRequestChecker) else (0, "")
 
     def __call__(self, msg: can.Message) -> None:
         f = self.check(msg)

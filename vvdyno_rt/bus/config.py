@@ -14,6 +14,8 @@ DBC uses. The SI value the controller sees is::
 
 from __future__ import annotations
 
+import os
+import stat
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -21,7 +23,7 @@ import can
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, field_validator, model_validator
 from pydantic_core import PydanticCustomError
 
-__all__ = ["CanConfig", "SpeedSignalMap", "TorqueSignalMap", "CellSignals"]
+__all__ = ["CanConfig", "SpeedSignalMap", "TorqueSignalMap", "CellSignals", "read_control_key"]
 
 #: message names of our own catalogue (dbc/vvdyno.dbc)
 OWN_MESSAGES = ("TorqueCell", "DynoCommand", "ControlRequest", "DynoStatus", "ControllerStatus")
@@ -34,6 +36,39 @@ def _not_bool(v: Any) -> Any:
 
 
 Sign = Annotated[Literal[1, -1], BeforeValidator(_not_bool)]
+
+
+def read_control_key(path: str | Path) -> bytes:
+    """The 16-byte AES-128 key of ControlRequest authentication from ``path`` (16 raw bytes, or 32 hex digits
+    with optional surrounding whitespace). Raises ValueError (naming the file) when the file is missing, not a
+    regular file, owned by someone other than root or us, readable/writable by group or others, or malformed."""
+    p = Path(path)
+    try:
+        fd = os.open(p, os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0))
+    except OSError as e:
+        raise ValueError(f"cannot open control key file {p}: {e.strerror or e}") from None
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            raise ValueError(f"control key file {p} is not a regular file")
+        if st.st_mode & 0o077:
+            raise ValueError(f"control key file {p} is accessible by group/others (mode {stat.S_IMODE(st.st_mode):04o}): "
+                             "chmod 600 it (root-only)")
+        if st.st_uid not in (0, os.geteuid()):
+            raise ValueError(f"control key file {p} is owned by uid {st.st_uid}, not by root (or this user)")
+        data = os.read(fd, 4097)
+    finally:
+        os.close(fd)
+    if len(data) == 16:
+        return bytes(data)
+    text = data.strip()
+    if len(text) == 32:
+        try:
+            return bytes.fromhex(text.decode("ascii"))
+        except (UnicodeDecodeError, ValueError):
+            pass
+    raise ValueError(f"control key file {p}: expected a 128-bit AES key, 16 raw bytes or 32 hex digits "
+                     f"(got {len(data)} bytes)")
 
 
 class _Model(BaseModel):
@@ -95,6 +130,15 @@ class CanConfig(_Model):
     )
     rate_window_periods: int = Field(50, strict=True, ge=4, le=100_000, description="rate-check window, in nominal periods")
 
+    # --- ControlRequest authentication (AUTOSAR SecOC-style, see the DBC comment of ControlRequest) ---
+    control_auth: bool = Field(True, strict=True, description="ControlRequest must carry a valid MAC and fresh freshness "
+                               "value; off needs supervisor.unsafe_acknowledge: [control_auth]")
+    control_key_file: Path | None = Field(None, description="AES-128 key (16 raw bytes or 32 hex digits), a root-only file "
+                                          "(mode 0600/0400); None: every ControlRequest is refused (benches: --autostart)")
+    control_freshness_window_ms: float = Field(
+        1000.0, strict=True, allow_inf_nan=False, ge=1.0, le=60_000.0,
+        description="a ControlRequest's freshness value (sender's clock, ms) must be within this of ours")
+
     # --- torque-cell signal mapping ---
     signals: CellSignals = CellSignals()
 
@@ -111,6 +155,13 @@ class CanConfig(_Model):
     def _known_interface(cls, v: str) -> str:
         if v not in can.VALID_INTERFACES:
             raise ValueError(f"unknown python-can interface {v!r}; one of {sorted(can.VALID_INTERFACES)}")
+        return v
+
+    @field_validator("control_key_file")
+    @classmethod
+    def _key_file_usable(cls, v: Path | None) -> Path | None:
+        if v is not None:
+            read_control_key(v)  # refused now (exit 2 naming can.control_key_file), not at the first request
         return v
 
     @field_validator("data_ids")

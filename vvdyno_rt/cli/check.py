@@ -42,6 +42,12 @@ def run(args) -> int:
     }
     # every protection knowingly weakened (supervisor.unsafe_acknowledge) and autostart
     warnings = [f"unsafe setting: {s}" for s in unsafe_settings(cfg)]
+    if cfg.can.control_auth and cfg.can.control_key_file is None:
+        warnings.append("no can.control_key_file: every ControlRequest is refused (enable, reset), so the daemon can "
+                        "run only with --autostart / supervisor.autostart (benches)")
+    out["control"] = {"auth": cfg.can.control_auth, "key_file": str(cfg.can.control_key_file or ""),
+                      "autostart": cfg.supervisor.autostart, "enable_timeout_ms": cfg.supervisor.enable_timeout_ms,
+                      "reset_max_speed_rpm": cfg.supervisor.reset_max_speed_rpm}
     if load.warning:
         warnings.append(f"bus load {100 * load.total_worst:.1f} % worst case is above {100 * load.warn_fraction:.0f} %: "
                         "use 1 Mbit/s or CAN FD, or fewer 1 ms frames")

@@ -197,7 +197,9 @@ class Daemon:
             dyno_fault_bits=ds.fault_bits if ds is not None else 0,
             foreign_commands=rx.dyno_command_seq,  # we never receive our own: any is a second controller
             enable=bool(cr.enable) if cr is not None else False,
+            enable_seq=rx.control_request_seq,  # the enable expires unless refreshed (enable_timeout_ms)
             reset=rx.take_reset(),
+            control_refused=rx.control_refused,  # authentication / freshness refusals: events only
         )
         self._bus_error_this_tick = False
         if sup.started:
