@@ -32,3 +32,13 @@ def vcan_channel(request: pytest.FixtureRequest) -> str:
     if request.node.get_closest_marker("vcan") is None:
         pytest.fail("the vcan_channel fixture is only for tests marked @pytest.mark.vcan")
     return "vcan0"
+
+
+@pytest.fixture
+def control_key(tmp_path: Path) -> tuple[Path, bytes]:
+    """(a root-only key file, its AES-128 key) for authenticated ControlRequests: pass the file as
+    ``can.control_key_file`` to the daemon / Codec, send with ``ControlClient(codec, key).request(...)``."""
+    from vvdyno_rt.bus.config import write_control_key
+
+    path = tmp_path / "control.key"
+    return path, write_control_key(path)

@@ -17,6 +17,7 @@ from vvdyno_rt.bus.codec import (
     KIND_DYNO_STATUS,
     RPM_TO_RAD_S,
     Codec,
+    ControlClient,
     DrainStats,
     RxState,
     drain,
@@ -80,12 +81,117 @@ def test_round_trip_controller_status(codec):
         assert f.values.fault_code == fc
 
 
-def test_round_trip_control_request(codec):
-    rx = fresh()
+def keyed(key_file) -> Codec:
+    """A receiver with ControlRequest authentication (the daemon's side)."""
+    return Codec(CanConfig(control_key_file=key_file))
+
+
+def test_round_trip_control_request(codec, control_key):
+    key_file, key = control_key
+    rx, cl = keyed(key_file), ControlClient(codec, key)
     for en, rs in [(False, False), (True, False), (False, True), (True, True)]:
-        f = rx.check(codec.encode_control_request(en, rs))
+        f = rx.check(cl.request(en, rs))
         assert f.kind == KIND_CONTROL_REQUEST
         assert f.values == (en, rs)
+    assert rx.checkers["ControlRequest"].stats.accepted == 4
+
+
+# ----------------------------------------------------------------------------- ControlRequest authentication
+# review item 3: "one ControlRequest from a fresh client takes the daemon READY -> RUNNING"; CRC data IDs are
+# public, so E2E alone authenticates nothing. Each case: the reproduction is refused and counted, never accepted.
+
+
+def _refusals(rx: Codec) -> dict:
+    s = rx.checkers["ControlRequest"].stats
+    return {"auth_failed": s.auth_failed, "freshness_failed": s.freshness_failed, "accepted": s.accepted}
+
+
+def test_unauthenticated_request_with_a_valid_crc_is_refused_and_counted(control_key):
+    key_file, key = control_key
+    rx = keyed(key_file)
+    tx = fresh()  # one sender: its E2E counter runs on, so every frame below reaches the authentication
+    m = tx.encode_control_request(True, False)  # what anyone on the bus can send: valid E2E, no MAC
+    assert e2e.check(m.data, e2e.data_ids_from_message(rx.messages["ControlRequest"]))
+    assert rx.check(m) is None
+    assert _refusals(rx) == {"auth_failed": 1, "freshness_failed": 0, "accepted": 0}
+    # a wrong key, and a genuine frame with its enable bit flipped (CRC fixed up): refused as well
+    assert rx.check(ControlClient(tx, bytes(16)).request(True)) is None
+    good = ControlClient(tx, key).request(False)
+    data = bytearray(good.data)
+    data[1] |= 0x10  # CR_Enable
+    data[0] = e2e.compute_crc(data, e2e.data_ids_from_message(rx.messages["ControlRequest"]))
+    assert rx.check(can.Message(arbitration_id=good.arbitration_id, data=data, is_extended_id=False)) is None
+    assert _refusals(rx)["auth_failed"] == 3 and rx.rx_stats().rejected == 3 and rx.rx_stats().accepted == 0
+    assert rx.checkers["ControlRequest"].refused == 3
+
+
+def test_replayed_and_stale_requests_are_refused_as_freshness(control_key):
+    key_file, key = control_key
+    rx = keyed(key_file)
+    auth = rx.checkers["ControlRequest"].auth
+    now = [1_700_000_000_000]
+    auth.clock_ms = lambda: now[0]
+    tx = fresh()
+    cl = ControlClient(tx, key, clock_ms=lambda: now[0])
+    enable = cl.request(True)
+    assert rx.check(enable) is not None
+    for _ in range(3):  # newer requests (stop), then the recorded enable replayed
+        now[0] += 10
+        assert rx.check(cl.request(False)) is not None
+    replay = can.Message(arbitration_id=enable.arbitration_id, data=bytes(enable.data), is_extended_id=False)
+    rx.reset_rx()  # even past the E2E counter check (which would call a plain repeat a repeated counter)
+    assert rx.check(replay) is None
+    assert _refusals(rx) == {"auth_failed": 0, "freshness_failed": 1, "accepted": 4}
+    # a genuine request from a clock 5 s behind (outside can.control_freshness_window_ms): refused
+    late = ControlClient(tx, key, clock_ms=lambda: now[0] - 5000)
+    assert rx.check(late.request(True)) is None
+    assert _refusals(rx)["freshness_failed"] == 2
+    # the same replay much later (a daemon restart: last accepted is 0 again): refused, outside the window
+    rx2 = keyed(key_file)
+    rx2.checkers["ControlRequest"].auth.clock_ms = lambda: now[0] + 60_000
+    assert rx2.check(replay) is None and _refusals(rx2)["freshness_failed"] + _refusals(rx2)["auth_failed"] == 1
+    # the truncated freshness wraps every 2^24 ms (4.7 h): the full value is rebuilt around our clock
+    now[0] = (now[0] | 0xFFFFFF) - 2  # 3 ms before a wrap of the low 24 bits
+    cl2 = ControlClient(tx, key, clock_ms=lambda: now[0] + 5)  # the sender's clock already past the wrap
+    rx3 = keyed(key_file)
+    rx3.checkers["ControlRequest"].auth.clock_ms = lambda: now[0]
+    assert rx3.check(cl2.request(True)) is not None
+
+
+def test_without_a_key_every_request_is_refused_unless_auth_is_off(control_key):
+    _, key = control_key
+    rx = Codec()  # can.control_key_file unset
+    assert rx.check(ControlClient(fresh(), key).request(True)) is None
+    assert _refusals(rx)["auth_failed"] == 1
+    assert "no control key" in rx.checkers["ControlRequest"].refused_reason
+    legacy = Codec(CanConfig(control_auth=False))  # needs supervisor.unsafe_acknowledge: [control_auth]
+    assert legacy.check(fresh().encode_control_request(True, False)) is not None
+
+
+@pytest.mark.parametrize("mode", [0o644, 0o640, 0o604])
+def test_key_file_readable_by_others_is_refused(tmp_path, mode):
+    from vvdyno_rt.config import ConfigError, load_config
+
+    f = tmp_path / "k"
+    f.write_text("00" * 16)
+    f.chmod(mode)
+    with pytest.raises(ConfigError, match=r"can\.control_key_file.*(group/others|chmod 600)"):
+        load_config([], [f"can.control_key_file={f}"])
+    with pytest.raises(ConfigError, match=r"can\.control_key_file"):
+        load_config([], [f"can.control_key_file={tmp_path / 'missing'}"])
+    f.chmod(0o600)
+    f.write_text("zz")
+    with pytest.raises(ConfigError, match=r"can\.control_key_file.*128-bit"):
+        load_config([], [f"can.control_key_file={f}"])
+
+
+def test_control_auth_off_needs_an_acknowledgement():
+    from vvdyno_rt.config import ConfigError, load_config, unsafe_settings
+
+    with pytest.raises(ConfigError, match="control_auth"):
+        load_config([], ["can.control_auth=false"])
+    cfg = load_config([], ["can.control_auth=false", "supervisor.unsafe_acknowledge=[control_auth]"])
+    assert any("authentication is off" in w for w in unsafe_settings(cfg))
 
 
 def test_frames_are_classic_8_byte_standard(codec):
@@ -285,10 +391,11 @@ def test_second_sender_by_rate():
         assert rx3.check(m) is not None
 
 
-def test_event_message_has_no_rate_check():
-    rx, tx = fresh(), fresh()
+def test_event_message_has_no_rate_check(control_key):
+    key_file, key = control_key
+    rx, cl = keyed(key_file), ControlClient(fresh(), key)
     for i in range(100):
-        m = tx.encode_control_request(True, False)
+        m = cl.request(True, False)
         m.timestamp = 5.0 + i * 1e-6
         assert rx.check(m) is not None
 
@@ -426,19 +533,23 @@ def test_rxstate_newest_complete_pair(cell_cfg):
     assert st.cell_seq == 2
 
 
-def test_rxstate_own_messages():
-    tx, rx = fresh(), fresh()
+def test_rxstate_own_messages(control_key):
+    key_file, key = control_key
+    tx, rx = fresh(), keyed(key_file)
     st = RxState(rx)
+    cl = ControlClient(tx, key)
     st(tx.encode_torque_cell(5.0, 6.0))
     st(tx.encode_dyno_status(200e5, 0.3, 0))
-    st(tx.encode_control_request(True, True))
-    st(tx.encode_control_request(True, False))
+    st(cl.request(True, True))
+    st(cl.request(True, False))
+    st(tx.encode_control_request(True, True))  # unauthenticated: refused, no reset latched by it
     st(tx.encode_dyno_command(0.4, True))
     st(tx.encode_controller_status(1.0, 2.0, 2, 0))
     assert st.take_cell() == pytest.approx((5.0, 6.0), abs=1e-3)
     assert st.dyno_status.dp_pa == pytest.approx(200e5) and st.dyno_status_seq == 1
     assert st.control_request == (True, False) and st.control_request_seq == 2
     assert st.take_reset() is True and st.take_reset() is False  # latched reset pulse
+    assert st.control_refused == (1, "MAC wrong (forged or wrong key)")
     assert st.dyno_command.enable and st.controller_status.state == 2
 
 

@@ -58,7 +58,9 @@ def test_hub_two_processes_500_frames_each_way_no_loss():
         assert url.startswith("ws://127.0.0.1:")
         cfg = CanConfig(interface="remote", channel=url)
         bus = open_bus(cfg)
-        tx, rx = Codec(cfg), Codec(cfg)
+        # the child's ControlRequest is only its "connected" marker here: received without authentication
+        # (authenticated control is tested in test_bus_codec.py and test_twoproc.py)
+        tx, rx = Codec(cfg), Codec(cfg.model_copy(update={"control_auth": False}))
         child = subprocess.Popen([sys.executable, "-c", CHILD, url, str(N)], cwd=REPO,
                                  stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         try:

@@ -23,7 +23,7 @@ import can
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, field_validator, model_validator
 from pydantic_core import PydanticCustomError
 
-__all__ = ["CanConfig", "SpeedSignalMap", "TorqueSignalMap", "CellSignals", "read_control_key"]
+__all__ = ["CanConfig", "SpeedSignalMap", "TorqueSignalMap", "CellSignals", "read_control_key", "write_control_key"]
 
 #: message names of our own catalogue (dbc/vvdyno.dbc)
 OWN_MESSAGES = ("TorqueCell", "DynoCommand", "ControlRequest", "DynoStatus", "ControllerStatus")
@@ -69,6 +69,20 @@ def read_control_key(path: str | Path) -> bytes:
             pass
     raise ValueError(f"control key file {p}: expected a 128-bit AES key, 16 raw bytes or 32 hex digits "
                      f"(got {len(data)} bytes)")
+
+
+def write_control_key(path: str | Path, key: bytes | None = None) -> bytes:
+    """Create ``path`` (mode 0600, refused if it exists) holding ``key`` (default: 16 random bytes) as 32 hex
+    digits; returns the key. The automation system and the daemon both read it (read_control_key)."""
+    key = os.urandom(16) if key is None else bytes(key)
+    if len(key) != 16:
+        raise ValueError(f"AES-128 key: 16 bytes, got {len(key)}")
+    fd = os.open(Path(path), os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    try:
+        os.write(fd, key.hex().encode("ascii") + b"\n")
+    finally:
+        os.close(fd)
+    return key
 
 
 class _Model(BaseModel):
