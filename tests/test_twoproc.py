@@ -12,7 +12,7 @@ import can
 import numpy as np
 import pytest
 
-from twoproc import IN_GUEST, Probe, Rig, diagnose, finish, kill_spawned, vvdyno
+from twoproc import IN_GUEST, Probe, Rig, control_key_file, diagnose, finish, kill_spawned, vvdyno
 from vvdyno_rt.emulator import read_truth
 from vvdyno_rt.rundb import read_events, read_meta, read_samples
 from vvdyno_rt.supervisor import State
@@ -38,12 +38,13 @@ def _make_rig(kind, request, tmp_path):
         url = hub.start()
         # the hub is a websocket relay, not a real-time transport: its delivery gaps reach ~17 ms under load,
         # so it runs with a 25 ms staleness limit; the literal "5 periods" is checked on SocketCAN (vcan)
-        yield Rig("remote", url, stale_ms=25.0)
+        yield Rig("remote", url, stale_ms=25.0, key_file=control_key_file(tmp_path))
         hub.stop()
     else:
         rate = 100.0 if IN_GUEST else 1000.0
         periods = 20.0 if IN_GUEST else 4.0  # see test_vcan_faults.py: the TCG guest stalls for tens of ms
-        yield Rig("socketcan", request.getfixturevalue("vcan_channel"), rate_hz=rate, stale_ms=periods * 1000.0 / rate)
+        yield Rig("socketcan", request.getfixturevalue("vcan_channel"), rate_hz=rate, stale_ms=periods * 1000.0 / rate,
+                  key_file=control_key_file(tmp_path))
 
 
 @pytest.fixture(params=["hub", pytest.param("vcan", marks=pytest.mark.vcan)])
@@ -138,7 +139,12 @@ def test_closed_loop_and_sigterm_last_command_safe(rig, tmp_path):
 
 def test_sensor_stop_faults_within_5_periods_and_reset_recovers(hub_rig, tmp_path):
     rig = hub_rig
-    probe, emu, dmn, db, truth = start_pair(rig, tmp_path, daemon_args=["--autostart"])
+    # the emulator's driver keeps the shaft turning on US06 while the dyno sits at U = 0: this test is about the
+    # latch and an authenticated reset edge, so the reset speed limit is lifted here (the speed rule itself is
+    # tested in test_supervisor.py)
+    probe, emu, dmn, db, truth = start_pair(rig, tmp_path, daemon_args=[
+        "--autostart", "--set", "supervisor.reset_max_speed_rpm=12000",
+        "--set", "supervisor.unsafe_acknowledge=[reset_max_speed_rpm]"])
     try:
         assert probe.wait_state(RUNNING, 60 * SLOW), diagnose(tmp_path, probe)
         time.sleep(1.0)
@@ -151,13 +157,19 @@ def test_sensor_stop_faults_within_5_periods_and_reset_recovers(hub_rig, tmp_pat
         emu.send_signal(signal.SIGUSR1)
         time.sleep(1.0)
         assert probe.controller_state() == FAULT, diagnose(tmp_path, probe)
-        # ControlRequest reset (edge) with enable -> WAIT_SENSORS -> READY -> RUNNING
+        # review item 3: a third party's reset (valid E2E, no MAC) no longer clears the latched fault
         probe.send(probe.codec.encode_control_request(True, True))
         time.sleep(0.05)
         probe.send(probe.codec.encode_control_request(True, False))
+        time.sleep(0.5)
+        assert probe.controller_state() == FAULT, diagnose(tmp_path, probe)
+        # an authenticated ControlRequest reset (edge) with enable -> WAIT_SENSORS -> READY -> RUNNING
+        probe.keep_enabled(True)
+        probe.reset_fault()
         assert probe.wait_state(RUNNING, 20), diagnose(tmp_path, probe)
         rc, summary = finish(dmn)
         assert rc == 0
+        assert summary["rx"]["auth_failed"] >= 2, summary["rx"]
         finish(emu)
     finally:
         probe.close()
@@ -177,6 +189,41 @@ def test_sensor_stop_faults_within_5_periods_and_reset_recovers(hub_rig, tmp_pat
     assert ("fault", "STALE_SENSOR", None) in names
     assert any(e[2] == "reset" for e in ev)
     assert names.index(("fault", "STALE_SENSOR", None)) < [n[0] for n in names].index("reset")
+
+
+def test_control_request_is_authenticated_and_the_enable_expires(hub_rig, tmp_path):
+    """Review item 3 on two processes, no --autostart: a fresh client's ControlRequest (valid E2E, the data IDs
+    are public) used to take READY -> RUNNING in 22 ms, forever. Now it is refused (counted); an authenticated,
+    refreshed enable runs; when the refreshes stop, RUNNING drops to READY with the safe command."""
+    rig = hub_rig
+    probe, emu, dmn, db, truth = start_pair(rig, tmp_path)
+    try:
+        assert probe.wait_state(int(State.READY), 60 * SLOW), diagnose(tmp_path, probe)
+        for _ in range(3):  # the reproduction
+            probe.send(probe.codec.encode_control_request(True, False))
+            time.sleep(0.1)
+        time.sleep(0.5)
+        assert probe.controller_state() == int(State.READY), diagnose(tmp_path, probe)
+        probe.keep_enabled(True)
+        assert probe.wait_state(RUNNING, 10), diagnose(tmp_path, probe)
+        time.sleep(1.5)  # refreshed every 100 ms: stays RUNNING well past enable_timeout_ms (500 ms)
+        assert probe.controller_state() == RUNNING, diagnose(tmp_path, probe)
+        probe.keep_enabled(False, send_stop=False)  # the automation system goes quiet
+        t_quiet = time.monotonic()
+        assert probe.wait_state(int(State.READY), 5), diagnose(tmp_path, probe)
+        t_ready = time.monotonic() - t_quiet
+        time.sleep(0.2)
+        last = probe.decoded("DynoCommand")[-1][1]
+        assert last["DC_U"] == 0.0 and last["DC_Enable"] == 0
+        rc, summary = finish(dmn)
+        finish(emu)
+    finally:
+        probe.close()
+    assert rc == 0, diagnose(tmp_path, probe)
+    assert summary["rx"]["auth_failed"] == 3, summary["rx"]
+    assert 0.4 <= t_ready <= 2.0, t_ready  # enable_timeout_ms 500 after the last refresh (+ the hub, status 10 ms)
+    ev = read_events(db)
+    assert any(e[2] == "enable_expired" for e in ev) and any(e[2] == "control_refused" for e in ev)
 
 
 def test_sigkill_daemon_emulator_goes_to_zero_within_timeout(rig, tmp_path):

@@ -17,7 +17,7 @@ import can
 import cantools
 import pytest
 
-from twoproc import IN_GUEST, Probe, Rig, diagnose, finish, kill_spawned, vvdyno
+from twoproc import IN_GUEST, Probe, Rig, control_key_file, diagnose, finish, kill_spawned, vvdyno
 from vvdyno_rt.bus.codec import Codec, default_dbc_path
 from vvdyno_rt.bus.config import CanConfig
 from vvdyno_rt.supervisor import State
@@ -33,7 +33,7 @@ def _no_leftovers():
 
 
 @pytest.fixture
-def rig(vcan_channel):
+def rig(vcan_channel, tmp_path):
     rate = 100.0 if IN_GUEST else 1000.0
     # staleness limit: 4 periods natively (safe within 5 periods of the last frame); in the QEMU guest (TCG,
     # its vCPUs are host threads) process starts stall the loop for tens of ms, so 20 periods there
@@ -42,8 +42,16 @@ def rig(vcan_channel):
     # the E2E limit (10 errors in the window) is a rate: at 100 Hz a 0.1 s window leaks one error a period, as
     # much as a second sender at the nominal rate adds, so the window scales with the period like stale_ms
     e2e_window_s = 0.1 * 1000.0 / rate
-    return Rig("socketcan", vcan_channel, rate_hz=rate, stale_ms=stale_ms,
-               extra=["can.kernel_filters=false", f"supervisor.e2e_window_s={e2e_window_s}"])
+    # ControlRequests are authenticated (the Probe signs with the rig's key file) and the enable expires unless
+    # refreshed (the Probe's refresher sends one every 100 ms); in the guest a TCG stall of the probe's thread
+    # is wall time, so the enable timeout is 2 s there (within its protective bound, 5 s).
+    # Resets are accepted only below supervisor.reset_max_speed_rpm, but the emulator's driver keeps the shaft
+    # at US06 speed while the dyno sits at U = 0: this test resets after each fault's cause is gone, so the
+    # reset speed limit is lifted here (acknowledged); the speed rule is tested in test_supervisor.py.
+    return Rig("socketcan", vcan_channel, rate_hz=rate, stale_ms=stale_ms, key_file=control_key_file(tmp_path),
+               extra=["can.kernel_filters=false", f"supervisor.e2e_window_s={e2e_window_s}",
+                      f"supervisor.enable_timeout_ms={2000.0 if IN_GUEST else 500.0}",
+                      "supervisor.reset_max_speed_rpm=12000", "supervisor.unsafe_acknowledge=[reset_max_speed_rpm]"])
 
 
 def need(tool: str) -> str:
@@ -78,10 +86,17 @@ def assert_running(probe: Probe, what: str, tmp_path) -> None:
 
 
 def reset_to_running(probe: Probe, timeout: float, tmp_path) -> None:
-    probe.send(probe.codec.encode_control_request(True, True))
-    time.sleep(0.05)
-    probe.send(probe.codec.encode_control_request(True, False))
-    assert probe.wait_state(RUNNING, timeout), f"no RUNNING after reset\n{diagnose(tmp_path, probe)}"
+    """Enable (kept refreshed by the probe) and, while FAULT, an authenticated reset pulse; a reset is refused
+    (an event) while the fault's cause persists (e.g. the E2E error bucket still draining after a second
+    sender), so it is repeated until RUNNING or the timeout."""
+    probe.keep_enabled(True)
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if probe.controller_state() == FAULT:
+            probe.reset_fault()
+        if probe.wait_state(RUNNING, min(1.0, max(0.0, end - time.monotonic()))):
+            return
+    assert probe.controller_state() == RUNNING, f"no RUNNING after reset\n{diagnose(tmp_path, probe)}"
 
 
 def test_interop_and_faults_on_vcan(rig, tmp_path, capsys):

@@ -15,8 +15,8 @@ from pathlib import Path
 
 import can
 
-from vvdyno_rt.bus.codec import Codec
-from vvdyno_rt.bus.config import CanConfig
+from vvdyno_rt.bus.codec import Codec, ControlClient
+from vvdyno_rt.bus.config import CanConfig, read_control_key, write_control_key
 
 IN_GUEST = os.environ.get("VVDYNO_IN_GUEST") == "1"
 
@@ -33,6 +33,17 @@ LOW_RATE_TUNING = ["controller.feedback.omega_n_rad_s=40", "controller.feedforwa
 HUB_STALL = ["supervisor.max_stall_periods=200"]
 
 
+def control_key_file(directory: Path) -> Path:
+    """A root-only (0600) AES-128 key file in ``directory`` for authenticated ControlRequests: give it to a
+    Rig (``Rig(..., key_file=control_key_file(tmp_path))``), which passes it to both processes as
+    ``can.control_key_file``; the Probe then signs its requests with it (Probe.request / keep_enabled /
+    reset_fault)."""
+    path = Path(directory) / "control.key"
+    if not path.exists():
+        write_control_key(path)
+    return path
+
+
 @dataclass
 class Rig:
     interface: str
@@ -40,6 +51,7 @@ class Rig:
     rate_hz: float = 1000.0
     stale_ms: float = 4.0
     extra: list[str] = field(default_factory=list)
+    key_file: Path | None = None  # can.control_key_file of the daemon (and the Probe's signing key)
 
     @property
     def dt(self) -> float:
@@ -52,6 +64,8 @@ class Rig:
             s += LOW_RATE_TUNING
         if self.interface == "remote":
             s += HUB_STALL
+        if self.key_file is not None:
+            s.append(f"can.control_key_file={self.key_file}")
         return s + self.extra
 
     def sets(self) -> list[str]:
@@ -161,6 +175,50 @@ class Probe:
         self._lock = threading.Lock()
         self._t = threading.Thread(target=self._run, daemon=True)
         self._t.start()
+        # the automation system's side: authenticated ControlRequests (unauthenticated without rig.key_file,
+        # which a daemon refuses) and an enable refresher (the daemon's enable expires after enable_timeout_ms)
+        self.control = ControlClient(self.codec, read_control_key(rig.key_file) if rig.key_file else None)
+        self.enabled = False
+        self._refresh: threading.Thread | None = None
+        self._refresh_stop = threading.Event()
+
+    # ---- ControlRequest (authenticated with the rig's key)
+    def request(self, enable: bool, reset: bool = False) -> None:
+        """One authenticated ControlRequest."""
+        self.send(self.control.request(enable, reset))
+
+    def keep_enabled(self, on: bool = True, period_s: float = 0.1, *, send_stop: bool = True) -> None:
+        """on: send an enable now and refresh it every ``period_s`` from a thread (as the automation system
+        must); off: stop refreshing and (``send_stop``) send a stop request -- without it the enable just
+        expires in the daemon after supervisor.enable_timeout_ms."""
+        if on and self._refresh is None:
+            self.enabled = True
+            self._refresh_stop.clear()
+
+            def refresh() -> None:
+                while not self._refresh_stop.is_set():
+                    try:
+                        self.request(True)
+                    except Exception:  # noqa: BLE001 - bus gone at teardown
+                        pass
+                    self._refresh_stop.wait(period_s)
+
+            self._refresh = threading.Thread(target=refresh, daemon=True)
+            self._refresh.start()
+        elif not on:
+            self.enabled = False
+            self._refresh_stop.set()
+            if self._refresh is not None:
+                self._refresh.join(2.0)
+                self._refresh = None
+            if send_stop:
+                self.request(False)
+
+    def reset_fault(self) -> None:
+        """A reset pulse (rising edge, then released), with the current enable."""
+        self.request(self.enabled, True)
+        time.sleep(0.05)
+        self.request(self.enabled, False)
 
     def _run(self) -> None:
         # a starved reader backs the relay up for everyone: give this thread (only) RT priority, best effort
@@ -213,6 +271,9 @@ class Probe:
         return False
 
     def close(self) -> None:
+        self._refresh_stop.set()
+        if self._refresh is not None:
+            self._refresh.join(2.0)
         self._stop = True
         self._t.join(2.0)
         try:
