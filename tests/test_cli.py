@@ -62,6 +62,21 @@ def test_check_bus_load_and_rt(capsys):
     assert any("bus load" in w for w in d["warnings"])
 
 
+def test_check_warns_about_control_without_a_key_and_autostart(capsys, control_key, tmp_path):
+    rc, d = run_json(capsys, ["check", "--json", "--no-rt-probe"])
+    assert rc == 0 and any("no can.control_key_file" in w for w in d["warnings"])
+    rc, d = run_json(capsys, ["check", "--json", "--no-rt-probe", "--set", "supervisor.autostart=true"])
+    assert any("autostart" in w for w in d["warnings"])
+    rc, d = run_json(capsys, ["check", "--json", "--no-rt-probe", "--set", f"can.control_key_file={control_key[0]}"])
+    assert rc == 0 and not any("control_key_file" in w or "autostart" in w for w in d["warnings"])
+    assert d["control"]["auth"] and d["control"]["enable_timeout_ms"] == 500.0
+    bad = tmp_path / "open.key"
+    bad.write_text("00" * 16)
+    bad.chmod(0o644)
+    assert main(["check", "--no-rt-probe", "--set", f"can.control_key_file={bad}"]) == 2
+    assert "can.control_key_file" in capsys.readouterr().err
+
+
 def test_check_bad_config_exits_2(capsys):
     assert main(["check", "--set", "can.interface=nonsense"]) == 2
     assert "can.interface" in capsys.readouterr().err
