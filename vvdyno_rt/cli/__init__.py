@@ -11,10 +11,11 @@ COMMANDS = ["design", "sim", "run", "emulate", "demo", "check", "replay", "verif
 
 def build_parser() -> tuple[argparse.ArgumentParser, dict]:
     from .. import __version__
+    from .common import ShortErrorParser
 
-    parser = argparse.ArgumentParser(prog="vvdyno-rt", description="Virtual-vehicle controller for a hydrostatic dynamometer (DSCC2014-6290).")
+    parser = ShortErrorParser(prog="vvdyno-rt", description="Virtual-vehicle controller for a hydrostatic dynamometer (DSCC2014-6290).")
     parser.add_argument("--version", action="version", version=f"vvdyno-rt {__version__}")
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=ShortErrorParser)
     modules = {}
     for name in COMMANDS:
         try:
@@ -44,6 +45,7 @@ def main(argv: list[str] | None = None) -> int:
     _keep_asammdf_out(sys.argv[1:] if argv is None else argv)  # before anything imports can
     from ..config import ConfigError
     from ..control.design import DesignError
+    from .common import InputError
 
     parser, modules = build_parser()
     args = parser.parse_args(argv)
@@ -51,15 +53,36 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 2
     try:
-        return int(modules[args.command].run(args) or 0)
+        rc = int(modules[args.command].run(args) or 0)
+        sys.stdout.flush()  # a closed pipe shows here, inside the try, not at the interpreter's exit
+        return rc
     except ConfigError as e:
         print(f"vvdyno-rt {args.command}: {e}", file=sys.stderr)
         return 2
     except DesignError as e:
         print(f"vvdyno-rt {args.command}: {e}", file=sys.stderr)
         return 2
+    except InputError as e:
+        print(f"vvdyno-rt {args.command}: {e}", file=sys.stderr)
+        return 2
     except KeyboardInterrupt:
         return 130
+    except BrokenPipeError:
+        # stdout closed early (`vvdyno-rt sim --json | head -c 10`): quiet, as a SIGPIPE'd tool would be.
+        # Point stdout at devnull so the interpreter's final flush does not raise again (Python docs,
+        # "Note on SIGPIPE"); 141 = 128 + SIGPIPE, what the shell shows for `yes | head`.
+        _stdout_to_devnull()
+        return 141
+
+
+def _stdout_to_devnull() -> None:
+    import os
+
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+    except (OSError, ValueError):
+        pass
 
 
 if __name__ == "__main__":

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 
 from ..config import Config, ConfigError, PlantConfig, load_config, load_plant
@@ -68,3 +69,130 @@ def new_db_ok(path, command: str) -> bool:
         print(f"vvdyno-rt {command}: --db: {e}", file=sys.stderr)
         return False
     return True
+
+
+# --------------------------------------------------------------------------------------------------
+# Command-line values and paths: every bad one exits 2 with a message naming the option, before anything
+# (a bus, a logger, a database) is opened.
+# --------------------------------------------------------------------------------------------------
+class InputError(Exception):
+    """A bad command-line value or path; main prints "vvdyno-rt <cmd>: <message>" and exits 2."""
+
+
+class ShortErrorParser(argparse.ArgumentParser):
+    """argparse's parser with a two-line error (the long usage of `run` is ~8 lines): the message, which
+    names the option, and where to look. Exit 2 as argparse does."""
+
+    def error(self, message: str):  # type: ignore[override]
+        self.exit(2, f"{self.prog}: {message}\n(see {self.prog} --help)\n")
+
+
+def _number(text: str, kind=float) -> float:
+    try:
+        x = kind(text)
+    except (TypeError, ValueError):
+        raise argparse.ArgumentTypeError(f"expected {'an integer' if kind is int else 'a number'}, got {text!r}") from None
+    if kind is float and not math.isfinite(x):
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
+    return x
+
+
+def _checked(name: str, kind, ok, expect: str):
+    def conv(text: str):
+        x = _number(text, kind)
+        if not ok(x):
+            raise argparse.ArgumentTypeError(f"expected {expect}, got {text!r}")
+        return x
+
+    conv.__name__ = name
+    return conv
+
+
+finite_float = _checked("finite_float", float, lambda x: True, "a finite number")
+positive_float = _checked("positive_float", float, lambda x: x > 0, "a finite number > 0")
+nonneg_float = _checked("nonneg_float", float, lambda x: x >= 0, "a finite number >= 0")
+positive_int = _checked("positive_int", int, lambda x: x >= 1, "an integer >= 1")
+nonneg_int = _checked("nonneg_int", int, lambda x: x >= 0, "an integer >= 0")
+seed_int = _checked("seed_int", int, lambda x: 0 <= x <= 2**63 - 1, "an integer in [0, 2^63-1]")
+unit_fraction = _checked("unit_fraction", float, lambda x: 0 < x <= 1, "a number in (0, 1]")
+rt_priority = _checked("rt_priority", int, lambda x: 0 <= x <= 99, "a SCHED_FIFO priority 0..99 (0 = none)")
+
+# the daemon writes ~200 bytes per tick to its run database (0.2 MB/s at 1 kHz)
+RUNDB_BYTES_PER_TICK = 200
+RUNDB_FLOOR_BYTES = 50_000_000  # refused below this when no --duration says how much the run needs
+RUNDB_MARGIN_BYTES = 10_000_000
+
+
+def rundb_need_bytes(rate_hz: float, duration_s: float | None) -> int:
+    """Free space a run database needs: what --duration would write (plus a margin), else a floor."""
+    if duration_s is None:
+        return RUNDB_FLOOR_BYTES
+    return int(duration_s * rate_hz * RUNDB_BYTES_PER_TICK) + RUNDB_MARGIN_BYTES
+
+
+def check_writable_path(path, option: str, kind: str = "file", need_bytes: int | None = None) -> None:
+    """Raise InputError("<option> <path>: <why>") unless `path` can be written as a `kind` ("file" or "dir"):
+    not a directory when a file is expected (nor a file when a directory is), its directory exists or can be
+    created, is writable (a real probe: os.access says yes to root everywhere, also in /proc) and not on a
+    read-only filesystem; with need_bytes, that much free space there. Creates the missing directories."""
+    import os
+    import tempfile
+    from pathlib import Path
+
+    text = str(path)
+
+    def bad(why: str):
+        raise InputError(f"{option} {text}: {why}")
+
+    if not text.strip():
+        bad("empty path")
+    if "\0" in text:
+        bad("the path contains a NUL byte")
+    p = Path(text).absolute()
+    try:
+        if kind == "file":
+            if p.is_dir():
+                bad("is a directory; expected a file path")
+            if p.exists() and not p.is_file():
+                bad("exists and is not a regular file")
+            d = p.parent
+        else:
+            if p.exists() and not p.is_dir():
+                bad("exists and is not a directory; expected a directory")
+            d = p
+        anc = d
+        while not anc.exists() and anc != anc.parent:
+            anc = anc.parent
+        if not anc.is_dir():
+            bad(f"{anc} is not a directory")
+        st = os.statvfs(anc)
+        if st.f_flag & os.ST_RDONLY:
+            bad(f"{anc} is on a read-only filesystem")
+        if not d.exists():
+            try:
+                d.mkdir(parents=True, exist_ok=True)
+            except OSError as e:
+                bad(f"cannot create the directory {d} ({e.strerror or e})")
+        try:
+            fd, probe = tempfile.mkstemp(prefix=".vvdyno-write-probe-", dir=d)
+        except OSError as e:
+            bad(f"cannot write in the directory {d} ({e.strerror or e})")
+        os.close(fd)
+        os.unlink(probe)
+        if kind == "file" and p.exists() and not os.access(p, os.W_OK):
+            bad("the file is not writable")
+        if need_bytes is not None:
+            st = os.statvfs(d)
+            free = st.f_bavail * st.f_frsize
+            if free < need_bytes:
+                bad(f"{free / 1e6:.0f} MB free on {d}, the run needs ~{need_bytes / 1e6:.0f} MB "
+                    f"({RUNDB_BYTES_PER_TICK} B per tick; shorten --duration or free space)")
+    except OSError as e:  # a name too long, a loop of symlinks, ...
+        bad(f"{e.strerror or e}")
+
+
+def check_design(cfg: Config) -> None:
+    """The controller design as the daemon computes it (DesignError -> exit 2), before anything is opened."""
+    from ..control.core import Controller
+
+    Controller(cfg)
