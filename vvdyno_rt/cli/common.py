@@ -196,3 +196,28 @@ def check_design(cfg: Config) -> None:
     from ..control.core import Controller
 
     Controller(cfg)
+
+
+def check_run_paths(args, db_path: str | None, rate_hz: float) -> None:
+    """`run`'s output paths: --db-dir, the run database (with the free space --duration needs), --raw-log."""
+    if getattr(args, "db_dir", None):
+        check_writable_path(args.db_dir, "--db-dir", kind="dir")
+    if db_path:
+        opt = "--db" if args.db else ("--db-dir" if args.db_dir else "--db (default)")
+        check_writable_path(db_path, opt, need_bytes=rundb_need_bytes(rate_hz, args.duration))
+    if getattr(args, "raw_log", None):
+        check_writable_path(args.raw_log, "--raw-log")
+
+
+def check_readable_file(path, what: str) -> None:
+    """An input file: exists, is a regular file, can be read (InputError naming it otherwise)."""
+    import os
+    from pathlib import Path
+
+    p = Path(str(path))
+    if not p.exists():
+        raise InputError(f"{what} {path}: no such file")
+    if p.is_dir():
+        raise InputError(f"{what} {path}: is a directory; expected a file")
+    if not os.access(p, os.R_OK):
+        raise InputError(f"{what} {path}: not readable")

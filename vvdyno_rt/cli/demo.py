@@ -20,6 +20,7 @@ from ..procs import spawn, stop
 from ..rundb import read_meta, read_samples
 from ..sim import default_db_path
 from .common import add_config_options, load_both, print_json, print_table, new_db_ok
+from .common import check_design, check_writable_path, positive_float, rundb_need_bytes
 from .common_bus import vcan0_exists
 
 HELP = "emulator + daemon as two processes on the default bus, in real time (no CAN hardware needed)"
@@ -30,7 +31,7 @@ HUB_SETS = ["supervisor.stale_ms=50"]
 
 def add_arguments(p) -> None:
     add_config_options(p, plant=True)
-    p.add_argument("--duration", type=float, default=30.0, metavar="S", help="seconds of closed loop (default 30)")
+    p.add_argument("--duration", type=positive_float, default=30.0, metavar="S", help="seconds of closed loop (default 30)")
     p.add_argument("--cycle", help="udds, hwfet, us06, wltc3 or a CSV path (default: the plant config's)")
     p.add_argument("--interface", help="bus interface (default: socketcan on vcan0 when it exists, else the loopback hub)")
     p.add_argument("--channel")
@@ -47,9 +48,15 @@ def run(args) -> int:
     if not args.duration > 0:
         print("vvdyno-rt demo: --duration must be > 0", file=sys.stderr)
         return 2
+    check_design(cfg)  # the daemon's design error before either process starts
     db = Path(args.db or default_db_path("demo"))
     if not new_db_ok(db, "demo"):
         return 2
+    check_writable_path(db, "--db" if args.db else "--db (default)", need_bytes=rundb_need_bytes(cfg.loop.rate_hz, args.duration))
+    if args.raw_log:
+        check_writable_path(args.raw_log, "--raw-log")
+    if args.keep_truth:
+        check_writable_path(db.with_suffix(".truth.sqlite"), "--keep-truth (next to --db)")
     db.parent.mkdir(parents=True, exist_ok=True)
     work = Path(tempfile.mkdtemp(prefix="vvdyno-demo-"))
     truth = db.with_suffix(".truth.sqlite") if args.keep_truth else work / "truth.sqlite"

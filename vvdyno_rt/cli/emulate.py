@@ -11,7 +11,8 @@ import sys
 
 from ..bus.factory import close_bus
 from ..emulator import Emulator, default_cycle
-from .common import add_config_options, load_both, print_json
+from .common import (add_config_options, check_writable_path, load_both, nonneg_float, positive_float, print_json,
+                     rt_priority, seed_int)
 from .common_bus import add_bus_options, bus_overrides, open_codec_and_bus
 
 HELP = "run the plant emulator on the CAN bus (stands in for the dyno hardware)"
@@ -22,19 +23,19 @@ def add_arguments(p) -> None:
     add_bus_options(p)
     p.add_argument("--mode", choices=["realtime", "lockstep"], default="realtime")
     p.add_argument("--cycle", help="udds, hwfet, us06, wltc3 or a CSV path")
-    p.add_argument("--duration", type=float, metavar="S")
+    p.add_argument("--duration", type=positive_float, metavar="S")
     p.add_argument("--profile", metavar="JSON",
                    help='the vehicle torque as a verification profile instead of the driver, e.g. '
                         '\'{"kind": "step", "level": 16.7, "step": 25, "t_on": 2, "t_off": 4}\' (verify over the bus)')
-    p.add_argument("--initial-speed", type=float, metavar="M_S", help="start at this vehicle speed (a constant cycle)")
+    p.add_argument("--initial-speed", type=nonneg_float, metavar="M_S", help="start at this vehicle speed (a constant cycle)")
     p.add_argument("--hold", action="store_true",
                    help="hold the plant (publishing) until the first enabled DynoCommand; time 0 is then")
-    p.add_argument("--seed", type=int)
+    p.add_argument("--seed", type=seed_int)
     p.add_argument("--truth", metavar="PATH", help="write the emulator's truth (SQLite) here")
     p.add_argument("--truth-dir", metavar="DIR", help="a new truth file DIR/truth-<utc>.sqlite for each start (the bench unit)")
-    p.add_argument("--lockstep-timeout", type=float, default=0.05, metavar="S",
+    p.add_argument("--lockstep-timeout", type=positive_float, default=0.05, metavar="S",
                    help="lockstep: advance at U = 0 when no DynoCommand arrives within S")
-    p.add_argument("--rt-priority", type=int, default=70, metavar="N",
+    p.add_argument("--rt-priority", type=rt_priority, default=70, metavar="N",
                    help="best-effort SCHED_FIFO priority for the emulator (below the daemon's); 0 = none")
     p.add_argument("--json", action="store_true")
 
@@ -66,6 +67,10 @@ def run(args) -> int:
     if args.truth and args.truth_dir:
         print("vvdyno-rt emulate: --truth and --truth-dir: give one", file=sys.stderr)
         return 2
+    if args.truth:
+        check_writable_path(args.truth, "--truth")
+    if args.truth_dir:
+        check_writable_path(args.truth_dir, "--truth-dir", kind="dir")
     if args.truth_dir:
         from ..sim import default_db_path
 

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import sys
 
-from .common import print_json
+from .common import check_readable_file, check_writable_path, print_json
 
 HELP = "export a run database to CSV or MF4"
 
@@ -21,6 +21,8 @@ def add_arguments(p) -> None:
 def run(args) -> int:
     from .. import export
 
+    check_readable_file(args.db, "RUN.sqlite")
+    check_writable_path(args.out or export.default_out(args.db, args.to), "--out" if args.out else "--out (default)")
     try:
         res = export.to_csv(args.db, args.out) if args.to == "csv" else export.to_mf4(args.db, args.out)
     except export.ExportError as e:

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import sys
 
-from .common import print_json
+from .common import check_readable_file, check_writable_path, print_json
 
 HELP = "figures, metrics.json and report.md for a run database"
 
@@ -20,6 +20,8 @@ def add_arguments(p) -> None:
 def run(args) -> int:
     from .. import report
 
+    check_readable_file(args.db, "RUN.sqlite")
+    check_writable_path(args.out or report.default_out(args.db), "--out" if args.out else "--out (default)", kind="dir")
     try:
         res = report.make(args.db, args.out)
     except report.ReportError as e:

@@ -19,6 +19,7 @@ from ..rt.sdnotify import SdNotifier
 from ..rundb import RunDB
 from ..sim import default_db_path
 from .common import add_config_options, load_controller, new_db_ok, print_json
+from .common import check_design, check_run_paths, positive_float
 from .common_bus import add_bus_options, bus_overrides, open_codec_and_bus
 
 HELP = "run the real-time controller daemon on the CAN bus"
@@ -30,7 +31,7 @@ def add_arguments(p) -> None:
     add_bus_options(p)
     p.add_argument("--autostart", action="store_true", help="enter RUNNING once sensors are fresh (no ControlRequest needed)")
     p.add_argument("--trigger", choices=["timer", "frame"], help="timer: fixed rate; frame: step on each TorqueCell frame")
-    p.add_argument("--duration", type=float, metavar="S", help="stop by itself after S seconds")
+    p.add_argument("--duration", type=positive_float, metavar="S", help="stop by itself after S seconds")
     p.add_argument("--db", metavar="PATH", help="run database (default runs/run-<utc>.sqlite)")
     p.add_argument("--db-dir", metavar="DIR",
                    help="a new run database DIR/run-<utc>.sqlite for each start (the systemd unit: restarts keep every run)")
@@ -52,6 +53,8 @@ def run(args) -> int:
     db_path = None if args.no_db else str(args.db or default_db_path("run", args.db_dir or "runs"))
     if db_path and not new_db_ok(db_path, "run"):
         return 2
+    check_design(cfg)  # DesignError -> exit 2 before the logger and the bus
+    check_run_paths(args, db_path, cfg.loop.rate_hz)  # InputError -> exit 2, nothing opened
     logger = None
     if db_path:
         from ..telemetry.logger import LoggerProcess

@@ -7,7 +7,8 @@ import sys
 
 from .. import sim
 from ..cycles import load_cycle
-from .common import add_config_options, load_both, print_json, print_table, new_db_ok
+from .common import (add_config_options, check_writable_path, load_both, new_db_ok, positive_float, print_json,
+                     print_table, seed_int)
 
 HELP = "offline closed-loop simulation (controller + emulator, no bus)"
 
@@ -18,8 +19,8 @@ KEYS = ["speed_track_rms_rpm", "speed_track_max_rpm", "torque_err_std_nm", "torq
 def add_arguments(p) -> None:
     add_config_options(p, plant=True)
     p.add_argument("--cycle", help="udds, hwfet, us06, wltc3 or a CSV path (default: the plant config's)")
-    p.add_argument("--duration", type=float, metavar="S", help="seconds to run (default: the whole cycle)")
-    p.add_argument("--seed", type=int, help="noise seed (default: the plant config's)")
+    p.add_argument("--duration", type=positive_float, metavar="S", help="seconds to run (default: the whole cycle)")
+    p.add_argument("--seed", type=seed_int, help="noise seed (default: the plant config's)")
     p.add_argument("--db", metavar="PATH", help="run database (default runs/sim-<utc>.sqlite)")
     p.add_argument("--no-db", action="store_true", help="do not write a run database")
     p.add_argument("--json", action="store_true", help="print exactly one JSON object on stdout")
@@ -27,6 +28,8 @@ def add_arguments(p) -> None:
 
 def run(args) -> int:
     cfg, pc = load_both(args)
+    if args.db and not args.no_db:
+        check_writable_path(args.db, "--db")
     if args.seed is not None:
         pc.seed = args.seed
     d = pc.driver
@@ -37,6 +40,8 @@ def run(args) -> int:
     db = None if args.no_db else (args.db or sim.default_db_path("sim"))
     if db and not new_db_ok(db, "sim"):
         return 2
+    if db and not args.db:
+        check_writable_path(db, "--db (default)")
     res = sim.run(cfg, pc, duration_s=args.duration, cycle=cycle, db_path=db)
     m = res.metrics
     if args.json:

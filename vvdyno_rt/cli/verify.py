@@ -22,6 +22,7 @@ import sys
 
 from .. import sim, verify
 from .common import add_config_options, load_both, print_json, new_db_ok
+from .common import check_writable_path, positive_float, positive_int, seed_int, unit_fraction
 
 HELP = "verification procedures after 40 CFR 1066 (inertia, coastdown, response) on the emulator"
 
@@ -33,12 +34,12 @@ def add_arguments(p) -> None:
                    "--decel-rates; response: the step sizes). Default: 1, 2, ... up to the envelope (inertia), "
                    "0.5 and the highest rate the swashplate slew allows (response)")
     p.add_argument("--decel-rates", metavar="LIST", help="inertia: deceleration rates, mph/s")
-    p.add_argument("--runs", type=int, help="runs per rate (inertia, default 5) or coastdowns (default 1), noise seeds seed..seed+N-1")
-    p.add_argument("--seed", type=int, help="first noise seed (default: the plant config's)")
-    p.add_argument("--speed", type=float, metavar="MPH", help="coastdown: top of the bands (default 80); response: cruise speed (default 30)")
-    p.add_argument("--margin", type=float, default=verify.DEFAULT_MARGIN,
+    p.add_argument("--runs", type=positive_int, help="runs per rate (inertia, default 5) or coastdowns (default 1), noise seeds seed..seed+N-1")
+    p.add_argument("--seed", type=seed_int, help="first noise seed (default: the plant config's)")
+    p.add_argument("--speed", type=positive_float, metavar="MPH", help="coastdown: top of the bands (default 80); response: cruise speed (default 30)")
+    p.add_argument("--margin", type=unit_fraction, default=verify.DEFAULT_MARGIN,
                    help="share of the rig's nominal K x |U limit| the rate envelope may use (default %(default)s)")
-    p.add_argument("--powertrain-limit", type=float, metavar="NM",
+    p.add_argument("--powertrain-limit", type=positive_float, metavar="NM",
                    help="inertia: the vehicle's torque limit for the test (default: enough for every planned rate)")
     p.add_argument("--interface", help="run each segment through the daemon and the emulator as processes on this "
                    "bus, in real time (socketcan, remote, ...)")
@@ -90,6 +91,8 @@ def run(args) -> int:
     db = None if args.no_db else str(args.db or sim.default_db_path(f"verify-{args.kind}"))
     if db and not new_db_ok(db, f"verify {args.kind}"):
         return 2
+    if db:
+        check_writable_path(db, "--db" if args.db else "--db (default)")
     rec = verify.Recorder(db, args.kind, cfg, pc)
     seed = args.seed
     runner, hub = verify.OFFLINE, None
