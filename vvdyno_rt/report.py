@@ -29,6 +29,10 @@ from .units import MPH_MPS, PSI_PA, RPM_RAD_S
 
 STATE_RUNNING = 2
 TRUTH = ("w_true_rad_s", "t_veh_true_nm", "t_dyno_true_nm")
+MIN_SAMPLES = 20
+DT_RANGE_S = (1.0 / 20_000, 1.0 / 10)  # loop.rate_hz 10..20000
+# the columns every figure and metric is made of: never infinite, not NULL on every sample
+REQUIRED = ("w_rad_s", "w_v_rad_s", "t_meas_nm", "t_veh_hat_nm", "u_ff", "u_fb", "u")
 
 
 class ReportError(Exception):
@@ -78,6 +82,8 @@ def load_run(path: str | Path) -> Run:
     n = len(s["t_s"])
     if n == 0:
         raise ReportError(f"{p}: the run has no samples")
+    if n < MIN_SAMPLES:
+        raise ReportError(f"{p}: the run has only {n} samples; a report needs at least {MIN_SAMPLES}")
     states = s["state"]
     if np.any(states != STATE_RUNNING):
         keep = states == STATE_RUNNING
@@ -88,10 +94,34 @@ def load_run(path: str | Path) -> Run:
     if str(meta.get("mode", "")).startswith("verify-"):
         notes.append("a verification database: its runs are concatenated segments (meta segments_json); "
                      "figures and metrics span the segment joins, use `vvdyno-rt verify --json` for the results")
-    try:
-        dt = float(meta["dt_s"])
-    except (KeyError, ValueError):
-        dt = float(np.median(np.diff(s["t_s"]))) if len(s["t_s"]) > 1 else cfg.loop.dt_s
+    t = s["t_s"]
+    if not np.all(np.isfinite(t)):
+        raise ReportError(f"{p}: samples.t_s has {int(np.sum(~np.isfinite(t)))} NULL/non-finite values of {len(t)}: "
+                          "expected the time in seconds on every sample")
+    for c in REQUIRED:
+        x = s[c]
+        if np.any(np.isinf(x)):
+            raise ReportError(f"{p}: samples.{c} has {int(np.sum(np.isinf(x)))} infinite values: expected finite numbers")
+        if not np.any(np.isfinite(x)):
+            raise ReportError(f"{p}: samples.{c} is NULL on every sample: expected a recorded value")
+    if "dt_s" in meta:
+        raw = meta["dt_s"]
+        try:
+            dt = float(raw)
+        except (TypeError, ValueError):
+            dt = math.nan
+        if not (math.isfinite(dt) and dt > 0):
+            raise ReportError(f"{p}: meta dt_s = {raw!r}: expected the loop period in seconds (a finite number > 0)")
+        step = float(np.median(np.diff(t)))
+        if step > 0 and not (0.1 < dt / step < 10.0):
+            raise ReportError(f"{p}: meta dt_s = {raw!r} s disagrees with the sample times (median step {step:.6g} s)")
+    else:
+        dt = float(np.median(np.diff(t)))
+        if not (math.isfinite(dt) and dt > 0):
+            raise ReportError(f"{p}: no meta dt_s and the sample times give no period (median step {dt!r} s)")
+    if not (DT_RANGE_S[0] <= dt <= DT_RANGE_S[1]):
+        raise ReportError(f"{p}: the loop period {dt:.6g} s is outside {DT_RANGE_S[0]:g}..{DT_RANGE_S[1]:g} s "
+                          "(loop.rate_hz 10..20000)")
     return Run(path=p, meta=meta, cfg=cfg, s=s, dt=dt, notes=notes, n_total=n)
 
 
@@ -195,6 +225,12 @@ def _movmean(x: np.ndarray, n: int) -> np.ndarray:
     return np.concatenate([np.full(pad, y[0]), y, np.full(len(x) - len(y) - pad, y[-1])])
 
 
+def _num(m: dict, key: str) -> float:
+    """A metric for a figure title: nan when missing or None (a metric over no finite samples)."""
+    v = m.get(key)
+    return math.nan if v is None else v
+
+
 def _save(fig, path: Path) -> None:
     fig.tight_layout()
     fig.savefig(path)
@@ -259,14 +295,14 @@ def figures(run: Run, out: Path, m: dict) -> list[dict]:
     fig, (a, b) = plt.subplots(2, 1, figsize=(11, 6.5), sharex=True)
     tt, e1 = _dec(t, (w - w_v) * rpm)
     a.plot(tt, e1, color="C0", lw=0.8)
-    a.set(ylabel="w - w_v [rpm]", title=f"Speed error (RMS {m.get('speed_track_rms_rpm', math.nan):.2f} rpm, "
-                                         f"max {m.get('speed_track_max_rpm', math.nan):.1f} rpm)")
+    a.set(ylabel="w - w_v [rpm]", title=f"Speed error (RMS {_num(m, 'speed_track_rms_rpm'):.2f} rpm, "
+                                         f"max {_num(m, 'speed_track_max_rpm'):.1f} rpm)")
     e_tq = (t_dyno - t_des)[edge]
     tt, e2 = _dec(te, e_tq)
     b.plot(tt, e2, color="C3", lw=0.8)
     b.axhspan(-2.0, 2.0, color="C2", alpha=0.15, label="±2 N m (paper: 2 N m std)")
     b.set(xlabel="time [s]", ylabel="T_dyno - T_des [N m]",
-          title=f"Torque error (std {m.get('torque_err_std_nm', math.nan):.2f} N m; max "
+          title=f"Torque error (std {_num(m, 'torque_err_std_nm'):.2f} N m; max "
                 f"{np.max(np.abs(e_tq)) if len(e_tq) else math.nan:.1f} N m away from the filter edges)")
     b.legend(loc="best")
     fig.suptitle("Tracking errors (paper fig. 10)", fontweight="bold")
@@ -283,8 +319,8 @@ def figures(run: Run, out: Path, m: dict) -> list[dict]:
     a.plot(tt, u2, color="C0", lw=0.6, alpha=0.25)
     a.plot(tt, u3, color="C3", lw=0.6, alpha=0.25)
     tt, u2m, u3m = _dec(t, uff_m, ufb_m, n_max=3000)
-    a.plot(tt, u2m, color="C0", lw=1.4, label=f"U_ff feedforward (RMS {m.get('u_ff_rms', math.nan):.3f})")
-    a.plot(tt, u3m, color="C3", lw=1.4, label=f"U_fb feedback (RMS {m.get('u_fb_rms', math.nan):.3f})")
+    a.plot(tt, u2m, color="C0", lw=1.4, label=f"U_ff feedforward (RMS {_num(m, 'u_ff_rms'):.3f})")
+    a.plot(tt, u3m, color="C3", lw=1.4, label=f"U_fb feedback (RMS {_num(m, 'u_fb_rms'):.3f})")
     a.set(ylabel="displacement command U [-]",
           title="Feedforward vs feedback effort (paper fig. 11): 50 ms means, raw samples light")
     a.legend(loc="best", ncol=2)
@@ -361,7 +397,7 @@ def figures(run: Run, out: Path, m: dict) -> list[dict]:
         tt, d = _dec(t, (w_true - w_road) * rpm)
         b.plot(tt, d, color="C0", lw=0.8)
         b.set(xlabel="time [s]", ylabel="dyno - road [rpm]",
-              title=f"Difference (RMS {m.get('road_fidelity_rms_rpm', math.nan):.2f} rpm, max {m.get('road_fidelity_max_rpm', math.nan):.1f} rpm)")
+              title=f"Difference (RMS {_num(m, 'road_fidelity_rms_rpm'):.2f} rpm, max {_num(m, 'road_fidelity_max_rpm'):.1f} rpm)")
         _save(fig, out / "road_fidelity.png")
         figs.append({"file": "road_fidelity.png", "title": "Road fidelity",
                      "caption": "The emulator's true shaft speed against the speed the same true vehicle-torque history "

@@ -4,6 +4,7 @@ one-page report.md, in DIR (default <db dir>/<stem>-report/). Needs matplotlib (
 
 from __future__ import annotations
 
+import os
 import sys
 
 from .common import check_readable_file, check_writable_path, print_json
@@ -26,6 +27,18 @@ def run(args) -> int:
         res = report.make(args.db, args.out)
     except report.ReportError as e:
         print(f"vvdyno-rt report: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:  # the disk filled up, ...
+        print(f"vvdyno-rt report: --out {args.out or report.default_out(args.db)}: cannot write the report "
+              f"({e.strerror or e})", file=sys.stderr)
+        return 2
+    except (ValueError, TypeError, ArithmeticError, IndexError) as e:
+        # samples load_run's checks let through but no figure can be made of: still bad input, not a crash
+        # (VVDYNO_TRACEBACK=1 shows where, for a bug report)
+        if os.environ.get("VVDYNO_TRACEBACK"):
+            raise
+        print(f"vvdyno-rt report: {args.db}: cannot make the report from these samples ({type(e).__name__}: {e})",
+              file=sys.stderr)
         return 2
     m = res["metrics"]
     if args.json:
