@@ -44,13 +44,50 @@ class ReplayResult:
         return dict(self.__dict__)
 
 
+class LogTruncated(ConfigError):
+    """The CAN log is not whole (cut short, or never closed by its writer): a replay of part of a run must not
+    pass as bit-exact. Bad input: the CLI exits 2."""
+
+
+def check_complete(path: str | Path) -> None:
+    """Raise LogTruncated when the log is visibly incomplete. BLF: the file header records the file size and
+    the object count when the writer closes it (python-can's BLFWriter.stop); a file shorter than its header
+    says is truncated, and a header with no count was never closed. ASC: the writer's last line is
+    "End TriggerBlock". Other formats carry no such mark (the --from-run tick count still checks them)."""
+    p = Path(path)
+    suffix = p.suffix.lower()
+    if suffix == ".blf":
+        from can.io.blf import FILE_HEADER_SIZE, BLFReader
+
+        with BLFReader(str(p)) as r:
+            declared, count = r.file_size, r.object_count
+        actual = p.stat().st_size
+        if count == 0 and declared <= FILE_HEADER_SIZE and actual > FILE_HEADER_SIZE:
+            raise LogTruncated(f"{p}: truncated: the BLF was never closed by its writer (its header records no size "
+                               f"and no object count; {actual} bytes): the recording may end anywhere")
+        if actual < declared:
+            raise LogTruncated(f"{p}: truncated: {actual} bytes of the {declared} its BLF header records "
+                               f"({count} objects)")
+    elif suffix == ".asc":
+        with p.open("rb") as fh:
+            fh.seek(max(0, p.stat().st_size - 256))
+            tail = fh.read().decode("latin-1").strip().splitlines()
+        if not tail or tail[-1].strip() != "End TriggerBlock":
+            raise LogTruncated(f"{p}: truncated: the ASC does not end with its writer's \"End TriggerBlock\" line")
+
+
 def read_log(path: str | Path) -> list[can.Message]:
     p = Path(path)
     if not p.exists():
         raise ConfigError(f"{p}: no such CAN log")
+    if not p.is_file():
+        raise ConfigError(f"{p}: not a file; expected a CAN log (.blf, .asc, ...)")
     try:
+        check_complete(p)
         with can.LogReader(str(p)) as reader:
             return list(reader)
+    except LogTruncated:
+        raise
     except Exception as e:  # noqa: BLE001 - python-can readers raise many kinds
         raise ConfigError(f"{p}: cannot read CAN log ({type(e).__name__}: {e}); expected .blf, .asc, .log, .csv, .trc") from None
 

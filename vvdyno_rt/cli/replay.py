@@ -3,14 +3,18 @@
 With the config the run used (--from-run RUN.sqlite reads it from the run database), the replayed
 DynoCommands must equal the recorded ones bit for bit (exit 0). With a changed config (--config/--set on
 top) it reports how the commands would have differed: max and RMS ΔU and the first divergence (exit 1 when
-they differ, so a golden test fails loudly)."""
+they differ, so a golden test fails loudly). A truncated log (a BLF shorter than its header records or never
+closed by its writer, an ASC without its "End TriggerBlock" line, or with --from-run fewer DynoCommands than
+90 % of the run's ticks) is bad input: exit 2, "truncated", never a bit-exact pass on part of a run."""
 
 from __future__ import annotations
+
+import sys
 
 import yaml
 
 from ..config import Config, ConfigError, load
-from ..replay import read_log, replay
+from ..replay import LogTruncated, read_log, replay
 from ..rundb import read_meta
 from .common import add_config_options, print_json, print_table, split_sets
 
@@ -22,6 +26,22 @@ def add_arguments(p) -> None:
     p.add_argument("--from-run", metavar="RUN.sqlite", help="start from the config recorded in this run database")
     add_config_options(p)
     p.add_argument("--json", action="store_true")
+
+
+TRUNCATED_SHARE = 0.9  # a log with fewer DynoCommands than this share of the run's ticks is cut short
+
+
+def _db_ticks(path) -> int | None:
+    import sqlite3
+
+    try:
+        con = sqlite3.connect(f"file:{path}?mode=ro", uri=True)
+        try:
+            return int(con.execute("SELECT COUNT(*) FROM samples").fetchone()[0])
+        finally:
+            con.close()
+    except sqlite3.Error:
+        return None
 
 
 def run(args) -> int:
@@ -37,6 +57,13 @@ def run(args) -> int:
     cfg = load(Config, args.config, ctl_sets, base=base, check_codec=True)
     res = replay(cfg, read_log(args.log)).as_dict()
     res["log"] = args.log
+    if args.from_run:
+        n_db = _db_ticks(args.from_run)
+        res["run_ticks"] = n_db
+        if n_db and res["ticks"] < TRUNCATED_SHARE * n_db:
+            # a log cut short in a format with no end mark: it holds fewer ticks than the run recorded
+            raise LogTruncated(f"{args.log}: truncated: {res['ticks']} DynoCommands, but the run database "
+                               f"{args.from_run} recorded {n_db} ticks")
     if args.json:
         print_json(res)
     else:
@@ -44,6 +71,6 @@ def run(args) -> int:
         print_table(res, ["bit_exact", "payload_exact", "mismatches", "max_abs_du", "rms_du", "first_divergence_s",
                           "first_divergence_tick", "rx_frames", "rx_rejected"])
     if res["compared"] == 0:
-        print("replay: no DynoCommand found in the log (is it the daemon's --raw-log?)")
+        print(f"vvdyno-rt replay: {args.log}: no DynoCommand found in the log (is it the daemon's --raw-log?)", file=sys.stderr)
         return 2
     return 0 if res["bit_exact"] else 1
