@@ -61,8 +61,12 @@ def print_table(d: dict, keys: list[str] | None = None, out=None) -> None:
 
 def new_db_ok(path, command: str) -> bool:
     """False (and the reason on stderr) when `path` is an existing run database: one run per file."""
+    from pathlib import Path
+
     from ..rundb import RunDBExists, check_new
 
+    if Path(str(path)).is_dir():
+        raise InputError(f"--db {path}: is a directory; expected a file path")
     try:
         check_new(path)
     except RunDBExists as e:
