@@ -1,8 +1,9 @@
 """An adversarial pass over the command line: every bad value, path or input file exits 2 with a short
 message naming its source (the option or the file), never a traceback, and before anything is opened.
 
-Each case runs the real CLI as a subprocess (`python -m vvdyno_rt ...`, PYTHONPATH inherited) and fails
-before doing any work. Read-only paths are under /proc and /sys: the tests run as root, where a chmod'ed
+Each case runs the CLI's main() in-process (an unexpected exception fails the test with its traceback), and
+one case of each kind also as the real CLI in a subprocess (`python -m vvdyno_rt ...`, PYTHONPATH inherited):
+~1 s of imports a process, so not all 85. Read-only paths are under /proc and /sys: the tests run as root, where a chmod'ed
 directory still accepts writes.
 """
 
@@ -187,11 +188,33 @@ CASES = [
 ]
 
 
-@pytest.mark.parametrize("argv, expect", [pytest.param(a, e, id=i) for i, a, e in CASES])
-def test_bad_input_exits_2_with_a_short_message(w, argv, expect):
-    cp = cli(*argv.format(**w).split())
-    err = cp.stderr
-    assert cp.returncode == 2, f"rc {cp.returncode}\nstdout: {cp.stdout[-1000:]}\nstderr: {err[-2000:]}"
+# the cases that also run as a subprocess: one per kind of input (number, path, run database, log, design)
+AS_PROCESS = {"sim-duration-nan", "run-duration-zero", "emulate-rt-priority-abc", "verify-rates-abc", "run-db-proc",
+              "demo-db-dir", "emulate-truth-dir-file", "export-out-dir", "report-dt-nan", "report-db-garbage",
+              "replay-blf-half", "run-design-error"}
+
+
+def inproc(argv: list[str], capsys) -> tuple[int, str, str]:
+    from vvdyno_rt.cli import main
+
+    capsys.readouterr()
+    try:
+        rc = main(argv)
+    except SystemExit as e:  # argparse's type errors
+        rc = e.code
+    out = capsys.readouterr()
+    return rc, out.out, out.err
+
+
+@pytest.mark.parametrize("argv, expect, proc", [pytest.param(a, e, i in AS_PROCESS, id=i) for i, a, e in CASES])
+def test_bad_input_exits_2_with_a_short_message(w, argv, expect, proc, capsys):
+    args = argv.format(**w).split()
+    if proc:
+        cp = cli(*args)
+        rc, out, err = cp.returncode, cp.stdout, cp.stderr
+    else:
+        rc, out, err = inproc(args, capsys)
+    assert rc == 2, f"rc {rc}\nstdout: {out[-1000:]}\nstderr: {err[-2000:]}"
     assert "Traceback" not in err, err
     assert 0 < len(err.strip().splitlines()) <= 4, err
     assert expect in err, err
