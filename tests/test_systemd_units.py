@@ -145,12 +145,13 @@ def newest(d: Path, pattern: str) -> Path | None:
 def bench_config() -> dict:
     """The paper rig as a bench on vcan0 at the guest's 100 Hz, autostart (no automation system here)."""
     sys.path.insert(0, str(Path(__file__).parent))
-    from twoproc import LOW_RATE_TUNING
+    from twoproc import LOW_RATE_LIMITS, LOW_RATE_TUNING
     from vvdyno_rt.config import dump_yaml, load_config
 
     sets = ["can.interface=socketcan", "can.channel=vcan0", f"loop.rate_hz={RATE_HZ}",
             # 20 periods: the TCG guest stalls a process for tens of ms (tests/test_vcan_faults.py)
-            f"supervisor.stale_ms={20 * 1000.0 / RATE_HZ}", "supervisor.autostart=true", *LOW_RATE_TUNING]
+            f"supervisor.stale_ms={20 * 1000.0 / RATE_HZ}", "supervisor.autostart=true", *LOW_RATE_TUNING,
+            *LOW_RATE_LIMITS]
     return yaml.safe_load(dump_yaml(load_config([ROOT / "config/paper-rig.yaml"], sets)))
 
 

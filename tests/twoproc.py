@@ -43,6 +43,11 @@ HUB_STALE_MS = 25.0 if RT_OK else 100.0
 # guest's 100 Hz: omega_n 40 (GM 9.9 dB, PM 46 deg), lambda 60, observer poles 100 rad/s (sim: U saturated 0.2 %).
 LOW_RATE_TUNING = ["controller.feedback.omega_n_rad_s=40", "controller.feedforward.lambda_rad_s=60",
                    "controller.observer.pole_rad_s=100"]
+# ... and its loop limits: the TCG guest (Python ~20x slower, vCPUs competing with the host) wakes a process
+# 30-60 ms late now and then and, on a busy host, for many ticks in a row: the gap rule at 10 periods (100 ms)
+# and 100 consecutive overruns, so that the guest's speed does not fault a test about something else (the gap
+# and overrun faults themselves are tested on the host: tests/test_rt_loop.py, test_twoproc.py)
+LOW_RATE_LIMITS = ["supervisor.gap_safe_periods=10", "supervisor.max_consecutive_overruns=100"]
 
 
 # This VM now and then stalls a process for 50-100 ms (steal time): on the hub, where no test is about a
@@ -79,7 +84,7 @@ class Rig:
         """The config overrides of this rig (dotted=value), for the processes and for the reference sim."""
         s = [f"loop.rate_hz={self.rate_hz}", f"supervisor.stale_ms={self.stale_ms}"]
         if self.rate_hz < 500:
-            s += LOW_RATE_TUNING
+            s += LOW_RATE_TUNING + LOW_RATE_LIMITS
         if self.interface == "remote":
             s += HUB_STALL
         if self.key_file is not None:
