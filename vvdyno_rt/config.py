@@ -11,6 +11,8 @@ path and what was expected; the CLI turns it into exit status 2 before anything 
 
 from __future__ import annotations
 
+from . import errors as _errors
+
 import math
 import re
 from collections.abc import Iterable, Sequence
@@ -54,8 +56,7 @@ Sign = Annotated[Literal[-1, 1], BeforeValidator(_not_bool)]
 Name = Annotated[str, Field(strict=True, min_length=1, max_length=200)]
 
 
-class ConfigError(Exception):
-    """Invalid configuration. str() is the full, human-readable message."""
+ConfigError = _errors.ConfigError  # defined in vvdyno_rt/errors.py (the CLI catches it from there)
 
 
 class _Model(BaseModel):

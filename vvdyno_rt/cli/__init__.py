@@ -9,7 +9,10 @@ import sys
 COMMANDS = ["design", "sim", "run", "emulate", "demo", "check", "replay", "verify", "report", "export", "finalize"]
 
 
-def build_parser() -> tuple[argparse.ArgumentParser, dict]:
+def build_parser(only: str | None = None) -> tuple[argparse.ArgumentParser, dict]:
+    """The parser; with ``only``, just that subcommand's module is imported (the others get a bare entry):
+    each module pulls in its own stack (scipy, matplotlib, the verification procedures), ~0.5 s on a PC and
+    10-20 s in the CI guest for a daemon start or an ExecStopPost that needs none of it."""
     from .. import __version__
     from .common import ShortErrorParser
 
@@ -18,6 +21,9 @@ def build_parser() -> tuple[argparse.ArgumentParser, dict]:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=ShortErrorParser)
     modules = {}
     for name in COMMANDS:
+        if only is not None and name != only:
+            sub.add_parser(name)
+            continue
         try:
             mod = importlib.import_module(f"{__name__}.{name}")
         except ModuleNotFoundError as e:
@@ -43,11 +49,11 @@ def _keep_asammdf_out(argv: list[str]) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     _keep_asammdf_out(sys.argv[1:] if argv is None else argv)  # before anything imports can
-    from ..config import ConfigError
-    from ..control.design import DesignError
-    from .common import InputError
+    from ..errors import ConfigError, DesignError, InputError
 
-    parser, modules = build_parser()
+    words = sys.argv[1:] if argv is None else argv
+    cmd = next((a for a in words if not a.startswith("-")), None)
+    parser, modules = build_parser(cmd if cmd in COMMANDS else None)
     args = parser.parse_args(argv)
     if not args.command:
         parser.print_help()

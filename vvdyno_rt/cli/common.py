@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from .. import errors as _errors
+
 import argparse
 import json
 import math
@@ -79,8 +81,7 @@ def new_db_ok(path, command: str) -> bool:
 # Command-line values and paths: every bad one exits 2 with a message naming the option, before anything
 # (a bus, a logger, a database) is opened.
 # --------------------------------------------------------------------------------------------------
-class InputError(Exception):
-    """A bad command-line value or path; main prints "vvdyno-rt <cmd>: <message>" and exits 2."""
+InputError = _errors.InputError  # defined in vvdyno_rt/errors.py (the CLI catches it from there)
 
 
 class ShortErrorParser(argparse.ArgumentParser):

@@ -21,6 +21,8 @@ Structures (DESIGN §2):
 
 from __future__ import annotations
 
+from .. import errors as _errors
+
 import math
 from dataclasses import dataclass, field
 
@@ -30,8 +32,7 @@ from scipy.linalg import expm
 from ..config import Config
 
 
-class DesignError(Exception):
-    """The design is unusable (unstable discrete loop, ...)."""
+DesignError = _errors.DesignError  # defined in vvdyno_rt/errors.py (the CLI catches it from there)
 
 
 @dataclass
