@@ -371,4 +371,4 @@ def test_sigstop_of_the_daemon_then_the_first_command_is_the_safe_one(hub_rig, t
     assert rc == 3 and summary["fault"] == "OVERRUN", (rc, summary.get("fault"))
     ev = read_events(db)
     gaps = [e for e in ev if e[2] == "state" and e[3].get("reason") == "gap"]
-    assert gaps and gaps[0][3]["gap_ms"] >= 15.0, ev[-10:]
+    assert any(g[3]["gap_ms"] >= 15.0 for g in gaps), gaps  # the 20 ms stop (the loaded VM adds its own)

@@ -69,7 +69,9 @@ class BusRunner:
             for p in (emu, dmn):
                 if p is not None and p.poll() is None:
                     p.kill()
-        if e_rc != 0 or d_rc != 0:
+        # the daemon is stopped after the emulator: its stale-sensor fault then is expected, and a run that ends
+        # in a latched fault exits 3 (run.EXIT_FAULT); a fault while the plant ran is judged below
+        if e_rc != 0 or d_rc not in (0, 3):
             raise VerifyError(f"over the bus, segment {self.n}: emulator exit {e_rc}, daemon exit {d_rc}; logs in {d}")
         d_sum, e_sum = last_json_line(d_out), last_json_line(e_out)
         self.segments.append({"daemon": {k: d_sum.get(k) for k in ("ticks", "overruns", "fault", "final_state",
