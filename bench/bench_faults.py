@@ -101,7 +101,7 @@ def relay_loss(ctx):
 
 
 def disk_full(ctx):
-    # the run database sits on a 3 MiB tmpfs (see setup): fill what is left
+    # the run database sits on a 64 MiB tmpfs (the start-up check wants 50 MB free): fill what is left
     with open(ctx.db.parent / "filler", "wb") as f:
         try:
             while True:
@@ -187,7 +187,7 @@ def run_one(name: str, inject, work: Path) -> dict:
     dbdir.mkdir()
     mounted = False
     if name == "disk_full":
-        r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=3m", "tmpfs", str(dbdir)], capture_output=True)
+        r = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=64m", "tmpfs", str(dbdir)], capture_output=True)
         mounted = r.returncode == 0
         if not mounted:
             return {"scenario": name, "skipped": f"cannot mount a small tmpfs: {r.stderr.decode().strip()}"}

@@ -5,6 +5,7 @@ Python is ~18x slower, so the loop runs at 100 Hz and every threshold scales wit
 from __future__ import annotations
 
 import math
+import os
 import signal
 import time
 
@@ -372,3 +373,41 @@ def test_sigstop_of_the_daemon_then_the_first_command_is_the_safe_one(hub_rig, t
     ev = read_events(db)
     gaps = [e for e in ev if e[2] == "state" and e[3].get("reason") == "gap"]
     assert any(g[3]["gap_ms"] >= 15.0 for g in gaps), gaps  # the 20 ms stop (the loaded VM adds its own)
+
+
+@pytest.mark.skipif(os.geteuid() != 0, reason="needs root to mount a small tmpfs for the run database")
+def test_a_full_disk_is_the_telemetry_fault_not_silent_loss(hub_rig, tmp_path):
+    """The review's repro: the logger died with 'database or disk is full', the daemon ran on 6 s and exited 0
+    with 28 % of the ticks. Now: the TELEMETRY fault, the safe command, exit 3."""
+    import subprocess
+
+    from vvdyno_rt.supervisor import Fault
+
+    small = tmp_path / "small"
+    small.mkdir()
+    subprocess.run(["mount", "-t", "tmpfs", "-o", "size=64m", "tmpfs", str(small)], check=True)
+    try:
+        probe = Probe(hub_rig)
+        emu = vvdyno("emulate", *hub_rig.sets(), *hub_rig.bus_args(), "--cycle", "us06", log=tmp_path / "emulator.log")
+        # the start-up check wants 50 MB free without a --duration: 64 MiB, filled once RUNNING
+        dmn = vvdyno("run", *hub_rig.sets(), *hub_rig.bus_args(), "--autostart", "--db", str(small / "run.sqlite"),
+                     "--json", log=tmp_path / "daemon.log")
+        try:
+            assert probe.wait_state(RUNNING, 60 * SLOW), diagnose(tmp_path, probe)
+            with open(small / "filler", "wb") as f:  # fill the rest of the disk
+                try:
+                    while True:
+                        f.write(b"\0" * (1 << 16))
+                except OSError:
+                    pass
+            assert probe.wait_state(FAULT, 20), diagnose(tmp_path, probe)
+            assert probe.fault_code() == int(Fault.TELEMETRY), diagnose(tmp_path, probe)
+            last = probe.decoded("DynoCommand")[-1][1]
+            assert last["DC_Enable"] == 0 and last["DC_U"] == 0.0
+            rc, summary = finish(dmn)
+            finish(emu)
+        finally:
+            probe.close()
+    finally:
+        subprocess.run(["umount", "-l", str(small)], check=False)
+    assert rc == 3 and summary["fault"] == "TELEMETRY", (rc, summary.get("fault"), diagnose(tmp_path))
