@@ -238,7 +238,12 @@ def test_journal_holds_rt_setup_every_state_change_and_the_fault_with_its_code(r
     setup = [e for e in ev if e.get("event") == "rt_setup"]
     assert setup and "granted" in setup[0] and "refused" in setup[0], ev[:5]
     states = [(e["from"], e["to"]) for e in ev if e.get("event") == "state"]
-    assert states[:3] == [("WAIT_SENSORS", "READY"), ("READY", "RUNNING"), ("RUNNING", "FAULT")], (states, diag())
+    # start-up, then (a loaded guest may add gap resumes RUNNING -> READY -> RUNNING, each logged) the fault
+    assert states[:2] == [("WAIT_SENSORS", "READY"), ("READY", "RUNNING")], (states, diag())
+    to_fault = [i for i, (a, b) in enumerate(states) if b == "FAULT"]
+    assert to_fault and all(b in ("READY", "RUNNING") for _, b in states[2:to_fault[0]]), (states, diag())
+    gaps = [e for e in ev if e.get("event") == "state" and e.get("reason") == "gap"]
+    assert all("gap_ms" in e for e in gaps), gaps
     assert fault["fault"] == "STALE_SENSOR" and fault["code"] == 1 and fault["level"] == "error", fault
     assert "age_ms" in fault and "t_s" in fault and "timestamp" in fault, fault
     # the daemon's own lines are one format: JSON objects with an event and a level
