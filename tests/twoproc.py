@@ -179,6 +179,26 @@ def diagnose(tmp_path: Path, probe: "Probe | None" = None, db: Path | None = Non
                 evs.append("  " + ln)
         evs = evs[-15:]
     out.append("supervisor events (last 15):\n" + ("\n".join(evs) or "  (none)"))
+    if db.exists():  # what the loop saw and did in its last second: the numbers behind a fault
+        try:
+            import numpy as np
+
+            from vvdyno_rt.rundb import read_samples
+
+            sm = read_samples(db)
+            t = sm["t_s"]
+            if len(t):
+                k = t >= t[-1] - 1.0
+                flags = sm["flags"][k].astype(int)
+                out.append(
+                    f"last 1 s of samples ({int(k.sum())} ticks to t={t[-1]:.2f}): w {np.nanmin(sm['w_rad_s'][k]):.1f}.."
+                    f"{np.nanmax(sm['w_rad_s'][k]):.1f} rad/s, w_v {np.nanmin(sm['w_v_rad_s'][k]):.1f}.."
+                    f"{np.nanmax(sm['w_v_rad_s'][k]):.1f}, U {np.nanmin(sm['u'][k]):.2f}..{np.nanmax(sm['u'][k]):.2f}, "
+                    f"u_ff {np.nanmin(sm['u_ff'][k]):.2f}..{np.nanmax(sm['u_ff'][k]):.2f}, saturated "
+                    f"{int(((flags & 3) != 0).sum())}, no new cell {int(((flags >> 8) & 1).sum())}, overrun "
+                    f"{int(((flags >> 9) & 1).sum())}, dp {np.nanmin(sm['dp_pa'][k]) / 6894.76:.0f} psi")
+        except Exception as e:  # noqa: BLE001 - the logger may be mid-write
+            out.append(f"(samples unreadable: {e!r})")
     for name, n in (("daemon.log", 40), ("emulator.log", 20)):
         p = tmp_path / name
         if p.exists():
