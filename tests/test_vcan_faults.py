@@ -111,7 +111,7 @@ def test_interop_and_faults_on_vcan(rig, tmp_path, capsys):
     times: dict[str, float | None] = {}
     try:
         truth = tmp_path / "truth.sqlite"
-        emu = vvdyno("emulate", *rig.sets(), *rig.bus_args(), "--cycle", "us06", "--truth", str(truth),
+        emu = vvdyno("emulate", *rig.sets(), *rig.bus_args(), "--cycle", "udds", "--truth", str(truth),
                      log=tmp_path / "emulator.log")
         dmn = vvdyno("run", *rig.sets(), *rig.bus_args(), "--db", str(tmp_path / "run.sqlite"), "--json",
                      log=tmp_path / "daemon.log")

@@ -44,10 +44,13 @@ HUB_STALE_MS = 25.0 if RT_OK else 100.0
 LOW_RATE_TUNING = ["controller.feedback.omega_n_rad_s=40", "controller.feedforward.lambda_rad_s=60",
                    "controller.observer.pole_rad_s=100"]
 # ... and its loop limits: the TCG guest (Python ~20x slower, vCPUs competing with the host) wakes a process
-# 30-60 ms late now and then and, on a busy host, for many ticks in a row: the gap rule at 10 periods (100 ms)
-# and 100 consecutive overruns, so that the guest's speed does not fault a test about something else (the gap
-# and overrun faults themselves are tested on the host: tests/test_rt_loop.py, test_twoproc.py)
-LOW_RATE_LIMITS = ["supervisor.gap_safe_periods=10", "supervisor.max_consecutive_overruns=100"]
+# 30-60 ms late now and then and, on a busy host, for many ticks in a row, and its realtime plant then skips
+# steps (the controller's feedback winds against a plant that stood still): the gap rule at 10 periods
+# (100 ms), 100 consecutive overruns and 10 s of saturation, so that the guest's speed does not fault a test
+# about something else (those faults themselves are tested on the host: tests/test_rt_loop.py,
+# test_supervisor.py, test_twoproc.py)
+LOW_RATE_LIMITS = ["supervisor.gap_safe_periods=10", "supervisor.max_consecutive_overruns=100",
+                   "supervisor.saturation_hold_s=10"]
 
 
 # This VM now and then stalls a process for 50-100 ms (steal time): on the hub, where no test is about a
