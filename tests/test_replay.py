@@ -58,3 +58,35 @@ def test_missing_or_foreign_log_exits_2(tmp_path, capsys):
     with can.Logger(str(foreign)) as w:
         w.on_message_received(can.Message(arbitration_id=0x123, data=b"\x01\x02", timestamp=1.0))
     assert main(["replay", str(foreign)]) == 2
+
+
+def test_replay_stays_bit_exact_across_loop_gaps_and_late_ticks():
+    """A loop gap (READY for one tick, then a resume that keeps the learned gains and the inversion's model) and
+    a tick that would have sent late (the same) are decided by the daemon on the wall clock; the replay makes
+    the same decision from the command pattern alone (one enable-off command between enabled ones)."""
+    import copy
+
+    from test_rt_loop import Bench
+
+    from vvdyno_rt.replay import replay
+
+    log: list[can.Message] = []
+
+    def keep(msg, is_rx):
+        m = copy.copy(msg)
+        m.is_rx = bool(is_rx)
+        log.append(m)
+
+    b = Bench("replay-gap", push_frame=keep)
+    try:
+        for k in range(1500):
+            b.w = 100.0 + 0.002 * k  # a slow ramp: the controller's states move
+            b.t = b.d.ctl.vehicle.road.torque(b.w) + 3.0
+            # tick 1200: late before its step (the bench's clock is not the monotonic one: any late limit trips)
+            b.d._late_send_ns = 1 if k == 1200 else 0
+            b.tick(gap_periods=6 if k in (500, 900) else 0)
+        assert sum(1 for m in log if m.arbitration_id == 0x011 and not m.data[1] & 0x10) >= 3
+    finally:
+        b.close()
+    res = replay(b.cfg, log)
+    assert res.running_ticks > 1400 and res.bit_exact and res.payload_exact, res.as_dict()

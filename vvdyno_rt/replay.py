@@ -7,7 +7,8 @@ and each tick is re-run exactly as the loop ran it: the same codec checks the sa
 steps on the newest complete torque-cell pair and the newest dP. The supervisor's decisions depend on the
 wall clock (staleness, overruns), which a CAN log does not carry; they are taken from the recording: a
 recorded command with enable set is a RUNNING tick, and the first one after a non-RUNNING tick is the bumpless
-start. So a changed config shows what the commands would have been on the same inputs and the same
+start -- a resume (the learned gains and the inversion's model kept) when exactly one enable-off command lay
+between enabled ones, the daemon's own rule after a loop gap (Supervisor.resumed). So a changed config shows what the commands would have been on the same inputs and the same
 supervisor decisions -- the what-if tool for retuning from a recorded test.
 """
 
@@ -104,6 +105,8 @@ def replay(cfg: Config, messages: list[can.Message]) -> ReplayResult:
     dp_nominal = cfg.rig.dp_nominal_pa
     w = t_meas = 0.0
     was_running = False
+    off_after_running = 0  # enable-off ticks since the last enabled one (a single one: the daemon's resume)
+    ever_running = False
     ticks = compared = mismatches = running = skipped = 0
     payload_exact = True
     sum_sq = 0.0
@@ -132,13 +135,18 @@ def replay(cfg: Config, messages: list[can.Message]) -> ReplayResult:
         dp = ds.dp_pa if ds is not None else dp_nominal
         if enabled:
             if not was_running:
-                ctl.reset(w, t_meas, dp)
+                # the supervisor's rule (Supervisor.resumed): READY for exactly one tick after RUNNING is a
+                # resume (a loop gap), which keeps the learned gains and the inversion's swashplate model
+                ctl.reset(w, t_meas, dp, resume=ever_running and off_after_running == 1)
             u = ctl.step(w, t_meas, dp)
+            ever_running = True
+            off_after_running = 0
             if not math.isfinite(u):
                 u = safe_u
             running += 1
         else:
             u = safe_u
+            off_after_running += 1
         was_running = enabled
         if not counter_synced:
             # start the replay's counter where the recording was, so whole payloads compare

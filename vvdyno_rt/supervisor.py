@@ -92,7 +92,10 @@ class Supervisor:
         self._u_out = safe_u
         self._ramp = (cfg.safe_ramp_per_s * dt) if cfg.safe_ramp_per_s else math.inf
         self.started = False  # True on the tick RUNNING is entered (the loop resets the controller bumplessly)
-        self.resumed = False  # ... and it is a resume after a loop gap (the controller keeps what it learned)
+        # ... and it is a resume: READY for exactly one tick after RUNNING (a loop gap, or a command that would
+        # have gone out late): the controller keeps what it learned. A rule on the command pattern alone (one
+        # enable-off DynoCommand between enabled ones), so the golden replay makes the same decision.
+        self.resumed = False
         self._after_gap = False
         # enable / reset / refused requests (see _enable_fresh, cause_cleared, _control_refused_events)
         self.enable_timeout_s = cfg.enable_timeout_ms / 1000.0
@@ -245,6 +248,7 @@ class Supervisor:
                                         {"age_ms": round((now - self._enable_t) * 1e3, 1),
                                          "timeout_ms": self.cfg.enable_timeout_ms}))
                 self._to(now, State.READY, reason="enable_expired" if self._enable_expired else "disabled")
+                self._after_gap = True  # READY from RUNNING: a resume if the enable is back next tick
         elif st == State.WAIT_SENSORS:
             self._fresh = self._fresh + 1 if fresh else 0
             if self._fresh >= self.fresh_ticks:
@@ -254,8 +258,16 @@ class Supervisor:
                 self._sat_s = 0.0
                 self._to(now, State.RUNNING)
                 self.started = True
-                self.resumed, self._after_gap = self._after_gap, False
+                self.resumed = self._after_gap
+            self._after_gap = False  # READY for more than this one tick: a fresh start
         return self.state
+
+    def late(self, now: float, late_ms: float) -> None:
+        """This tick's command would go out late_ms after its wake-up (stopped or starved mid-tick): READY for
+        this tick (the safe command instead of a stale one, the controller not stepped), a resume next tick."""
+        if self.state == State.RUNNING:
+            self._to(now, State.READY, reason="late", late_ms=round(late_ms, 3))
+            self._after_gap = True
 
     # ------------------------------------------------------------------ torque-cell plausibility
     _CELL_REASONS = ("status", "step", "sequence")

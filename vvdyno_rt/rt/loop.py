@@ -215,6 +215,15 @@ class Daemon:
         if sup.started:
             ctl.reset(w, t_meas, dp, resume=sup.resumed)  # resumed: after a gap (the swashplate near where it was)
         running = state == State.RUNNING
+        late_send = self._late_send_ns
+        if late_send and running:
+            late_ns = time.monotonic_ns() - now
+            if late_ns >= late_send:
+                # stopped or starved since the wake-up (SIGSTOP mid-tick): what the controller would compute now
+                # must not be the first command after the gap; the safe one goes out, the controller resumes
+                sup.late(t_s, late_ns * 1e-6)
+                state, running = sup.state, False
+                flags |= FLAG_OVERRUN
         if running:
             u_ctl = ctl.step(w, t_meas, dp)
             flags |= ctl.flags
@@ -222,12 +231,6 @@ class Daemon:
             u_ctl = cfg.controller.limits.safe_u
         u = sup.command(u_ctl)
         # ------------------------------------------------------------ write
-        late_send = self._late_send_ns
-        if late_send and running and time.monotonic_ns() - now >= late_send:
-            # stopped or starved between the wake-up and here (SIGSTOP mid-tick): this U is stale, it must not
-            # be the first command after the gap; the schedule sees the gap next tick (READY, bumpless restart)
-            u, running = cfg.controller.limits.safe_u, False
-            flags |= FLAG_OVERRUN
         cmd = codec.encode_dyno_command(u, running)
         if not self._send(cmd):
             flags |= FLAG_BUS_ERROR
@@ -268,7 +271,7 @@ class Daemon:
         return state
 
     _measure_compute = True
-    _late_send_ns = 0  # run() sets it: a tick whose send comes this late after its wake-up sends the safe command
+    _late_send_ns = 0  # run() sets it: a tick this late after its wake-up before the step sends the safe command
 
     # ------------------------------------------------------------------ the loop
     def run(self, duration_s: float | None = None) -> dict:
