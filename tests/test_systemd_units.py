@@ -292,7 +292,9 @@ def test_watchdog_kills_a_stopped_daemon_restart_brings_it_back_with_a_new_run_d
         con.close()
     assert n_old > 0.5 * RATE_HZ and meta.get("config_yaml"), (n_old, sorted(meta))
     # how it ended, written by ExecStopPost (vvdyno-rt finalize) from systemd's SERVICE_RESULT
-    assert "watchdog" in meta.get("outcome", ""), meta.get("outcome")
+    if "watchdog" not in meta.get("outcome", ""):
+        pytest.fail(f"the old run's outcome is {meta.get('outcome')!r}, not systemd's watchdog result (ExecStopPost "
+                    f"finalize)\n{diag()}", pytrace=False)
     # the emulated drive through the gap: U = 0 from its own timeout until the new daemon drives it again
     timeout_ns = int(3 * 1e9 / RATE_HZ) + int(2e9 / RATE_HZ)  # the drive's timeout + the last command in flight
     rows = _truth_rows(truth, t_stop + timeout_ns)

@@ -34,9 +34,9 @@ def _rt_capable() -> bool:
 
 
 RT_OK = _rt_capable()
-# the hub pair's staleness limit: 25 ms with SCHED_FIFO (its delivery gaps reach ~17 ms under load); without
+# the hub pair's staleness limit: 50 ms with SCHED_FIFO (its delivery gaps reach ~17 ms, more under load); without
 # it (a normal user) a busy machine delays a process by tens of ms, which is scheduling, not a stale cell
-HUB_STALE_MS = 25.0 if RT_OK else 100.0
+HUB_STALE_MS = 50.0 if RT_OK else 200.0  # the demo's hub setting; 25 ms faulted the closed loop under a CPU hog
 
 
 # The 1 kHz tuning (omega_n 150, lambda 300) has a GM of 2.5 dB at 100 Hz: the loop rings and saturates. At the
