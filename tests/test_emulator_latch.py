@@ -66,7 +66,7 @@ def test_drive_latches_off_on_a_second_sender_and_needs_enable_off_to_clear():
                 first = k
         print(f"latched at step {first}; U = +1 applied on {sum(u > 0.99 for u in applied)} steps; "
               f"second_sender {emu.codec.checkers['DynoCommand'].stats.second_sender}")
-        assert first is not None and first <= 3
+        assert first is not None and first <= 10  # LATCH_CONFLICTS (3) within 0.25 s; a rogue every 3rd period
         assert all(u == 0.0 for u in applied[50 + first + 1:])
         assert sum(u > 0.99 for u in applied) <= 1  # at most the one frame before the conflict showed
         assert emu.latched and emu.latches == 1 and emu.latched_steps >= 590
@@ -125,9 +125,37 @@ def test_rogue_command_sender_daemon_faults_and_drive_stays_at_zero():
         print(f"daemon {sup.fault.name} {sup.fault_detail}; drive latched at step {latched_at}, latched steps "
               f"{emu.latched_steps}, U = +1 applied on {n_plus} of {len(applied)} steps")
         assert emu.latched and emu.latches == 1 and emu.latched_steps >= 690
-        assert n_plus <= 1 and all(u == 0.0 for u in applied[latched_at:])
+        # a rogue frame that carries exactly the next counter is trusted until the genuine one reveals the
+        # conflict (the review measured 44 of 691 before the latch)
+        assert n_plus <= 2 and all(u == 0.0 for u in applied[latched_at:])
         # the drive's latch bit reached the daemon (DYNO_FAULT, were it not already latched in FAULT)
         assert d.rx.dyno_status.fault_bits & DS_FAULT_COMMAND_CONFLICT
     finally:
         for b in (ebus, dbus, rogue_bus):
+            b.shutdown()
+
+
+def test_a_restarted_controller_does_not_latch_the_drive():
+    """A controller that restarts (a systemd restart after the watchdog) starts its counter anew: it collides
+    with the old sequence once or twice, which must not latch the drive (it did: the restarted daemon found the
+    drive latched, faulted DYNO_FAULT and never became READY). Restarts at every counter offset."""
+    ch = "emu-restart"
+    cfg = _cfg(ch)
+    ebus = can.Bus(interface="virtual", channel=ch)
+    ctl_bus = can.Bus(interface="virtual", channel=ch)
+    try:
+        emu = Emulator(cfg, PlantConfig(), ebus, Codec(cfg.can))
+        now, last = 1_000_000_000, -(1 << 62)
+        for offset in range(16):
+            ctl = Codec(cfg.can)  # a new process: its counter starts at the codec's initial value
+            for _ in range(30 + offset):
+                now += PERIOD
+                ctl_bus.send(ctl.encode_dyno_command(0.2, True))
+                _drain(ctl_bus)
+                u, last = emu._newest_command(now, last)
+            assert not emu.latched, (offset, emu.codec.checkers["DynoCommand"].stats.second_sender)
+            now += 300_000_000  # the restart takes a while: the drive's timeout, then the new start
+        assert u == pytest.approx(0.2, abs=1e-4)
+    finally:
+        for b in (ebus, ctl_bus):
             b.shutdown()

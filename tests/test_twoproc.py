@@ -329,6 +329,7 @@ def test_a_killed_logger_is_the_telemetry_fault_and_a_nonzero_exit(hub_rig, tmp_
         assert probe.wait_state(FAULT, 5), diagnose(tmp_path, probe)
         t_fault = next(t for t, d in probe.decoded("ControllerStatus") if t > t_kill and d["CS_State"] == FAULT)
         assert probe.fault_code() == int(Fault.TELEMETRY), diagnose(tmp_path, probe)
+        time.sleep(0.3)  # the commands after the fault's status frame
         cmds = [d for t, d in probe.decoded("DynoCommand") if t > t_fault]
         assert cmds and all(d["DC_Enable"] == 0 and d["DC_U"] == 0.0 for d in cmds), cmds[:3]
         rc, summary = finish(dmn)

@@ -11,7 +11,7 @@ Modes
             `lockstep_timeout_s`, so a dead controller shows as a dyno at rest, not a frozen one.
 Command conflict: as a real drive's safety would, the drive latches off when it sees DynoCommand from two
 senders (its E2E checker counts a second sender: interleaved counters, one counter with two contents, excess
-rate): U = 0 whatever the commands say, DynoStatus fault bit 6 (DS_FAULT_COMMAND_CONFLICT) set. The latch
+rate; LATCH_CONFLICTS of them within 0.25 s -- a restarted controller's new counter collides once or twice): U = 0 whatever the commands say, DynoStatus fault bit 6 (DS_FAULT_COMMAND_CONFLICT) set. The latch
 clears only when no conflict was seen for `latch_clear_s` (1 s) and the newest command is a valid enable-off
 one (the controller, itself in FAULT, commands enable off; a reset needs enable low, as on a real drive).
 With `hold`, the plant stands still (publishing) until the first enabled DynoCommand (verification over the
@@ -35,6 +35,8 @@ from .plant.emulator import Plant
 from .rt.clock import PeriodicSchedule
 
 DS_FAULT_COMMAND_CONFLICT = 1 << 6  # DynoStatus DS_FaultBits bit6: latched off on a second DynoCommand sender
+LATCH_CONFLICTS = 3  # counter conflicts (second sender) ...
+LATCH_WINDOW_NS = 250_000_000  # ... within 0.25 s latch the drive; one or two are a controller's restart
 
 TRUTH_COLUMNS = ("k", "t_mono_ns", "t_s", "w_true_rad_s", "t_veh_true_nm", "t_dyno_true_nm", "v_cycle_mps", "u_applied", "dp_pa")
 
@@ -90,6 +92,7 @@ class Emulator:
         self._dc_stats = codec.checkers["DynoCommand"].stats
         self._conflicts_seen = 0
         self._conflict_ns = 0
+        self._conflict_times: list[int] = []
         self.latch_clear_ns = int(latch_clear_s * 1e9)
         self.latched = False
         self.latches = 0  # times the drive latched off
@@ -118,15 +121,22 @@ class Emulator:
                                                      DS_FAULT_COMMAND_CONFLICT if self.latched else 0))
 
     def _conflict_latch(self, now_ns: int, fresh: bool) -> bool:
-        """Update the command-conflict latch after receiving; True while the drive is latched off. `fresh`: the
-        newest command is valid and within the drive's timeout."""
+        """Update the command-conflict latch after receiving; True while the drive is latched off, and on a step
+        that saw a conflict (that step's newest command is not trusted). `fresh`: the newest command is valid
+        and within the drive's timeout."""
         n = self._dc_stats.second_sender
         if n != self._conflicts_seen:
+            new = n - self._conflicts_seen
             self._conflicts_seen = n
             self._conflict_ns = now_ns
-            if not self.latched:
+            # a controller that restarts (its counter starts anew) collides with the old sequence once or twice;
+            # a second sender keeps colliding: latch on LATCH_CONFLICTS within LATCH_WINDOW_NS
+            recent = [t for t in self._conflict_times if now_ns - t < LATCH_WINDOW_NS] + [now_ns] * max(new, 0)
+            self._conflict_times = recent[-LATCH_CONFLICTS:]
+            if not self.latched and len(recent) >= LATCH_CONFLICTS:
                 self.latched = True
                 self.latches += 1
+            return True  # a conflict this step: the newest command is not trusted (U = 0), latched or not
         elif self.latched and fresh and now_ns - self._conflict_ns >= self.latch_clear_ns:
             cmd = self.rx.dyno_command
             if cmd is not None and not cmd.enable:

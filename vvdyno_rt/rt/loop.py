@@ -244,7 +244,9 @@ class Daemon:
             self._send(codec.encode_controller_status(ctl.w_v, ctl.t_veh_hat, int(state), int(sup.fault)))
             for ev in sup.drain_events():
                 self._event(*ev)
-            if not self.ready_sent and state in (State.READY, State.RUNNING) and self.notifier is not None:
+            # READY=1 once the cell was fresh (WAIT_SENSORS left): also when a fault came right after, so systemd
+            # sees the daemon up (and in FAULT, in the journal and on the bus) instead of a start timeout
+            if not self.ready_sent and state in (State.READY, State.RUNNING, State.FAULT) and self.notifier is not None:
                 self.notifier.ready(f"state {state.name}")
                 self.ready_sent = True
         if (self._watchdog_ns and now - self._last_dog_ns >= self._watchdog_ns and consecutive_overruns == 0

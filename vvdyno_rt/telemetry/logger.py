@@ -434,6 +434,16 @@ def _reset_scheduling(cpus, nice: int) -> None:
             pass
 
 
+def _say(result, obj: dict) -> None:
+    """One JSON line to the parent; a parent already gone (the daemon died: its pipe is closed) is not an error
+    -- the run database is written all the same."""
+    try:
+        result.write(json.dumps(obj, default=str) + "\n")
+        result.flush()
+    except (BrokenPipeError, OSError):
+        pass
+
+
 def _read_line(fd: int) -> tuple[bytes, bytes]:
     """One line from ``fd`` without buffering past what os.read returned: (line, rest)."""
     buf = b""
@@ -496,15 +506,13 @@ def _main(argv: list[str] | None = None) -> int:
             commit_interval_s=float(cfg.get("commit_interval_s", 0.2)),
             columns=cfg.get("columns") or SAMPLE_COLUMNS,
             log=lambda ev, **kw: slog.info(ev, **kw),
-            on_ready=lambda: (result.write(json.dumps({"ready": True}) + "\n"), result.flush()),
+            on_ready=lambda: _say(result, {"ready": True}),
         )
     except Exception as ex:
         slog.exception("logger_failed", error=repr(ex))
-        result.write(json.dumps({"error": repr(ex)}) + "\n")
-        result.flush()
+        _say(result, {"error": repr(ex)})
         return 1
-    result.write(json.dumps(summary, default=str) + "\n")
-    result.flush()
+    _say(result, summary)
     return 0
 
 
