@@ -359,9 +359,8 @@ def test_sigstop_of_the_daemon_then_the_first_command_is_the_safe_one(hub_rig, t
             t_cont = time.monotonic()
             dmn.send_signal(signal.SIGCONT)
             time.sleep(0.3)
-            first = next((d for t, d in probe.decoded("DynoCommand") if t > t_cont), None)
-            assert first is not None, diagnose(tmp_path, probe)
-            assert first["DC_Enable"] == 0 and first["DC_U"] == 0.0, (pause, first, diagnose(tmp_path, probe))
+            # (on the probe's clock a frame sent before the stop can still arrive after SIGCONT through the relay:
+            # the command sent at the gap is read from the daemon's own record below)
             out[pause] = probe.controller_state()
             if pause < 0.1:
                 assert probe.wait_state(RUNNING, 5), diagnose(tmp_path, probe)
@@ -372,8 +371,14 @@ def test_sigstop_of_the_daemon_then_the_first_command_is_the_safe_one(hub_rig, t
         probe.close()
     assert rc == 3 and summary["fault"] == "OVERRUN", (rc, summary.get("fault"))
     ev = read_events(db)
-    gaps = [e for e in ev if e[2] == "state" and e[3].get("reason") == "gap"]
-    assert any(g[3]["gap_ms"] >= 15.0 for g in gaps), gaps  # the 20 ms stop (the loaded VM adds its own)
+    gaps = [e for e in ev if e[2] == "state" and e[3].get("reason") in ("gap", "late")]
+    assert any(g[3].get("gap_ms", g[3].get("late_ms", 0)) >= 15.0 for g in gaps), gaps  # the 20 ms stop
+    # every tick that came 15 ms or more after the one before (the stops) commanded the safe U, enable off
+    s = read_samples(db)
+    after = s["period_us"] >= 15_000
+    assert after.any(), "no gap in the samples"
+    assert np.all(s["u"][after] == 0.0) and np.all(s["state"][after] != RUNNING), \
+        list(zip(s["tick"][after], s["state"][after], s["u"][after]))
 
 
 @pytest.mark.skipif(os.geteuid() != 0, reason="needs root to mount a small tmpfs for the run database")
