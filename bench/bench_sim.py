@@ -20,7 +20,7 @@ def per_tick_split(n: int = 100_000) -> dict:
     cfg, pc = Config(), PlantConfig()
     dt = cfg.loop.dt_s
     plant = Plant(pc, cfg.vehicle, dt)
-    ctl = Controller(cfg)
+    ctl = Controller.from_config(cfg)
     w, tm, dp = plant.measure()
     ctl.reset(w, tm, dp)
     t0 = time.perf_counter()

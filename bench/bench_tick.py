@@ -42,7 +42,7 @@ def main() -> None:
     feed_codec, codec = Codec(), Codec(CanConfig(rate_check_factor=None))
     rx = RxState(codec)
     ds = DrainStats()
-    ctl = Controller(cfg)
+    ctl = Controller.from_config(cfg)
     sup = Supervisor(cfg.supervisor.model_copy(update={"autostart": True}), cfg.loop.dt_s)
     ring = SampleRing.create(len(SAMPLE_COLUMNS), 1 << 16)
     n = a.ticks

@@ -14,7 +14,7 @@ import pytest
 from vvdyno_rt.bus.codec import Codec, RxState
 from vvdyno_rt.bus.config import CanConfig
 from vvdyno_rt.config import Config, SupervisorConfig
-from vvdyno_rt.rt.loop import Daemon
+from vvdyno_rt.daemon import Daemon
 from vvdyno_rt.supervisor import Fault, State, Supervisor, cell_step_limits
 
 PERIOD = 1_000_000

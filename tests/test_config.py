@@ -92,11 +92,11 @@ def test_coastdown_units_round_trip_and_match_physical():
     phys = Config().vehicle
     m, g = phys.mass_kg, 9.80665
     co = load_config(sets=["vehicle.road_load={kind: coastdown, a_n: %r, b_n_per_mps: 0, c_n_per_mps2: %r}" % (m * g * 0.01, 0.5 * 1.2 * 0.7)]).vehicle
-    rp, rc = RoadLoad(phys), RoadLoad(co)
+    rp, rc = RoadLoad.from_config(phys), RoadLoad.from_config(co)
     for v in (0.0, 0.05, 1.0, 10.0, 30.0):
         assert rc.force(v) == pytest.approx(rp.force(v), rel=1e-12, abs=1e-12)
     lbf = load_config(sets=["vehicle.road_load={kind: coastdown, a_lbf: 30, b_lbf_per_mph: 0.5, c_lbf_per_mph2: 0.02}"]).vehicle
-    assert RoadLoad(lbf).force(10.0) == pytest.approx(a * 1.0 + b * 10 + c * 100, rel=1e-3)  # tanh(100) = 1
+    assert RoadLoad.from_config(lbf).force(10.0) == pytest.approx(a * 1.0 + b * 10 + c * 100, rel=1e-3)  # tanh(100) = 1
 
 
 def test_cli_bad_config_exits_2_before_running(tmp_path, capsys):

@@ -8,7 +8,8 @@ from scipy import signal
 
 from vvdyno_rt.config import Config, load_config
 from vvdyno_rt.control.core import Controller
-from vvdyno_rt.control.design import Tf, synthesize
+from vvdyno_rt.control.design import Tf
+from vvdyno_rt.control.from_config import design as design_of, vehicle as vehicle_params
 from vvdyno_rt.control.feedback import Feedback
 from vvdyno_rt.control.feedforward import ActuatorInversion, Feedforward, ModelInversion
 from vvdyno_rt.control.observer import TorqueObserver, observer_matrices
@@ -76,9 +77,9 @@ def test_perfect_tracking_gives_the_desired_dyno_torque_eq7_to_eq8():
     """With T̂ = T_veh and w = w_v, the feedforward torque (eq. 15 = eq. 7) equals eq. 5 / eq. 8."""
     cfg = Config()
     dt = 1e-4
-    veh = VirtualVehicle(cfg.vehicle, dt)
+    veh = VirtualVehicle(vehicle_params(cfg.vehicle), dt)
     veh.reset(20.0)
-    road = RoadLoad(cfg.vehicle)
+    road = RoadLoad.from_config(cfg.vehicle)
     j_veh, j_shaft = cfg.vehicle.j_veh_kgm2, cfg.rig.j_shaft_kgm2
     ff = Feedforward(j_shaft=j_shaft, j_veh=j_veh, k_nm_per_u=116.8, a_rad_s=5.5556, damping=0.0667, lambda_rad_s=300,
                      dt=dt, dp_nominal_pa=1.45e7, damping_compensation=True, pressure_compensation=False)
@@ -100,7 +101,7 @@ def test_perfect_tracking_gives_the_desired_dyno_torque_eq7_to_eq8():
 @pytest.mark.parametrize("preset", ["default", "literal-derived"])
 def test_synthesized_c_meets_t0(preset):
     cfg = Config() if preset == "default" else load_config(LITERAL, ["controller.feedback.gain_override=null"])
-    des = synthesize(cfg)
+    des = design_of(cfg)
     for w in (0.1, 1.0, 3.0, 10.0, 30.0, 100.0):
         s = 1j * w
         cm = des.c(s) * des.model(s)
@@ -130,7 +131,7 @@ def _realised_response(fb: Feedback, w_rad_s: float, dt: float) -> complex:
 
 def test_discrete_feedback_matches_continuous_below_100_rad_s():
     cfg = Config()
-    des = synthesize(cfg)
+    des = design_of(cfg)
     dt = cfg.loop.dt_s
     for w in (0.5, 2.0, 10.0, 40.0, 99.0):
         got = _realised_response(Feedback(des, anti_windup=False), w, dt)
@@ -140,7 +141,7 @@ def test_discrete_feedback_matches_continuous_below_100_rad_s():
 
 
 def test_paper_literal_reproduces_eq19():
-    des = synthesize(load_config(LITERAL))
+    des = design_of(load_config(LITERAL))
     assert des.structure == "paper"
     assert des.gain == pytest.approx(158.7)
     # numerator s^2 + 5.89 s + 4.49 (the paper rounds Gp's 5.9 and 4.5), denominator s (s + 20)
@@ -175,14 +176,14 @@ def test_slow_pole_design_moves_the_mechanical_pole_and_keeps_the_pid_form():
     slow_pole = the model's own slow pole it is exactly the cancelling (Youla) design."""
     cfg = Config()
     m = cfg.controller.feedback.model
-    des = synthesize(cfg)
+    des = design_of(cfg)
     char = np.polyadd(np.polymul(des.c.den, des.model.den), np.polymul(des.c.num, des.model.num))
     wn = cfg.controller.feedback.omega_n_rad_s
     want = sorted([-m.p1, -cfg.controller.feedback.slow_pole_rad_s, -wn, -wn])
     assert sorted(np.roots(char).real) == pytest.approx(want, rel=1e-4, abs=1e-3)
     assert des.checks["discrete"]["stable"] and des.checks["discrete"]["phase_margin_deg"] > 60
-    youla = synthesize(load_config(sets=["controller.feedback.slow_pole_rad_s=null"]))
-    same = synthesize(load_config(sets=[f"controller.feedback.slow_pole_rad_s={m.p2}"]))
+    youla = design_of(load_config(sets=["controller.feedback.slow_pole_rad_s=null"]))
+    same = design_of(load_config(sets=[f"controller.feedback.slow_pole_rad_s={m.p2}"]))
     assert same.c.num == pytest.approx(youla.c.num, rel=1e-9) and same.c.den == pytest.approx(youla.c.den, rel=1e-9)
 
 
@@ -191,7 +192,7 @@ def test_slow_pole_design_rejects_a_torque_disturbance_without_the_slow_tail():
     keeps the 0.3 rad/s pole (a tail over seconds); with the slow pole at 5 rad/s it is gone within 2 s, and the
     peak speed error is half as large."""
     def response(sets):
-        des = synthesize(load_config(sets=sets))
+        des = design_of(load_config(sets=sets))
         p, c = des.plant_ol, des.c
         num = np.polymul(p.num, c.den)
         den = np.polyadd(np.polymul(p.den, c.den), np.polymul(p.num, c.num))
@@ -232,45 +233,45 @@ def test_model_inversion_equals_a_first_order_lag_and_is_time_optimal_when_satur
 
 def test_bumpless_start():
     cfg = Config()
-    ctl = Controller(cfg)
-    t_drag = RoadLoad(cfg.vehicle).torque(100.0)  # cruising: the vehicle torque just holds the road load
+    ctl = Controller.from_config(cfg)
+    t_drag = RoadLoad.from_config(cfg.vehicle).torque(100.0)  # cruising: the vehicle torque just holds the road load
     ctl.reset(100.0, t_drag, cfg.rig.dp_nominal_pa)
-    u = ctl.step(100.0, t_drag, cfg.rig.dp_nominal_pa)
-    assert ctl.w_v == pytest.approx(100.0, abs=1e-6)
-    assert abs(ctl.u_fb) < 1e-6
+    u = ctl.step(100.0, t_drag, cfg.rig.dp_nominal_pa).u
+    assert ctl.last.w_v == pytest.approx(100.0, abs=1e-6)
+    assert abs(ctl.last.u_fb) < 1e-6
     # the swashplate is at the safe command (0) when the controller takes over: the model inversion moves it to
     # D at the limit from the first tick; told that it is already at D, it holds D
     d = ctl.ff.d_cmd
     assert d < 0 and u == cfg.controller.limits.u_min
     ctl.reset(100.0, t_drag, cfg.rig.dp_nominal_pa, u_now=d)
-    assert ctl.step(100.0, t_drag, cfg.rig.dp_nominal_pa) == pytest.approx(d * ctl.theta[0], abs=1e-6)
+    assert ctl.step(100.0, t_drag, cfg.rig.dp_nominal_pa).u == pytest.approx(d * ctl.theta[0], abs=1e-6)
     # eq. 16's Tustin filter starts at its steady state on D
-    tus = Controller(load_config(sets=["controller.feedforward.inversion=tustin"]))
+    tus = Controller.from_config(load_config(sets=["controller.feedforward.inversion=tustin"]))
     tus.reset(100.0, t_drag, cfg.rig.dp_nominal_pa)
-    assert tus.step(100.0, t_drag, cfg.rig.dp_nominal_pa) == pytest.approx(tus.ff.d_cmd * tus.theta[0], abs=1e-6)
+    assert tus.step(100.0, t_drag, cfg.rig.dp_nominal_pa).u == pytest.approx(tus.ff.d_cmd * tus.theta[0], abs=1e-6)
     # paper structure: r starts at w, so the inner P term is ~0
-    lit = Controller(load_config(LITERAL))
+    lit = Controller.from_config(load_config(LITERAL))
     lit.reset(100.0, 30.0, 1.45e7)
-    lit.step(100.0, 30.0, 1.45e7)
-    assert abs(lit.u_fb) < 1e-3
+    lit.step(100.0, 30.0, 1.45e7).u
+    assert abs(lit.last.u_fb) < 1e-3
 
 
 def test_saturation_anti_windup_and_nonfinite():
     cfg = load_config(sets=["controller.limits.u_max=0.2", "controller.limits.u_min=-0.2"])
-    ctl = Controller(cfg)
+    ctl = Controller.from_config(cfg)
     ctl.reset(100.0, 0.0, cfg.rig.dp_nominal_pa)
     for _ in range(2000):  # shaft far too slow: feedback wants +U, limit holds it
-        u = ctl.step(50.0, 0.0, cfg.rig.dp_nominal_pa)
+        u = ctl.step(50.0, 0.0, cfg.rig.dp_nominal_pa).u
         assert -0.2 <= u <= 0.2
     assert ctl.flags & 1
     xi_wound = ctl.fb.xi
-    ctl2 = Controller(load_config(sets=["controller.limits.u_max=0.2", "controller.limits.u_min=-0.2", "controller.feedback.anti_windup=false"]))
+    ctl2 = Controller.from_config(load_config(sets=["controller.limits.u_max=0.2", "controller.limits.u_min=-0.2", "controller.feedback.anti_windup=false"]))
     ctl2.reset(100.0, 0.0, cfg.rig.dp_nominal_pa)
     for _ in range(2000):
-        ctl2.step(50.0, 0.0, cfg.rig.dp_nominal_pa)
+        ctl2.step(50.0, 0.0, cfg.rig.dp_nominal_pa).u
     assert abs(xi_wound) < 0.05 * abs(ctl2.fb.xi)  # the integrator did not run away
-    assert ctl.step(float("nan"), 0.0, 1e7) == cfg.controller.limits.safe_u
-    assert ctl.step(100.0, float("inf"), 1e7) == cfg.controller.limits.safe_u
+    assert ctl.step(float("nan"), 0.0, 1e7).u == cfg.controller.limits.safe_u
+    assert ctl.step(100.0, float("inf"), 1e7).u == cfg.controller.limits.safe_u
 
 
 def test_saturation_recovery_never_latches_the_clamp():
@@ -278,42 +279,42 @@ def test_saturation_recovery_never_latches_the_clamp():
     error must reach it at once: a shaft that was too slow and then overshoots must get U off the upper
     limit (holding the onset error would keep U clamped whatever the shaft does)."""
     cfg = Config()
-    ctl = Controller(cfg)
+    ctl = Controller.from_config(cfg)
     dp = cfg.rig.dp_nominal_pa
     ctl.reset(100.0, 0.0, dp)
     for _ in range(50):  # shaft far below w_v: the feedback drives U to its upper limit
-        u = ctl.step(95.0, 0.0, dp)
+        u = ctl.step(95.0, 0.0, dp).u
     assert u == cfg.controller.limits.u_max and ctl.flags & 1
     # the shaft speeds up slowly (no torque-observer kick) through w_v and beyond: U leaves the clamp as the
     # error falls, and is negative by the time the shaft is 2 rad/s too fast
     k_off = None
     for k in range(1, 701):
         w = 95.0 + 0.01 * k
-        u = ctl.step(w, 0.0, dp)
+        u = ctl.step(w, 0.0, dp).u
         if k_off is None and u < cfg.controller.limits.u_max:
             k_off = k
-    assert k_off is not None and 95.0 + 0.01 * k_off < ctl.w_v + 1.0, (k_off, ctl.w_v)
-    assert w > ctl.w_v + 1.5 and u < 0.0, (w, ctl.w_v, u)
+    assert k_off is not None and 95.0 + 0.01 * k_off < ctl.last.w_v + 1.0, (k_off, ctl.last.w_v)
+    assert w > ctl.last.w_v + 1.5 and u < 0.0, (w, ctl.last.w_v, u)
 
 
 def test_saturation_recovery_holds_from_each_clamps_own_onset():
     """A clamp after an earlier one starts its hold from its own error, not the old clamp's: a shaft too slow
     (upper clamp), back to w_v, then too fast (lower clamp) must see the feedback keep pushing U down."""
     cfg = Config()
-    ctl = Controller(cfg)
+    ctl = Controller.from_config(cfg)
     dp = cfg.rig.dp_nominal_pa
     ctl.reset(100.0, 0.0, dp)
     w = 100.0
     for _ in range(30):  # too slow: upper clamp
-        ctl.step(w - 5.0, 0.0, dp)
+        ctl.step(w - 5.0, 0.0, dp).u
     assert ctl.flags & 1
     for _ in range(3000):  # the shaft follows w_v again: the clamp is left, the recovery done
-        ctl.step(ctl.w_v, 0.0, dp)
-    assert not ctl.flags & 3 and ctl.rec_delta == 0.0
+        ctl.step(ctl.last.w_v, 0.0, dp).u
+    assert not ctl.flags & 3 and ctl.recovery.delta == 0.0
     low = []
     for _ in range(30):  # too fast: lower clamp; the feedback keeps asking for less U, never more
-        ctl.step(ctl.w_v + 5.0, 0.0, dp)
-        low.append((ctl.flags & 2, ctl.u_fb))
+        ctl.step(ctl.last.w_v + 5.0, 0.0, dp).u
+        low.append((ctl.flags & 2, ctl.last.u_fb))
     assert low[-1][0] and all(ufb < 0.0 for _, ufb in low[1:]), low[:5]
 
 

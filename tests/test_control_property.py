@@ -24,15 +24,15 @@ segment = st.tuples(
 @settings(max_examples=60, deadline=None, suppress_health_check=list(HealthCheck), derandomize=True)
 @given(history=st.lists(segment, min_size=1, max_size=12), direction=st.sampled_from([1.0, -1.0]))
 def test_command_is_bounded_and_no_clamp_latches(history, direction):
-    ctl = Controller(CFG)
+    ctl = Controller.from_config(CFG)
     ctl.reset(100.0, 0.0, DP)
     for n, dw, t in history:
         for _ in range(n):
-            u = ctl.step(ctl.w_v + dw, t, DP)
+            u = ctl.step(ctl.last.w_v + dw, t, DP).u
             assert math.isfinite(u) and LIM.u_min <= u <= LIM.u_max
     # then the shaft stays 2 rad/s too fast (direction +1) or too slow (-1) at a steady torque: within 0.5 s
     # the feedback must have moved U off the limit that would make it worse
     t_hold = 20.0
     for _ in range(500):
-        u = ctl.step(ctl.w_v + 2.0 * direction, t_hold, DP)
-    assert (u < LIM.u_max) if direction > 0 else (u > LIM.u_min), (u, ctl.flags, ctl.rec_delta, ctl.u_ff, ctl.u_fb)
+        u = ctl.step(ctl.last.w_v + 2.0 * direction, t_hold, DP).u
+    assert (u < LIM.u_max) if direction > 0 else (u > LIM.u_min), (u, ctl.flags, ctl.recovery.delta, ctl.last.u_ff, ctl.last.u_fb)

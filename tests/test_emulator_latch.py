@@ -9,7 +9,7 @@ from vvdyno_rt.bus.codec import Codec, RxState
 from vvdyno_rt.bus.config import CanConfig
 from vvdyno_rt.config import Config, PlantConfig
 from vvdyno_rt.emulator import DS_FAULT_COMMAND_CONFLICT, Emulator
-from vvdyno_rt.rt.loop import Daemon
+from vvdyno_rt.daemon import Daemon
 from vvdyno_rt.supervisor import Fault, State
 
 PERIOD = 1_000_000

@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 from vvdyno_rt.bus.codec import Codec
 from vvdyno_rt.bus.config import CanConfig
 from vvdyno_rt.config import Config
-from vvdyno_rt.rt.loop import Daemon
+from vvdyno_rt.daemon import Daemon
 from vvdyno_rt.supervisor import State
 
 OUR_IDS = [0x010, 0x011, 0x018, 0x020, 0x030]

@@ -56,7 +56,9 @@ def test_report_of_a_sim_run_through_the_cli(sim_db, capsys):
         assert data[:8] == PNG and len(data) > 20000, f
     assert not (out_dir / "timing.png").exists()  # sim: no wall-clock timing
     m = json.loads((out_dir / "metrics.json").read_text())
-    ref = metrics.compute(Config(), read_samples(sim_db), 0.001)
+    s = read_samples(sim_db)
+    running = s["state"] == 2  # report and sim both measure the RUNNING ticks
+    ref = metrics.compute(Config(), {k: v[running] for k, v in s.items()}, 0.001)
     for k in ("speed_track_rms_rpm", "torque_err_std_nm", "road_fidelity_rms_rpm", "driver_err_std_rpm"):
         assert m[k] == pytest.approx(ref[k], rel=1e-9), k
     assert m["trace"]["available"] and m["trace"]["count"] == 0 and m["trace"]["excursions"] == []

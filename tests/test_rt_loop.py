@@ -10,7 +10,7 @@ from vvdyno_rt.bus.codec import Codec
 from vvdyno_rt.bus.config import CanConfig
 from vvdyno_rt.config import Config
 from vvdyno_rt.rt.clock import PeriodicSchedule
-from vvdyno_rt.rt.loop import Daemon
+from vvdyno_rt.daemon import Daemon
 from vvdyno_rt.supervisor import Fault, State
 
 PERIOD = 1_000_000
@@ -95,8 +95,8 @@ def test_the_first_command_after_a_gap_is_safe_then_the_controller_restarts_bump
     # next tick: RUNNING again, restarted from the shaft (w_v = w): the feedback starts from zero error, no
     # catch-up slam (the review's repro: u_fb -1.77 and U = -1 on the first tick after a 200 ms SIGSTOP)
     assert bench.tick() == State.RUNNING
-    assert bench.d.ctl.w_v == pytest.approx(bench.w, abs=1.0)
-    assert abs(bench.d.ctl.u_fb) < 0.02, bench.d.ctl.u_fb
+    assert bench.d.ctl.last.w_v == pytest.approx(bench.w, abs=1.0)
+    assert abs(bench.d.ctl.last.u_fb) < 0.02, bench.d.ctl.last.u_fb
     # the inversion resumes from the swashplate where it was (near the last command), the learned gains kept
     assert abs(bench.command()["DC_U"] - u_before) < 0.1, (bench.command(), u_before)
     assert bench.d.ctl.theta == pytest.approx(theta, abs=1e-3) and theta[0] > 1.15

@@ -36,7 +36,7 @@ def test_pickup_preset_lbf_to_si_matches_hand_values():
     assert c == pytest.approx(0.779043, abs=1e-6)
     assert si_to_lbf(a, b, c) == pytest.approx((45.0, 0.5, 0.035), rel=1e-12)
     # the road load at 50 mph in lbf: 45 + 0.5*50 + 0.035*2500 = 157.5 lbf
-    assert RoadLoad(veh).force(50 * 0.44704) / 4.4482216152605 == pytest.approx(157.5, rel=1e-9)
+    assert RoadLoad.from_config(veh).force(50 * 0.44704) / 4.4482216152605 == pytest.approx(157.5, rel=1e-9)
     assert veh.mass_kg == 2600 and veh.wheel_radius_m == 0.39
     assert veh.j_veh_kgm2 == pytest.approx(2600 * (0.39 / veh.final_drive_ratio) ** 2)
 
@@ -100,7 +100,7 @@ def test_coastdown_bands_and_band_mean_target():
     cfg = Config()
     res = verify.coastdown(cfg, PlantConfig(), v_top_mph=30.0, v_end_mph=10.0)
     assert [x["band_mph"] for x in res["results"]] == [[30.0, 20.0], [20.0, 10.0]]
-    road = RoadLoad(cfg.vehicle)
+    road = RoadLoad.from_config(cfg.vehicle)
     for x in res["results"]:
         hi, lo = (v * 0.44704 for v in x["band_mph"])
         # the band mean is between F(lo) and F(hi) and the harmonic mean over v
@@ -131,7 +131,7 @@ def test_settling_measurement_on_a_first_order_step():
     s = {"t_s": t, "t_veh_true_nm": tv, "t_dyno_true_nm": td, "w_true_rad_s": np.full_like(t, 1e-6),
          "w_v_rad_s": np.full_like(t, 1e-6), "flags": np.zeros_like(t)}
     cfg = load_config([], ["vehicle.road_load={kind: physical, crr: 0, cd_a_m2: 0}"])
-    x = verify._settling(cfg, s, RoadLoad(cfg.vehicle), 1.0, 10.0, 0.10, (1.0, 1.8))
+    x = verify._settling(cfg, s, RoadLoad.from_config(cfg.vehicle), 1.0, 10.0, 0.10, (1.0, 1.8))
     assert x["t_dyno_step_nm"] == pytest.approx(-10.0, abs=1e-6)
     assert x["settling_s"] == pytest.approx(tau * math.log(10), abs=dt)
     assert x["rise_10_90_s"] == pytest.approx(tau * math.log(9), abs=dt)

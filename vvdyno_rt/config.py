@@ -526,6 +526,14 @@ class PlantDriver(_Model):
     preview_s: Q(ge=0, le=60) = 0.3  # the driver looks this far ahead on the trace
 
 
+class PlantFaults(_Model):
+    """Fault injection into the emulated rig (offline tests and drills); all off by default."""
+
+    # the torque cell falls silent at this plant time [s] (for cell_silent_for_s): the supervisor's stale-sensor path
+    cell_silent_from_s: Q(ge=0, le=1e7) | None = None
+    cell_silent_for_s: Q(gt=0, le=1e7) = 1e7
+
+
 class PlantConfig(_Model):
     """The emulator's truth model (its own YAML)."""
 
@@ -537,6 +545,7 @@ class PlantConfig(_Model):
     driver: PlantDriver = Field(default_factory=PlantDriver)
     vehicle: VehicleConfig | None = None  # the road the emulator compares against; None: the controller's
     seed: I(ge=0, le=2**63 - 1) = 1
+    faults: PlantFaults = Field(default_factory=PlantFaults)
 
 
 # --------------------------------------------------------------------------------------------------

@@ -61,7 +61,7 @@ class Emulator:
         self.dt = cfg.loop.dt_s
         self.plant = Plant(plant_cfg, cfg.vehicle, self.dt, cycle)
         if t_veh_profile is not None:  # a verification procedure's vehicle torque instead of the driver
-            from .sim import ProfileDriver
+            from .plant.driver import ProfileDriver
 
             self.plant.driver = ProfileDriver(t_veh_profile, self.plant.driver)
         # hold: the plant stands still (publishing its measurements) until the first enabled DynoCommand, so a

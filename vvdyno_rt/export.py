@@ -17,17 +17,19 @@ from pathlib import Path
 
 import numpy as np
 
+from .flags import State, describe_flags
 from .rundb import SAMPLE_COLUMNS, read_events, read_meta, read_samples
 
 INT_COLUMNS = ("tick", "state", "flags")
 _SUFFIX_UNITS = (("_rad_s", "rad/s"), ("_mps", "m/s"), ("_nm", "N*m"), ("_pa", "Pa"), ("_us", "us"), ("_s", "s"))
 _UNITS = {"u_ff": "1", "u_fb": "1", "u": "1", "tick": "", "state": "", "flags": ""}
+_STATES = "supervisor state (" + ", ".join(f"{int(st)} {st.name}" for st in State) + ")"
 _COMMENTS = {
     "tick": "control tick number", "t_s": "time since the run's start", "w_rad_s": "shaft speed (measured)",
     "w_v_rad_s": "virtual-vehicle speed", "t_meas_nm": "torque cell (raw)", "t_veh_hat_nm": "observer's vehicle torque",
     "t_ff_nm": "feedforward torque (eq. 15)", "u_ff": "feedforward displacement command", "u_fb": "feedback command",
-    "u": "displacement command sent", "dp_pa": "supply pressure (measured)", "state": "supervisor state (2 RUNNING)",
-    "flags": "controller flags (1 sat high, 2 sat low, 4 rate limited, 8 non-finite)", "period_us": "loop period",
+    "u": "displacement command sent", "dp_pa": "supply pressure (measured)", "state": _STATES,
+    "flags": describe_flags(), "period_us": "loop period",
     "compute_us": "compute time of the tick", "w_true_rad_s": "emulator truth: shaft speed",
     "t_veh_true_nm": "emulator truth: vehicle torque", "t_dyno_true_nm": "emulator truth: dyno torque",
     "v_cycle_mps": "cycle speed (scaled trace)",

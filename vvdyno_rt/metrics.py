@@ -40,14 +40,14 @@ def torque_desired(cfg: Config, w: np.ndarray, dt: float) -> tuple[np.ndarray, n
     fs = 1.0 / dt
     wf = _lowpass(w, cfg.metrics.derivative_cutoff_hz, fs)
     dw = np.gradient(wf, dt)
-    road = RoadLoad(cfg.vehicle)
+    road = RoadLoad.from_config(cfg.vehicle)
     j_veh, j_shaft = cfg.vehicle.j_veh_kgm2, cfg.rig.j_shaft_kgm2
     return -(j_veh - j_shaft) * dw - _drag_vec(road, wf), dw
 
 
 def road_speed(cfg: Config, t_veh: np.ndarray, w0: float, dt: float) -> np.ndarray:
     """Integrate J_veh dw/dt = T_veh - T_drag(w) (the same vehicle on the road) for a torque history."""
-    road = RoadLoad(cfg.vehicle)
+    road = RoadLoad.from_config(cfg.vehicle)
     k = dt / cfg.vehicle.j_veh_kgm2
     out = np.empty(len(t_veh))
     w = w0

@@ -3,13 +3,12 @@ DynoCommand outputs with the recorded ones -- bit-exact with the same config, a 
 
 The daemon's raw log holds, in processing order, the frames each tick drained (RX, logged before they are
 checked) followed by the tick's DynoCommand (TX). So the log splits into ticks at each recorded DynoCommand,
-and each tick is re-run exactly as the loop ran it: the same codec checks the same frames, the controller
-steps on the newest complete torque-cell pair and the newest dP. The supervisor's decisions depend on the
-wall clock (staleness, overruns), which a CAN log does not carry; they are taken from the recording: a
-recorded command with enable set is a RUNNING tick, and the first one after a non-RUNNING tick is the bumpless
-start -- a resume (the learned gains and the inversion's model kept) when exactly one enable-off command lay
-between enabled ones, the daemon's own rule after a loop gap (Supervisor.resumed). So a changed config shows what the commands would have been on the same inputs and the same
-supervisor decisions -- the what-if tool for retuning from a recorded test.
+and each tick is re-run through the daemon's own tick (tick.py): the same codec checks the same frames, the
+controller steps on the newest complete torque-cell pair and the newest dP. The supervisor's decisions depend
+on the wall clock (staleness, overruns), which a CAN log does not carry; RecordedSupervisor takes them from the
+recording -- a recorded command with enable set is a RUNNING tick -- and decides the bumpless start and the
+resume with the live supervisor's own StartRule. So a changed config shows what the commands would have been
+on the same inputs and the same supervisor decisions -- the what-if tool for retuning from a recorded test.
 """
 
 from __future__ import annotations
@@ -23,6 +22,9 @@ import can
 from .bus.codec import Codec, RxState
 from .config import Config, ConfigError
 from .control.core import Controller
+from .flags import State
+from .supervisor import StartRule
+from .tick import Reading, Tick
 
 
 @dataclass
@@ -93,6 +95,35 @@ def read_log(path: str | Path) -> list[can.Message]:
         raise ConfigError(f"{p}: cannot read CAN log ({type(e).__name__}: {e}); expected .blf, .asc, .log, .csv, .trc") from None
 
 
+class RecordedSupervisor:
+    """The supervisor's decisions as recorded: RUNNING where the recorded command had enable set, else READY
+    (the safe command). started / resumed by the live supervisor's StartRule on that state sequence."""
+
+    def __init__(self, safe_u: float):
+        self.safe_u = safe_u
+        self.state = State.READY
+        self.started = self.resumed = False
+        self.enabled = False  # the recorded command of the tick being replayed
+        self._rule = StartRule()
+        self._rule.h1 = State.READY
+
+    def step(self, now: float, r: Reading) -> State:
+        rule = self._rule
+        rule.begin(self.state)
+        self.state = State.RUNNING if self.enabled else State.READY
+        rule.end(self.state)
+        self.started, self.resumed = rule.started, rule.resumed
+        return self.state
+
+    def late(self, now: float, late_ms: float) -> None:  # the recording already holds the decision
+        return None
+
+    def command(self, u_controller: float) -> float:
+        if self.state == State.RUNNING and math.isfinite(u_controller):
+            return u_controller
+        return self.safe_u
+
+
 def replay(cfg: Config, messages: list[can.Message]) -> ReplayResult:
     codec = Codec(cfg.can)
     out_codec = Codec(cfg.can)
@@ -100,13 +131,11 @@ def replay(cfg: Config, messages: list[can.Message]) -> ReplayResult:
     dc_id = dc_msg.frame_id
     u_sig = next(s for s in dc_msg.signals if s.name == "DC_U")
     rx = RxState(codec)
-    ctl = Controller(cfg)
     safe_u = cfg.controller.limits.safe_u
+    sup = RecordedSupervisor(safe_u)
+    core = Tick(Controller.from_config(cfg), sup, safe_u)
+    r = Reading()
     dp_nominal = cfg.rig.dp_nominal_pa
-    w = t_meas = 0.0
-    was_running = False
-    off_after_running = 0  # enable-off ticks since the last enabled one (a single one: the daemon's resume)
-    ever_running = False
     ticks = compared = mismatches = running = skipped = 0
     payload_exact = True
     sum_sq = 0.0
@@ -130,24 +159,13 @@ def replay(cfg: Config, messages: list[can.Message]) -> ReplayResult:
         rec = dc_msg.decode(m.data, decode_choices=False, scaling=False)
         enabled = bool(rec["DC_Enable"])
         if rx.cell is not None:
-            w, t_meas = rx.cell
+            r.w, r.t_meas = rx.cell
         ds = rx.dyno_status
-        dp = ds.dp_pa if ds is not None else dp_nominal
-        if enabled:
-            if not was_running:
-                # the supervisor's rule (Supervisor.resumed): READY for exactly one tick after RUNNING is a
-                # resume (a loop gap), which keeps the learned gains and the inversion's swashplate model
-                ctl.reset(w, t_meas, dp, resume=ever_running and off_after_running == 1)
-            u = ctl.step(w, t_meas, dp)
-            ever_running = True
-            off_after_running = 0
-            if not math.isfinite(u):
-                u = safe_u
+        r.dp = ds.dp_pa if ds is not None else dp_nominal
+        sup.enabled = enabled
+        u = core.update(float(ticks), r)
+        if core.running:
             running += 1
-        else:
-            u = safe_u
-            off_after_running += 1
-        was_running = enabled
         if not counter_synced:
             # start the replay's counter where the recording was, so whole payloads compare
             out_codec._tx_dc.counter = (rec["DC_Counter"]) % 16  # noqa: SLF001

@@ -130,7 +130,7 @@ def load_run(path: str | Path) -> Run:
 # --------------------------------------------------------------------------------------------------
 def road_speed_t(cfg: Config, t: np.ndarray, t_veh: np.ndarray, w0: float) -> np.ndarray:
     """J_veh dw/dt = T_veh - T_drag(w) on the run's own time base (real-time runs have uneven steps)."""
-    road = RoadLoad(cfg.vehicle)
+    road = RoadLoad.from_config(cfg.vehicle)
     inv_j = 1.0 / cfg.vehicle.j_veh_kgm2
     out = np.empty(len(t))
     w = w0

@@ -11,32 +11,40 @@ Truth columns (w_true_rad_s, t_veh_true_nm, t_dyno_true_nm, v_cycle_mps) are NUL
 from __future__ import annotations
 
 import json
+import math
 import os
 import sqlite3
 from collections.abc import Iterable, Sequence
 from pathlib import Path
+from typing import NamedTuple
 
-SAMPLE_COLUMNS: tuple[str, ...] = (
-    "tick",
-    "t_s",
-    "w_rad_s",
-    "w_v_rad_s",
-    "t_meas_nm",
-    "t_veh_hat_nm",
-    "t_ff_nm",
-    "u_ff",
-    "u_fb",
-    "u",
-    "dp_pa",
-    "state",
-    "flags",
-    "period_us",
-    "compute_us",
-    "w_true_rad_s",
-    "t_veh_true_nm",
-    "t_dyno_true_nm",
-    "v_cycle_mps",
-)
+class Sample(NamedTuple):
+    """One control tick's record: the row of ``samples``, and what the daemon pushes through the telemetry ring.
+    The truth columns are the emulator's (NaN / NULL on a real rig; the offline sim fills them)."""
+
+    tick: int
+    t_s: float
+    w_rad_s: float
+    w_v_rad_s: float
+    t_meas_nm: float
+    t_veh_hat_nm: float
+    t_ff_nm: float
+    u_ff: float
+    u_fb: float
+    u: float
+    dp_pa: float
+    state: int
+    flags: int
+    period_us: float
+    compute_us: float  # NaN offline (no wall clock is recorded)
+    w_true_rad_s: float = math.nan
+    t_veh_true_nm: float = math.nan
+    t_dyno_true_nm: float = math.nan
+    v_cycle_mps: float = math.nan
+
+
+SAMPLE_COLUMNS: tuple[str, ...] = Sample._fields
+TRUTH_COLUMNS: tuple[str, ...] = SAMPLE_COLUMNS[-4:]
 _INT_COLUMNS = {"tick", "state", "flags"}
 
 _SCHEMA = (

@@ -1,5 +1,11 @@
-"""Offline closed-loop simulation: controller + plant in one process, no bus, as fast as the CPU allows.
+"""Offline closed-loop simulation: the daemon's tick (tick.py: supervisor + controller) against the plant model
+in one process, no bus, as fast as the CPU allows.
 
+PlantIO is the offline hardware behind the tick's read/write: it reads the plant's sensors into a Reading
+(fresh, healthy -- unless the plant config injects a fault, e.g. faults.cell_silent_from_s) and steps the plant
+with the command, as the emulated drive applies it (U while enabled, 0 otherwise). The supervisor runs exactly
+as in the daemon: WAIT_SENSORS -> READY -> RUNNING on the (always-on) enable, its limits and faults, the safe
+command outside RUNNING; a run database records its states and events.
 Deterministic for a seed: the same config, plant config and seed give identical samples (no wall-clock
 values are recorded; period_us is the nominal period and compute_us is NULL).
 """
@@ -18,10 +24,13 @@ from . import __version__, metrics
 from .config import Config, PlantConfig, dump_yaml
 from .control.core import Controller
 from .cycles import Cycle, load_cycle
+from .flags import State
+from .plant.driver import ProfileDriver
 from .plant.emulator import Plant
 from .rundb import SAMPLE_COLUMNS, RunDB
+from .supervisor import Supervisor
+from .tick import Reading, Tick
 
-STATE_RUNNING = 2
 _BATCH = 20000
 
 
@@ -30,12 +39,56 @@ class SimResult:
     metrics: dict
     samples: dict[str, np.ndarray] = field(repr=False)
     db: str | None
+    final_state: str = "RUNNING"
+    fault: str = "NONE"
+    events: list = field(default_factory=list, repr=False)
 
 
 def default_db_path(kind: str = "sim", directory: str | Path = "runs") -> Path:
     """A new run database's path: <directory>/<kind>-<UTC stamp to the µs>.sqlite (one per start)."""
     stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%dT%H%M%S.%fZ")
     return Path(directory) / f"{kind}-{stamp}.sqlite"
+
+
+class PlantIO:
+    """The plant model as the tick's source and sink. hold: the plant stands still (its sensors read) until the
+    first enabled command, so a procedure's time 0 is where the controller takes over (verify; the bus emulator's
+    --hold does the same)."""
+
+    def __init__(self, plant: Plant, dt: float, hold: bool = False):
+        self.plant = plant
+        self.dt = dt
+        self.hold = hold
+        self.r = Reading(enable=True)  # the operator's enable is on for the whole run (enable_seq None)
+        f = plant.cfg.faults
+        self.silent_from = f.cell_silent_from_s if f.cell_silent_from_s is not None else math.inf
+        self.silent_to = self.silent_from + f.cell_silent_for_s
+        self.t_last_cell = 0.0
+
+    def read(self, t_s: float) -> Reading:
+        p, r = self.plant, self.r
+        w, tm, dp = p.measure()
+        r.dp = dp
+        if self.silent_from <= p.t < self.silent_to:  # the cell is silent: the newest sample ages
+            r.cell_new = False
+            r.sensor_age_s = t_s - self.t_last_cell
+        else:
+            r.w, r.t_meas = w, tm
+            r.cell_new = True
+            r.sensor_age_s = 0.0
+            self.t_last_cell = t_s
+        return r
+
+    def write(self, u: float, enable: bool) -> None:
+        if self.hold:
+            if not enable:
+                return
+            self.hold = False
+        self.plant.step(u if enable else 0.0)  # the drive drops to U = 0 when not enabled
+
+    def truth(self) -> tuple[float, float, float, float]:
+        p = self.plant
+        return p.shaft.w, p.t_veh, p.t_dyno, p.driver.v_ref
 
 
 def run(
@@ -47,6 +100,7 @@ def run(
     db_path: str | Path | None = None,
     t_veh_profile=None,  # optional callable t -> T_veh demand replacing the driver (verification procedures)
     mode: str = "sim",
+    hold: bool = False,
 ) -> SimResult:
     dt = cfg.loop.dt_s
     if cycle is None:
@@ -55,7 +109,10 @@ def run(
     plant = Plant(plant_cfg, cfg.vehicle, dt, cycle)
     if t_veh_profile is not None:
         plant.driver = ProfileDriver(t_veh_profile, plant.driver)
-    ctl = Controller(cfg)
+    ctl = Controller.from_config(cfg)
+    sup = Supervisor(cfg.supervisor, dt, safe_u=cfg.controller.limits.safe_u)
+    tick = Tick(ctl, sup, cfg.controller.limits.safe_u)
+    io = PlantIO(plant, dt, hold=hold)
     duration = cycle.duration_s if duration_s is None else duration_s
     n = int(round(duration / dt))
     db = RunDB(db_path) if db_path else None
@@ -69,23 +126,22 @@ def run(
         db.set_meta("dt_s", repr(dt))
         db.set_meta("seed", str(plant_cfg.seed))
         db.event(0.0, "info", "start", {"mode": mode, "steps": n, "cycle": cycle.name})
-    w0, tm0, dp0 = plant.measure()
-    ctl.reset(w0, tm0, dp0)
     period_us = dt * 1e6
+    nan = math.nan
     chunks: list[np.ndarray] = []
     rows: list[tuple] = []
+    events: list = []
     append = rows.append
-    step_ctl = ctl.step
-    measure = plant.measure
-    step_plant = plant.step
-    nan = math.nan
+    read, write, truth = io.read, io.write, io.truth
+    update, sample = tick.update, tick.sample
     wall0 = time.perf_counter()
     for k in range(n):
-        w, tm, dp = measure()
-        u = step_ctl(w, tm, dp)
-        append((k, k * dt, w, ctl.w_v, tm, ctl.t_veh_hat, ctl.t_ff, ctl.u_ff, ctl.u_fb, u, dp, STATE_RUNNING, ctl.flags,
-                period_us, nan, plant.shaft.w, plant.t_veh, plant.t_dyno, plant.driver.v_ref))
-        step_plant(u)
+        t_s = k * dt
+        u = update(t_s, read(t_s))
+        append(sample(k, t_s, period_us, nan, 0, truth()))
+        write(u, tick.running)
+        if sup.events:
+            events.extend(_drain(sup, db))
         if len(rows) >= _BATCH:
             chunks.append(_flush(rows, db))
             rows = []
@@ -95,45 +151,50 @@ def run(
     wall = time.perf_counter() - wall0
     arr = np.concatenate(chunks) if chunks else np.zeros((0, len(SAMPLE_COLUMNS)))
     samples = {c: arr[:, i] for i, c in enumerate(SAMPLE_COLUMNS)}
-    m = metrics.compute(cfg, samples, dt)
+    # the metrics cover the RUNNING ticks (as report's and the daemon's): not the supervisor's start-up, nor a
+    # latched fault's safe command
+    keep = samples["state"] == int(State.RUNNING)
+    m = metrics.compute(cfg, samples if keep.all() else {c: v[keep] for c, v in samples.items()}, dt)
+    m["running_ticks"] = int(keep.sum())
     m["realtime_factor"] = (n * dt / wall) if wall > 0 else None
     m["wall_s"] = wall
     m["cycle"] = cycle.name
     m["db"] = str(db_path) if db_path else None
+    m["final_state"] = sup.state.name
+    m["fault"] = sup.fault.name
+    faults = [e for e in events if e[2] == "fault"]
+    if faults:
+        m["fault_t_s"] = faults[0][0]
+        m["fault_detail"] = faults[0][3]
+    outcome = "completed" if sup.fault.name == "NONE" else f"completed; fault {sup.fault.name} latched"
     if db:
-        db.set_meta("outcome", "completed")
+        db.set_meta("outcome", outcome)
         db.set_meta("metrics_json", metrics_json(m))
         db.event(n * dt, "info", "stop", {"steps": n})
         db.close()
-    return SimResult(metrics=m, samples=samples, db=str(db_path) if db_path else None)
+    return SimResult(metrics=m, samples=samples, db=str(db_path) if db_path else None,
+                     final_state=sup.state.name, fault=sup.fault.name, events=events)
 
 
-class ProfileDriver:
-    """Replaces the PI driver with a torque profile (verification procedures): demand(t, w, dt) = profile(t, w)."""
-
-    __slots__ = ("profile", "cycle", "v_ref")
-
-    def __init__(self, profile, driver):
-        self.profile = profile
-        self.cycle = driver.cycle
-        self.v_ref = driver.v_ref
-
-    def demand(self, t: float, w: float, dt: float) -> float:
-        self.v_ref = self.cycle.speed_at(t)
-        return self.profile(t, w)
+def _drain(sup: Supervisor, db: RunDB | None) -> list:
+    ev = sup.drain_events()
+    if db:
+        for e in ev:
+            db.event(*e)
+    return ev
 
 
 def _flush(rows: list[tuple], db: RunDB | None) -> np.ndarray:
     if db:
-        db.insert_samples(_nulls(rows))
+        db.insert_samples(rows)  # NaN goes in as NULL (SQLite)
         db.commit()
     return np.array(rows, dtype=float)
 
 
-def _nulls(rows: list[tuple]):
-    # NaN -> NULL (SQLite stores NaN as NULL already, but be explicit for compute_us)
-    for r in rows:
-        yield r[:14] + (None,) + r[15:]
+def running_from(samples: dict[str, np.ndarray]) -> int:
+    """Index of the first RUNNING sample (len when none)."""
+    idx = np.nonzero(samples["state"] == int(State.RUNNING))[0]
+    return int(idx[0]) if len(idx) else len(samples["state"])
 
 
 def metrics_json(m: dict) -> str:

@@ -21,34 +21,32 @@ STOPPING      shutdown: safe command, nothing leaves it.
 from __future__ import annotations
 
 import math
-from enum import IntEnum
-
 from .config import SupervisorConfig
+from .flags import Fault, State
 from .units import RPM_RAD_S
 
 
-class State(IntEnum):
-    WAIT_SENSORS = 0
-    READY = 1
-    RUNNING = 2
-    FAULT = 3
-    STOPPING = 4
+class StartRule:
+    """When RUNNING starts, and whether it is a resume -- from the sequence of tick-end states alone, so the
+    daemon's supervisor and the golden replay's recorded one (replay.py) decide the same way:
+      started  this tick entered RUNNING (the controller is reset bumplessly);
+      resumed  ... and the tick before it was the only non-RUNNING tick after RUNNING (a loop gap, a late
+               command, an enable dropped for one tick): the controller keeps what it learned."""
 
+    __slots__ = ("h1", "h2", "started", "resumed")
 
-class Fault(IntEnum):
-    NONE = 0
-    STALE_SENSOR = 1
-    E2E = 2
-    OVERSPEED = 3
-    TORQUE_RANGE = 4
-    NONFINITE = 5
-    SATURATION = 6
-    BUS = 7
-    OVERRUN = 8
-    DYNO_FAULT = 9
-    SECOND_CONTROLLER = 10  # another node sends DynoCommand on our bus
-    TELEMETRY = 11  # the logger process died, or the run database could not be written (disk full, I/O error)
-    CELL_IMPLAUSIBLE = 12  # torque-cell status bits, a step no shaft can make, repeated or back-in-time frames
+    def __init__(self) -> None:
+        self.h1 = self.h2 = State.WAIT_SENSORS
+        self.started = self.resumed = False
+
+    def begin(self, state_before: State) -> None:
+        """At the start of a tick, with the state the last tick ended in."""
+        self.h2, self.h1 = self.h1, state_before
+        self.started = self.resumed = False
+
+    def end(self, state_after: State) -> None:
+        self.started = state_after == State.RUNNING and self.h1 != State.RUNNING
+        self.resumed = self.started and self.h2 == State.RUNNING
 
 
 def cell_step_limits(cfg: SupervisorConfig, j_shaft_kgm2: float, k_nm_per_u: float,
@@ -91,12 +89,12 @@ class Supervisor:
         self._reset_prev = False
         self._u_out = safe_u
         self._ramp = (cfg.safe_ramp_per_s * dt) if cfg.safe_ramp_per_s else math.inf
-        self.started = False  # True on the tick RUNNING is entered (the loop resets the controller bumplessly)
-        # ... and it is a resume: READY for exactly one tick after RUNNING (a loop gap, or a command that would
-        # have gone out late): the controller keeps what it learned. A rule on the command pattern alone (one
-        # enable-off DynoCommand between enabled ones), so the golden replay makes the same decision.
+        # started: this tick entered RUNNING (the tick resets the controller bumplessly); resumed: ... after
+        # exactly one non-RUNNING tick (a loop gap, a late command): the controller keeps what it learned. A rule
+        # on the state sequence alone (StartRule), which the golden replay applies to the recorded commands.
+        self.started = False
         self.resumed = False
-        self._after_gap = False
+        self._rule = StartRule()
         # enable / reset / refused requests (see _enable_fresh, cause_cleared, _control_refused_events)
         self.enable_timeout_s = cfg.enable_timeout_ms / 1000.0
         self.reset_max_speed = cfg.reset_max_speed_rpm * RPM_RAD_S
@@ -119,7 +117,6 @@ class Supervisor:
         """Enter FAULT (latched). The first fault is kept; later ones are logged as events only."""
         if self.state == State.STOPPING:
             return
-        self._after_gap = False
         if self.state != State.FAULT:
             self.fault = fault
             self.fault_detail = detail
@@ -132,42 +129,72 @@ class Supervisor:
         self._to(now, State.STOPPING, reason=reason)
 
     # ------------------------------------------------------------------ the tick
-    def update(
-        self,
-        now: float,
-        *,
-        sensor_age_s: float,
-        w: float,
-        t_meas: float,
-        e2e_errors_total: int = 0,
-        bus_ok: bool = True,
-        consecutive_overruns: int = 0,
-        stalled_periods: int = 0,
-        saturated: bool = False,
-        dyno_fault_bits: int = 0,
-        foreign_commands: int = 0,
-        enable: bool = False,
-        reset: bool = False,
-        telemetry_ok: bool = True,
-        telemetry_detail: dict | None = None,
-        cell_status_bad: int = 0,
-        cell_status_bits: int = 0,
-        cell_step_bad: int = 0,
-        cell_sequence_bad: int = 0,
-        enable_seq: int | None = None,
-        control_refused: tuple[int, str] = (0, ""),
-    ) -> State:
-        """``enable`` is the newest accepted ControlRequest's enable bit and ``enable_seq`` the count of accepted
-        ControlRequests: the enable is fresh for enable_timeout_ms after the request that carried it (without
-        ``enable_seq`` every tick's ``enable`` counts as a new request). ``control_refused``: (requests the codec
-        refused so far, the last reason)."""
-        self.started = self.resumed = False
+    def update(self, now: float, **inputs) -> State:
+        """One tick with the inputs as keywords (tests, tools): see :class:`vvdyno_rt.tick.Reading` for them."""
+        from .tick import Reading
+
+        return self.step(now, Reading(**inputs))
+
+    def step(self, now: float, r) -> State:  # noqa: ANN001 - a vvdyno_rt.tick.Reading (duck-typed)
+        """One tick. ``r.enable`` is the newest accepted ControlRequest's enable bit and ``r.enable_seq`` the count
+        of accepted ControlRequests: the enable is fresh for enable_timeout_ms after the request that carried it
+        (without ``enable_seq`` every tick's ``enable`` counts as a new request). ``r.control_refused``: (requests
+        the codec refused so far, the last reason). Sets ``started`` / ``resumed`` (StartRule)."""
+        rule = self._rule
+        before = self.state
+        rule.h2, rule.h1 = rule.h1, before  # rule.begin(before), inlined: this runs every tick
+        st = self._decide(now, r)
+        started = st == State.RUNNING and before != State.RUNNING
+        rule.started = self.started = started
+        rule.resumed = self.resumed = started and rule.h2 == State.RUNNING
+        return st
+
+    def _decide(self, now: float, r) -> State:  # noqa: ANN001
+        if self.state == State.RUNNING and self._steady(now, r):
+            return State.RUNNING
+        return self._decide_full(now, r)
+
+    def _steady(self, now: float, r) -> bool:  # noqa: ANN001
+        """The common tick, decided cheaply: RUNNING, nothing new on any error count, every bucket empty, the
+        cell fresh and in range, the enable on, not saturated too long -- then the full rules below would keep
+        RUNNING and change only what this changes (it runs every tick of every mode). False: not that case, and
+        nothing changed here (but the idempotent enable bookkeeping): the full rules decide."""
+        cs, cb = self._cell_seen, self._cell_bucket
+        if not (r.bus_ok and r.telemetry_ok and not r.consecutive_overruns and not r.stalled_periods
+                and not r.dyno_fault_bits and r.e2e_errors_total == self._e2e_seen and not self._e2e_bucket
+                and r.foreign_commands == self._foreign_seen and r.control_refused[0] == self._refused_seen
+                and r.cell_status_bad == cs[0] and r.cell_step_bad == cs[1] and r.cell_sequence_bad == cs[2]
+                and not (cb[0] or cb[1] or cb[2]) and r.sensor_age_s <= self.stale_s):
+            return False
+        w, t_meas = r.w, r.t_meas
+        if not (abs(w) <= self.overspeed and abs(t_meas) <= self.torque_limit):  # NaN fails these too
+            return False
+        sat_s = self._sat_s + self.dt if r.saturated else 0.0
+        if sat_s > self.cfg.saturation_hold_s:
+            return False
+        if not (self._enable_fresh(now, r.enable, r.enable_seq) or self.autostart):
+            return False
+        self._sat_s = sat_s
+        self._reset_prev = r.reset
+        return True
+
+    def _decide_full(self, now: float, r) -> State:  # noqa: ANN001
+        sensor_age_s, w, t_meas = r.sensor_age_s, r.w, r.t_meas
+        e2e_errors_total, bus_ok = r.e2e_errors_total, r.bus_ok
+        consecutive_overruns, stalled_periods = r.consecutive_overruns, r.stalled_periods
+        saturated, dyno_fault_bits, foreign_commands = r.saturated, r.dyno_fault_bits, r.foreign_commands
+        enable, reset, enable_seq = r.enable, r.reset, r.enable_seq
+        telemetry_ok, telemetry_detail = r.telemetry_ok, r.telemetry_detail
+        cell_status_bad, cell_status_bits = r.cell_status_bad, r.cell_status_bits
+        cell_step_bad, cell_sequence_bad = r.cell_step_bad, r.cell_sequence_bad
+        control_refused = r.control_refused
         st = self.state
         reset_edge = reset and not self._reset_prev
         self._reset_prev = reset
         if st == State.STOPPING:
             return st
-        self._control_refused_events(now, control_refused)
+        if control_refused[0] != self._refused_seen:
+            self._control_refused_events(now, control_refused)
         enable = self._enable_fresh(now, enable, enable_seq)
         if foreign_commands > self._foreign_seen:
             self._t_foreign = now
@@ -176,9 +203,15 @@ class Supervisor:
         # E2E errors: a leaky bucket of e2e_error_limit within e2e_window_s
         new_e2e = e2e_errors_total - self._e2e_seen
         self._e2e_seen = e2e_errors_total
-        self._e2e_bucket = max(0.0, self._e2e_bucket + max(new_e2e, 0) - self._e2e_leak)
+        b = self._e2e_bucket + (new_e2e if new_e2e > 0 else 0) - self._e2e_leak
+        self._e2e_bucket = b if b > 0.0 else 0.0
         fresh = sensor_age_s <= self.stale_s
-        cell_reason = self._cell_plausibility(now, st, cell_status_bad, cell_step_bad, cell_sequence_bad)
+        cs, cb = self._cell_seen, self._cell_bucket
+        if (cell_status_bad == cs[0] and cell_step_bad == cs[1] and cell_sequence_bad == cs[2]
+                and not (cb[0] or cb[1] or cb[2])):
+            cell_reason = None  # nothing new and the buckets empty: _cell_plausibility would change nothing
+        else:
+            cell_reason = self._cell_plausibility(now, st, cell_status_bad, cell_step_bad, cell_sequence_bad)
         if st == State.FAULT:
             self._foreign_seen = foreign_commands  # a reset is judged on the frames after it (reset_quiet_ms)
             why = self.cause_cleared(now, fresh=fresh, w=w, t_meas=t_meas, bus_ok=bus_ok,
@@ -235,7 +268,6 @@ class Supervisor:
             # the drive held or dropped the command) must not go out. This tick's command is the safe one; the
             # enable (or autostart) takes it back to RUNNING next tick with a bumpless restart of the controller.
             self._to(now, State.READY, reason="gap", gap_ms=round(stalled_periods * self.dt * 1e3, 3))
-            self._after_gap = True
             return self.state
         if st == State.RUNNING:
             self._sat_s = self._sat_s + self.dt if saturated else 0.0
@@ -248,7 +280,6 @@ class Supervisor:
                                         {"age_ms": round((now - self._enable_t) * 1e3, 1),
                                          "timeout_ms": self.cfg.enable_timeout_ms}))
                 self._to(now, State.READY, reason="enable_expired" if self._enable_expired else "disabled")
-                self._after_gap = True  # READY from RUNNING: a resume if the enable is back next tick
         elif st == State.WAIT_SENSORS:
             self._fresh = self._fresh + 1 if fresh else 0
             if self._fresh >= self.fresh_ticks:
@@ -257,9 +288,6 @@ class Supervisor:
             if enable or self.autostart:
                 self._sat_s = 0.0
                 self._to(now, State.RUNNING)
-                self.started = True
-                self.resumed = self._after_gap
-            self._after_gap = False  # READY for more than this one tick: a fresh start
         return self.state
 
     def late(self, now: float, late_ms: float) -> None:
@@ -267,7 +295,6 @@ class Supervisor:
         this tick (the safe command instead of a stale one, the controller not stepped), a resume next tick."""
         if self.state == State.RUNNING:
             self._to(now, State.READY, reason="late", late_ms=round(late_ms, 3))
-            self._after_gap = True
 
     # ------------------------------------------------------------------ torque-cell plausibility
     _CELL_REASONS = ("status", "step", "sequence")

@@ -35,7 +35,7 @@ import numpy as np
 
 from . import __version__, sim
 from .config import Config, PlantConfig, dump_yaml
-from .control.core import actuator_params
+from .control.from_config import actuator as actuator_params
 from .control.vehicle import RoadLoad
 from .cycles import Cycle
 from .rundb import SAMPLE_COLUMNS, RunDB
@@ -70,7 +70,7 @@ def envelope(cfg: Config, v_lo_mph: float = 10.0, v_hi_mph: float = 40.0, margin
     r = veh.ratio_m_per_rad
     j_veh, j_sh = veh.j_veh_kgm2, rig.j_shaft_kgm2
     b = rig.damping_nms_per_rad
-    road = RoadLoad(veh)
+    road = RoadLoad.from_config(veh)
     k = rig.k_nm_per_u
     cap_abs = margin * k * abs(min(lim.u_min, 0.0))  # absorbing (w > 0: D < 0)
     cap_mot = margin * k * max(lim.u_max, 0.0)
@@ -114,7 +114,7 @@ def slew_floor(cfg: Config, v0_mph: float, rate_mph_s: float, band: float = 0.10
     lim = cfg.controller.limits
     k, a, b = actuator_params(cfg)
     r = veh.ratio_m_per_rad
-    road = RoadLoad(veh)
+    road = RoadLoad.from_config(veh)
     c = cfg.rig.j_shaft_kgm2 / veh.j_veh_kgm2
     w0 = v0_mph * MPH_MPS / r
     t_base = road.force(v0_mph * MPH_MPS) * r
@@ -153,7 +153,7 @@ def slew_limited_rate(cfg: Config, v0_mph: float, within_s: float, band: float =
 
 def _steady_max_speed(cfg: Config, cap_abs: float) -> float:
     """Highest speed [mph] at which the dyno can hold the road load steadily (T_drag - b w <= capacity)."""
-    road = RoadLoad(cfg.vehicle)
+    road = RoadLoad.from_config(cfg.vehicle)
     r = cfg.vehicle.ratio_m_per_rad
     b = cfg.rig.damping_nms_per_rad
     v_max = 0.0
@@ -242,8 +242,19 @@ class OfflineRunner:
 
     def segment(self, cfg: Config, pc: PlantConfig, v0_mps: float, duration_s: float, profile: Profile,
                 mode: str) -> dict[str, np.ndarray]:
-        cycle = const_cycle(v0_mps, duration_s)
-        return sim.run(cfg, pc, duration_s=duration_s, cycle=cycle, t_veh_profile=profile, mode=mode).samples
+        # the daemon's tick, supervisor included: the plant holds still until the supervisor is RUNNING (fresh
+        # sensors, the enable), the segment's time 0 is that first enabled command -- as over the bus
+        n = int(round(duration_s / cfg.loop.dt_s))
+        lead_s = 0.1  # WAIT_SENSORS -> READY -> RUNNING takes a dozen ticks
+        cycle = const_cycle(v0_mps, duration_s + lead_s)
+        res = sim.run(cfg, pc, duration_s=duration_s + lead_s, cycle=cycle, t_veh_profile=profile, mode=mode, hold=True)
+        if res.fault != "NONE":
+            t, _, _, e = next(ev for ev in res.events if ev[2] == "fault")
+            raise VerifyError(f"offline, segment {mode}: the supervisor faulted ({res.fault}, {e}) at t = {t:.3f} s")
+        i0 = sim.running_from(res.samples)
+        out = {k: v[i0:i0 + n] for k, v in res.samples.items()}
+        out["t_s"] = out["t_s"] - out["t_s"][0]
+        return out
 
 
 OFFLINE = OfflineRunner()
@@ -342,7 +353,7 @@ def inertia(cfg: Config, pc: PlantConfig, *, rates: Sequence[float] | None = Non
     veh = cfg.vehicle
     r = veh.ratio_m_per_rad
     m_eff = veh.effective_mass_kg
-    road = RoadLoad(veh)
+    road = RoadLoad.from_config(veh)
     env = envelope(cfg, v_lo_mph, v_hi_mph, margin, powertrain_limit_nm)
     acc_rates = list(rates) if rates is not None else rates_up_to(env["max_accel_mph_s"])
     dec_rates = list(decel_rates) if decel_rates is not None else (
@@ -428,7 +439,7 @@ def inertia(cfg: Config, pc: PlantConfig, *, rates: Sequence[float] | None = Non
 def _inertia_measure(cfg: Config, s: dict[str, np.ndarray], v_from: float, v_to: float, up: bool) -> dict:
     veh = cfg.vehicle
     r = veh.ratio_m_per_rad
-    road = RoadLoad(veh)
+    road = RoadLoad.from_config(veh)
     t = s["t_s"]
     v = s["w_true_rad_s"] * r
     t1, i1 = crossing(t, v, v_from, up)
@@ -464,7 +475,7 @@ def coastdown(cfg: Config, pc: PlantConfig, *, v_top_mph: float = 80.0, v_end_mp
     veh = cfg.vehicle
     r = veh.ratio_m_per_rad
     m_eff = veh.effective_mass_kg
-    road = RoadLoad(veh)
+    road = RoadLoad.from_config(veh)
     notes = []
     v_lim_mph = speed_margin * cfg.supervisor.overspeed_rpm * RPM_RAD_S * r / MPH_MPS
     top = v_top_mph
@@ -571,7 +582,7 @@ def response(cfg: Config, pc: PlantConfig, *, rates: Sequence[float] | None = No
     veh = cfg.vehicle
     r = veh.ratio_m_per_rad
     m_eff = veh.effective_mass_kg
-    road = RoadLoad(veh)
+    road = RoadLoad.from_config(veh)
     env = envelope(cfg, max(v0_mph - 5, 1.0), v0_mph + 5, margin)
     slew_max = slew_limited_rate(cfg, v0_mph, RESPONSE_TOL_S[0], band, env["max_accel_mph_s"])
     if rates is None:

@@ -9,7 +9,7 @@ import sys
 from ..bus.busload import bus_load_for_config
 from ..bus.codec import Codec
 from ..config import unsafe_settings
-from ..control.design import synthesize
+from ..control.from_config import design as design_of
 from ..rt import rtsetup
 from .common import add_config_options, load_controller, print_json
 from .common_bus import add_bus_options, bus_overrides
@@ -29,7 +29,7 @@ def run(args) -> int:
     cfg = load_controller(args, codec=True)  # a bad DBC / signal map / E2E exemption: ConfigError, exit 2
     codec = Codec(cfg.can)
     load = bus_load_for_config(cfg.can)
-    des = synthesize(cfg)
+    des = design_of(cfg)
     disc = des.checks["discrete"]
     out = {
         "config": "ok",

@@ -200,7 +200,7 @@ def check_design(cfg: Config) -> None:
     """The controller design as the daemon computes it (DesignError -> exit 2), before anything is opened."""
     from ..control.core import Controller
 
-    Controller(cfg)
+    Controller.from_config(cfg)
 
 
 def check_run_paths(args, db_path: str | None, rate_hz: float) -> None:

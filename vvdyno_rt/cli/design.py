@@ -6,8 +6,9 @@ from __future__ import annotations
 
 import sys
 
-from ..control.core import actuator_params
-from ..control.design import synthesize, tf_str
+from ..control.from_config import actuator as actuator_params
+from ..control.design import tf_str
+from ..control.from_config import design as design_of
 from .common import add_config_options, load_controller, print_json
 
 HELP = "show the synthesized feedback (continuous and discrete), margins and closed-loop poles"
@@ -20,7 +21,7 @@ def add_arguments(p) -> None:
 
 def run(args) -> int:
     cfg = load_controller(args)
-    des = synthesize(cfg)
+    des = design_of(cfg)
     k, a, b = actuator_params(cfg)
     out = des.summary()
     out["loop_rate_hz"] = cfg.loop.rate_hz

@@ -15,7 +15,7 @@ from ..bus.factory import close_bus
 from ..config import dump_yaml, unsafe_settings
 from ..logs import setup as log_setup
 from ..rt import rtsetup
-from ..rt.loop import Daemon
+from ..daemon import Daemon
 from ..rt.sdnotify import SdNotifier
 from ..rundb import RunDB
 from ..sim import default_db_path

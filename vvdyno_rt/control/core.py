@@ -1,93 +1,90 @@
 """Controller: the virtual-vehicle dyno controller of DSCC2014-6290, one step per loop tick.
 
-Pure and deterministic: no I/O, no clock, no globals; the same inputs give the same outputs.
-    step(w [rad/s], T_meas [N*m, raw from the cell], dP [Pa]) -> U (normalized displacement command)
-Intermediate signals (t_veh_hat, w_v, t_ff, u_ff, u_fb, flags) stay readable for telemetry.
+Pure and deterministic: no I/O, no clock, no globals; the same inputs give the same outputs. Built from plain
+parameters (control/params.py; ``Controller.from_config`` adapts a Config), importable with numpy alone.
+    step(w [rad/s], T_meas [N*m, raw from the cell], dP [Pa]) -> Step(u, w_v, t_veh_hat, t_ff, u_ff, u_fb, flags)
+One step reads: observer -> virtual vehicle -> feedforward -> saturation recovery -> feedback -> adaptive
+gain -> limits.
 """
 
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
-from ..config import Config
+from ..flags import (FLAG_NONFINITE, FLAG_RATE_LIMITED, FLAG_RECOVERING, FLAG_SAT_HIGH, FLAG_SAT_LOW,  # noqa: F401
+                     SATURATED)
+from .adaptive import AdaptiveGain
 from .design import DesignError, FeedbackDesign, synthesize
 from .feedback import Feedback
 from .feedforward import Feedforward
 from .observer import TorqueObserver
+from .params import ControllerParams
+from .recovery import SaturationRecovery
 from .vehicle import VirtualVehicle
 
-FLAG_SAT_HIGH = 1
-FLAG_SAT_LOW = 2
-FLAG_RATE_LIMITED = 4
-FLAG_NONFINITE = 8
-FLAG_RECOVERING = 16  # the feedback is handed back a speed error built up during saturation (recovery)
+
+class Step(NamedTuple):
+    """One controller step's outputs: the command and the signals telemetry records."""
+
+    u: float  # the command (normalized displacement)
+    w_v: float  # the virtual vehicle's speed [rad/s]
+    t_veh_hat: float  # the observer's vehicle torque [N*m]
+    t_ff: float  # the feedforward torque [N*m]
+    u_ff: float
+    u_fb: float
+    flags: int  # FLAG_* (vvdyno_rt.flags)
 
 
-def actuator_params(cfg: Config) -> tuple[float, float, float]:
-    """(K [N*m per U], a [rad/s], b [N*m*s/rad]) the feedforward inverts."""
-    ff = cfg.controller.feedforward
-    j = cfg.rig.j_shaft_kgm2
-    if ff.k_source == "rig":
-        return cfg.rig.k_nm_per_u, cfg.rig.a_rad_s, cfg.rig.damping_nms_per_rad
-    m = cfg.controller.feedback.model
-    a, bj = (m.p1, m.p2) if m.p1 >= m.p2 else (m.p2, m.p1)
-    return m.k * j / a, a, bj * j
+_new = tuple.__new__
 
 
 class Controller:
-    def __init__(self, cfg: Config, design: FeedbackDesign | None = None):
-        c = cfg.controller
-        self.dt = dt = cfg.loop.dt_s
-        self.design = design or synthesize(cfg)
+    def __init__(self, p: ControllerParams, design: FeedbackDesign | None = None):
+        self.params = p
+        self.dt = dt = p.dt_s
+        self.design = design or synthesize(p.feedback, dt)
         if not self.design.checks["discrete"]["stable"]:
             raise DesignError(
                 f"the feedback design gives an unstable discrete closed loop (max |z| = "
                 f"{self.design.checks['discrete']['max_pole_radius']:.4f}); see `vvdyno-rt design`")
-        self.observer = TorqueObserver(cfg.rig.j_trans_kgm2, c.observer.pole_rad_s, dt, c.observer.order)
-        self.vehicle = VirtualVehicle(cfg.vehicle, dt)
-        k, a, b = actuator_params(cfg)
-        self.k_nm_per_u, self.a_rad_s, self.b_damping = k, a, b
+        o, ff, fb, lim = p.observer, p.feedforward, p.feedback, p.limits
+        self.observer = TorqueObserver(o.j_trans_kgm2, o.pole_rad_s, dt, o.order)
+        self.vehicle = VirtualVehicle(p.vehicle, dt)
+        self.k_nm_per_u, self.a_rad_s, self.b_damping = ff.k_nm_per_u, ff.a_rad_s, ff.damping_nms_per_rad
         self.ff = Feedforward(
-            j_shaft=cfg.rig.j_shaft_kgm2,
-            j_veh=cfg.vehicle.j_veh_kgm2,
-            k_nm_per_u=k,
-            a_rad_s=a,
-            damping=b,
-            lambda_rad_s=c.feedforward.lambda_rad_s,
-            dt=dt,
-            dp_nominal_pa=cfg.rig.dp_nominal_pa,
-            damping_compensation=c.feedforward.damping_compensation,
-            pressure_compensation=c.feedforward.pressure_compensation,
-            enabled=c.feedforward.enabled,
-            inversion=c.feedforward.inversion,
-            u_limits=(c.limits.u_min, c.limits.u_max),
+            j_shaft=p.j_shaft_kgm2, j_veh=p.vehicle.j_veh_kgm2, k_nm_per_u=ff.k_nm_per_u, a_rad_s=ff.a_rad_s,
+            damping=ff.damping_nms_per_rad, lambda_rad_s=ff.lambda_rad_s, dt=dt, dp_nominal_pa=p.dp_nominal_pa,
+            damping_compensation=ff.damping_compensation, pressure_compensation=ff.pressure_compensation,
+            enabled=ff.enabled, inversion=ff.inversion, u_limits=(lim.u_min, lim.u_max),
         )
-        self.fb = Feedback(self.design, anti_windup=c.feedback.anti_windup)
-        # saturation recovery: while U is clamped the feedback does not see the error grow further into the
-        # clamp; the offset rec_delta takes that growth and, once U is free, hands it back (decay per tick, at
-        # most rec_step per tick unless the error is large: then |rec_delta| dt / recovery_max_tau_s)
-        f = c.feedback
-        self.rec_on = f.recovery_tau_s > 0.0
-        self.rec_keep = math.exp(-dt / f.recovery_tau_s) if self.rec_on else 0.0
-        self.rec_step = (f.recovery_torque_nm * dt / cfg.rig.j_shaft_kgm2) if f.recovery_torque_nm else math.inf
-        self.rec_slow = dt / f.recovery_max_tau_s
-        self.rec_delta = 0.0
-        self.rec_hold: float | None = None
-        self.rec_dir = 0  # which clamp the hold belongs to (FLAG_SAT_HIGH / FLAG_SAT_LOW)
-        self.prediction_s = c.feedforward.prediction_s if c.observer.order == 3 else 0.0
-        # adaptive feedforward scale, one per quadrant: [0] pumping (U_ff * w < 0), [1] motoring
-        self.adapt_gain = c.feedforward.adapt_rate_per_s * dt
-        self.adapt_lo, self.adapt_hi = c.feedforward.adapt_limits
-        self.theta = [1.0, 1.0]
-        lim = c.limits
+        self.fb = Feedback(self.design, anti_windup=fb.anti_windup)
+        self.recovery = SaturationRecovery(fb.recovery_tau_s, fb.recovery_torque_nm, fb.recovery_max_tau_s,
+                                           p.j_shaft_kgm2, dt)
+        self.adaptive = AdaptiveGain(ff.adapt_rate_per_s, ff.adapt_limits, dt)
+        self.prediction_s = ff.prediction_s if o.order == 3 else 0.0
         self.u_min, self.u_max, self.safe_u = lim.u_min, lim.u_max, lim.safe_u
         self.du_max = lim.u_rate_per_s * dt if lim.u_rate_per_s else math.inf
-        self.t_sign = float(c.sensors.torque_sign)
-        self.t_offset = c.sensors.torque_offset_nm
-        # telemetry
-        self.t_veh_hat = self.w_v = self.t_ff = self.u_ff = self.u_fb = 0.0
+        self.t_sign = float(p.torque_sign)
+        self.t_offset = p.torque_offset_nm
         self.u = self.safe_u
-        self.flags = 0
+        self.flags = 0  # the last step's (the recovery reads it: was U clamped?)
+        self.last = Step(self.safe_u, 0.0, 0.0, 0.0, 0.0, 0.0, 0)
+
+    @classmethod
+    def from_config(cls, cfg, design: FeedbackDesign | None = None) -> Controller:  # noqa: ANN001 - a Config
+        from .from_config import controller
+
+        return cls(controller(cfg), design)
+
+    @property
+    def theta(self) -> list[float]:
+        """The adaptive feedforward gains [pumping, motoring] (control/adaptive.py)."""
+        return self.adaptive.theta
+
+    @theta.setter
+    def theta(self, value: list[float]) -> None:
+        self.adaptive.theta = list(value)
 
     def reset(self, w: float, t_meas_raw: float, dp_pa: float, u_now: float | None = None,
               resume: bool = False) -> None:
@@ -103,60 +100,34 @@ class Controller:
         self.u = self.safe_u if u_now is None else u_now
         self.ff.reset(t_meas, self.vehicle.road.torque(w), w, dp_pa, x_now=self.u)
         self.fb.reset(w)
-        self.rec_delta = 0.0
-        self.rec_hold = None
+        self.recovery.reset()
         if not resume:
-            self.theta = [1.0, 1.0]
-        self.t_veh_hat, self.w_v = t_meas, w
+            self.adaptive.reset()
         self.flags = 0
+        self.last = Step(self.u, w, t_meas, self.ff.t_ff, 0.0, 0.0, 0)
 
-    def step(self, w: float, t_meas_raw: float, dp_pa: float) -> float:
+    def step(self, w: float, t_meas_raw: float, dp_pa: float) -> Step:
         if not (math.isfinite(w) and math.isfinite(t_meas_raw) and math.isfinite(dp_pa)):
             self.flags = FLAG_NONFINITE
             self.u = self.safe_u
-            return self.u
+            last = self.last
+            self.last = out = Step(self.safe_u, last.w_v, last.t_veh_hat, last.t_ff, last.u_ff, last.u_fb,
+                                   FLAG_NONFINITE)
+            return out
         t_meas = self.t_sign * t_meas_raw - self.t_offset
         obs = self.observer
         t_hat = obs.step(t_meas, w)
         w_v = self.vehicle.step(t_hat)
         t_use = t_hat + self.prediction_s * obs.t_rate if self.prediction_s else t_hat
         u_ff = self.ff.step(t_use, self.vehicle.road.torque(w_v), w_v, dp_pa)
-        fb = self.fb
+        rec = self.recovery
         e = w_v - w
-        flags = 0
-        if self.rec_on:
-            sat = self.flags & (FLAG_SAT_HIGH | FLAG_SAT_LOW)
-            if sat:  # clamped last tick: the feedback does not see the error grow further into the clamp
-                if self.rec_hold is None or sat != self.rec_dir:  # a new clamp (or the other one): hold from here
-                    self.rec_hold = e + self.rec_delta
-                    self.rec_dir = sat
-                hold = self.rec_hold
-                # at the upper clamp a larger e would only push U further up: held there; a smaller (or reversed)
-                # error goes through, so the feedback can always leave the clamp (no latch)
-                e_fb = (e if e < hold else hold) if sat & FLAG_SAT_HIGH else (e if e > hold else hold)
-                self.rec_delta = e_fb - e
-            else:
-                self.rec_hold = None  # the next clamp holds from its own onset
-            if not sat and self.rec_delta != 0.0:
-                d = self.rec_delta * (1.0 - self.rec_keep)
-                # at most recovery_torque_nm -- unless that would take longer than recovery_max_tau_s
-                st = self.rec_step
-                big = abs(self.rec_delta) * self.rec_slow
-                if big > st:
-                    st = big
-                d = st if d > st else -st if d < -st else d
-                self.rec_delta = 0.0 if abs(self.rec_delta - d) < 1e-4 else self.rec_delta - d  # rad/s: done
-            if self.rec_delta != 0.0:
-                flags = FLAG_RECOVERING
-                e += self.rec_delta
+        if rec.on and (self.flags & SATURATED or rec.delta != 0.0 or rec.hold is not None):
+            e = rec.error(e, self.flags)  # (otherwise it would return e unchanged)
+        flags = FLAG_RECOVERING if rec.delta != 0.0 else 0
+        fb = self.fb
         u_fb = fb.step(e, w)
-        if self.adapt_gain:
-            q = 0 if u_ff * w < 0.0 else 1
-            th = self.theta[q]
-            u_ff *= th
-            # normalized gradient step towards th' with th' U_ff0 = th U_ff0 + u_fb
-            th += self.adapt_gain * u_fb * u_ff / (u_ff * u_ff + 1e-4)
-            self.theta[q] = self.adapt_lo if th < self.adapt_lo else self.adapt_hi if th > self.adapt_hi else th
+        u_ff = self.adaptive.scale(u_ff, u_fb, w)
         u = u_ff + u_fb
         if u > self.u_max:
             u = self.u_max
@@ -176,7 +147,7 @@ class Controller:
         if not math.isfinite(u):
             u = self.safe_u
             flags |= FLAG_NONFINITE
-        self.t_veh_hat, self.w_v, self.t_ff, self.u_ff, self.u_fb = t_hat, w_v, self.ff.t_ff, u_ff, u_fb
         self.u = u
         self.flags = flags
-        return u
+        self.last = out = _new(Step, (u, w_v, t_hat, self.ff.t_ff, u_ff, u_fb, flags))  # Step(...), no frame
+        return out

@@ -27,9 +27,9 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.linalg import expm
+from .linalg import expm
 
-from ..config import Config
+from .params import FeedbackParams
 
 
 DesignError = _errors.DesignError  # defined in vvdyno_rt/errors.py (the CLI catches it from there)
@@ -199,14 +199,13 @@ class FeedbackDesign:
         return d
 
 
-def synthesize(cfg: Config, *, delay_samples: int = 1) -> FeedbackDesign:
-    fb = cfg.controller.feedback
-    dt = cfg.loop.dt_s
+def synthesize(fb: FeedbackParams, dt: float, *, delay_samples: int = 1) -> FeedbackDesign:
+    """The feedback from its parameters (control/from_config.py design() takes them from a Config)."""
     wn, zeta = fb.omega_n_rad_s, fb.zeta
-    m = fb.model
-    plant_ol = Tf([m.k], [1.0, m.p1 + m.p2, m.p1 * m.p2])
+    mk, mp1, mp2 = fb.model_k, fb.model_p1, fb.model_p2
+    plant_ol = Tf([mk], [1.0, mp1 + mp2, mp1 * mp2])
     if fb.structure == "series":
-        k, d1, d0 = m.k, m.p1 + m.p2, m.p1 * m.p2
+        k, d1, d0 = mk, mp1 + mp2, mp1 * mp2
         kp_inner = 0.0
     else:
         k = fb.inner_model_num

@@ -11,7 +11,7 @@ Inputs u = (T_meas, w); the step returns the estimate after the update (held-inp
 from __future__ import annotations
 
 import numpy as np
-from scipy.linalg import expm
+from .linalg import expm
 
 
 def observer_matrices(j_trans: float, pole: float, order: int = 2) -> tuple[np.ndarray, np.ndarray]:

@@ -30,3 +30,18 @@ class Driver:
         if not ((torque >= self.limit and e > 0) or (torque <= -self.limit and e < 0)):
             self.integ += e * dt
         return torque
+
+
+class ProfileDriver:
+    """Replaces the PI driver with a torque profile (verification procedures): demand(t, w, dt) = profile(t, w)."""
+
+    __slots__ = ("profile", "cycle", "v_ref")
+
+    def __init__(self, profile, driver):
+        self.profile = profile
+        self.cycle = driver.cycle
+        self.v_ref = driver.v_ref
+
+    def demand(self, t: float, w: float, dt: float) -> float:
+        self.v_ref = self.cycle.speed_at(t)
+        return self.profile(t, w)

@@ -1,33 +1,30 @@
-"""The RT executive: the daemon's fixed-rate read -> update -> write loop (DESIGN §5).
+"""The daemon: the tick (tick.py) at a fixed rate on CAN (DESIGN §5) -- the bus is its source and sink.
 
 Each tick:  wait for the deadline (timer) or the next TorqueCell frame (frame trigger)
-            -> drain RX without blocking (newest of each message kept, every frame checked and counted)
-            -> supervise -> step the controller (RUNNING only) -> send DynoCommand
-            -> push one telemetry record; every N ticks ControllerStatus, events, systemd watchdog.
+            -> read: drain RX without blocking (newest of each message kept, every frame checked and counted)
+               into the tick's Reading (sensor age, E2E counts, overruns, enable, dyno status ...)
+            -> Tick.update: supervise -> step the controller (RUNNING only) -> the command
+            -> write: send DynoCommand; push the tick's Sample to telemetry; every N ticks ControllerStatus,
+               events, systemd READY / watchdog.
 One thread; nothing here touches the disk (the logger process does) or logs per tick.
-Overruns are counted by the schedule and never caught up in a burst.
+Overruns are counted by the schedule (rt/clock.py) and never caught up in a burst.
 """
 
 from __future__ import annotations
 
-import math
 import time
 from dataclasses import dataclass, field
 
 import can
 import numpy as np
 
-from ..bus.codec import Codec, DrainStats, RxState, drain
-from ..config import Config
-from ..control.core import FLAG_SAT_HIGH, FLAG_SAT_LOW, Controller
-from ..supervisor import State, Supervisor, cell_step_limits
-from .clock import PeriodicSchedule
-
-FLAG_NO_NEW_CELL = 1 << 8  # this tick ran on a held (not new) torque-cell sample
-FLAG_OVERRUN = 1 << 9  # the schedule skipped deadlines before this tick
-FLAG_BUS_ERROR = 1 << 10  # send or receive raised this tick
-
-_NAN = math.nan
+from .bus.codec import Codec, DrainStats, RxState, drain
+from .config import Config
+from .control.core import Controller
+from .flags import FLAG_BUS_ERROR, FLAG_NO_NEW_CELL, FLAG_OVERRUN, State  # noqa: F401 - re-exported for tools
+from .rt.clock import PeriodicSchedule
+from .supervisor import Supervisor, cell_step_limits
+from .tick import Reading, Tick
 
 
 @dataclass
@@ -80,11 +77,13 @@ class Daemon:
         self.dt = cfg.loop.dt_s
         self.period_ns = int(round(self.dt * 1e9))
         self.trigger = trigger or cfg.loop.trigger
-        self.ctl = Controller(cfg)
+        self.ctl = Controller.from_config(cfg)
         sup_cfg = cfg.supervisor.model_copy()
         if autostart is not None:
             sup_cfg.autostart = autostart
         self.sup = Supervisor(sup_cfg, self.dt, safe_u=cfg.controller.limits.safe_u)
+        self.core = Tick(self.ctl, self.sup, cfg.controller.limits.safe_u)
+        self.reading = Reading()
         self.rx = RxState(codec, cell_step_limits(sup_cfg, cfg.rig.j_shaft_kgm2, cfg.rig.k_nm_per_u, self.dt))
         self.drain_stats = DrainStats()
         self.push_sample = push_sample
@@ -154,86 +153,66 @@ class Daemon:
         self.handler = handler
 
     def tick(self, now: int, skipped: int = 0, late_ns: int = 0, consecutive_overruns: int = 0) -> State:
-        """Read -> update -> write for one period that started at `now` (ns). Pure of clocks: time comes in."""
+        """Read -> update -> write for one period that started at `now` (ns). Pure of clocks: time comes in
+        (but for the late-send check and the compute time, which run() enables)."""
         cfg = self.cfg
-        ctl, sup, rx, codec, stats = self.ctl, self.sup, self.rx, self.codec, self.stats
+        sup, rx, codec, stats, core = self.sup, self.rx, self.codec, self.stats, self.core
         self._tick += 1 + skipped
         tick = self._tick
         t_s = (now - self.t0_ns) * 1e-9
         bus_ok = True
-        # ------------------------------------------------------------ read
+        # ------------------------------------------------------------ read (the bus into the Reading)
         try:
             drain(self.bus, self.handler, cfg.can.drain_max_frames, stats=self.drain_stats)
         except (can.CanError, OSError, ValueError) as e:
             bus_ok = False
             stats.bus_errors += 1
             stats.last_bus_error = f"{type(e).__name__}: {e}"
-        flags = FLAG_OVERRUN if skipped else 0
+        r = self.reading
         if rx.cell_seq != self._cell_seq_seen:
             self._cell_seq_seen = rx.cell_seq
-            self._w, self._t_meas = rx.cell
+            r.w, r.t_meas = rx.cell
             self._last_cell_ns = now
             stats.cells += 1
+            r.cell_new = True
         else:
-            flags |= FLAG_NO_NEW_CELL
             stats.ticks_without_cell += 1
-        w, t_meas = self._w, self._t_meas
+            r.cell_new = False
         ds = rx.dyno_status
-        dp = ds.dp_pa if ds is not None else cfg.rig.dp_nominal_pa
+        r.dp = ds.dp_pa if ds is not None else cfg.rig.dp_nominal_pa
         cr = rx.control_request
-        # ------------------------------------------------------------ update
         if self.stop_requested and sup.state != State.STOPPING:
             sup.stop(t_s, self.stop_reason or "stop")
         e2e_total = 0
         for chk in codec.checkers.values():
             st_ = chk.stats
             e2e_total += st_.bad_crc + st_.repeated_counter + st_.second_sender + st_.bad_dlc
-        state = sup.update(
-            t_s,
-            sensor_age_s=(now - self._last_cell_ns) * 1e-9,
-            w=w,
-            t_meas=t_meas,
-            e2e_errors_total=e2e_total,
-            bus_ok=bus_ok and not self._bus_error_this_tick,
-            consecutive_overruns=consecutive_overruns,
-            stalled_periods=skipped,
-            saturated=bool(ctl.flags & (FLAG_SAT_HIGH | FLAG_SAT_LOW)),
-            dyno_fault_bits=ds.fault_bits if ds is not None else 0,
-            foreign_commands=rx.dyno_command_seq,  # we never receive our own: any is a second controller
-            enable=bool(cr.enable) if cr is not None else False,
-            enable_seq=rx.control_request_seq,  # the enable expires unless refreshed (enable_timeout_ms)
-            reset=rx.take_reset(),
-            telemetry_ok=self._telemetry_ok,
-            telemetry_detail=self._telemetry_detail,
-            cell_status_bad=rx.cell_status_bad,
-            cell_status_bits=rx.cell_status_bits,
-            cell_step_bad=rx.cell_step_bad,
-            cell_sequence_bad=rx.cell_sequence_errors(),
-            control_refused=rx.control_refused,  # authentication / freshness refusals: events only
-        )
+        r.sensor_age_s = (now - self._last_cell_ns) * 1e-9
+        r.e2e_errors_total = e2e_total
+        r.bus_ok = bus_ok and not self._bus_error_this_tick
+        r.consecutive_overruns = consecutive_overruns
+        r.stalled_periods = skipped
+        r.dyno_fault_bits = ds.fault_bits if ds is not None else 0
+        r.foreign_commands = rx.dyno_command_seq  # we never receive our own: any is a second controller
+        r.enable = bool(cr.enable) if cr is not None else False
+        r.enable_seq = rx.control_request_seq  # the enable expires unless refreshed (enable_timeout_ms)
+        r.reset = rx.take_reset()
+        r.telemetry_ok = self._telemetry_ok
+        r.telemetry_detail = self._telemetry_detail
+        r.cell_status_bad = rx.cell_status_bad
+        r.cell_status_bits = rx.cell_status_bits
+        r.cell_step_bad = rx.cell_step_bad
+        r.cell_sequence_bad = rx.cell_sequence_errors()
+        r.control_refused = rx.control_refused  # authentication / freshness refusals: events only
         self._bus_error_this_tick = False
-        if sup.started:
-            ctl.reset(w, t_meas, dp, resume=sup.resumed)  # resumed: after a gap (the swashplate near where it was)
-        running = state == State.RUNNING
-        late_send = self._late_send_ns
-        if late_send and running:
-            late_ns = time.monotonic_ns() - now
-            if late_ns >= late_send:
-                # stopped or starved since the wake-up (SIGSTOP mid-tick): what the controller would compute now
-                # must not be the first command after the gap; the safe one goes out, the controller resumes
-                sup.late(t_s, late_ns * 1e-6)
-                state, running = sup.state, False
-                flags |= FLAG_OVERRUN
-        if running:
-            u_ctl = ctl.step(w, t_meas, dp)
-            flags |= ctl.flags
-        else:
-            u_ctl = cfg.controller.limits.safe_u
-        u = sup.command(u_ctl)
+        # ------------------------------------------------------------ update (the same tick as sim and replay)
+        u = core.update(t_s, r, self._late_check(now) if self._late_send_ns else None)
+        state, running = core.state, core.running
         # ------------------------------------------------------------ write
+        extra = 0
         cmd = codec.encode_dyno_command(u, running)
         if not self._send(cmd):
-            flags |= FLAG_BUS_ERROR
+            extra = FLAG_BUS_ERROR
             self._bus_error_this_tick = True
         self.last_command = cmd
         if tick % cfg.loop.status_every_n == 0 or (not running and now - self._last_status_ns > 10_000_000):
@@ -241,7 +220,8 @@ class Daemon:
             if self._telemetry_ok and self.telemetry_alive is not None and not self.telemetry_alive():
                 self._telemetry_ok = False
                 self._telemetry_detail = {"reason": "logger process died"}
-            self._send(codec.encode_controller_status(ctl.w_v, ctl.t_veh_hat, int(state), int(sup.fault)))
+            last = self.ctl.last
+            self._send(codec.encode_controller_status(last.w_v, last.t_veh_hat, int(state), int(sup.fault)))
             for ev in sup.drain_events():
                 self._event(*ev)
             # READY=1 once the cell was fresh (WAIT_SENSORS left): also when a fault came right after, so systemd
@@ -261,16 +241,22 @@ class Daemon:
             stats.compute_us.append(comp_us)
         stats.ticks += 1
         ps = self.push_sample
-        if ps is not None and not ps((
-            tick, t_s, w, ctl.w_v if running else w, t_meas, ctl.t_veh_hat, ctl.t_ff if running else 0.0,
-            ctl.u_ff if running else 0.0, ctl.u_fb if running else 0.0, u, dp, int(state), flags,
-            period_us, comp_us, _NAN, _NAN, _NAN, _NAN,
-        )):
+        if ps is not None and not ps(core.sample(tick, t_s, period_us, comp_us, extra)):
             stats.telemetry_drops += 1
             if self._telemetry_ok:  # the ring is full: the logger is not keeping up (or gone): samples are lost
                 self._telemetry_ok = False
                 self._telemetry_detail = {"reason": "telemetry ring full", "tick": tick}
         return state
+
+    def _late_check(self, now: int):  # noqa: ANN202
+        """The tick's late-send check (timer mode): the command would go out gap_safe_periods after the wake-up."""
+        limit = self._late_send_ns
+
+        def late_ms() -> float | None:
+            late_ns = time.monotonic_ns() - now
+            return late_ns * 1e-6 if late_ns >= limit else None
+
+        return late_ms
 
     _measure_compute = True
     _late_send_ns = 0  # run() sets it: a tick this late after its wake-up before the step sends the safe command

@@ -1,0 +1,88 @@
+"""The one adapter from a validated Config to the control core's plain parameters (control/params.py).
+
+Everything the controller, the observer, the virtual vehicle and the feedback design read is taken here, once;
+the core itself never sees a Config (so it imports without pydantic, YAML or python-can).
+"""
+
+from __future__ import annotations
+
+import math
+
+from ..config import CoastdownRoadLoad, Config, VehicleConfig
+from ..units import G
+from .params import (ControllerParams, FeedbackParams, FeedforwardParams, LimitsParams, ObserverParams,
+                     RoadLoadParams, VehicleParams)
+
+
+def road_load(veh: VehicleConfig) -> RoadLoadParams:
+    """F_road(v) in the A + B v + C v|v| form; the physical terms (C_rr, C_d A, grade) reduce to it."""
+    theta = math.atan(veh.grade_percent / 100.0)
+    rl = veh.road_load
+    f_grade = veh.mass_kg * G * math.sin(theta)
+    if isinstance(rl, CoastdownRoadLoad):
+        a, b, c = rl.si()
+    else:
+        a = veh.mass_kg * G * rl.crr * math.cos(theta)
+        b = 0.0
+        c = 0.5 * rl.air_density_kg_m3 * rl.cd_a_m2
+    return RoadLoadParams(a, b, c, f_grade, veh.standstill_speed_mps, veh.ratio_m_per_rad)
+
+
+def vehicle(veh: VehicleConfig) -> VehicleParams:
+    return VehicleParams(j_veh_kgm2=veh.j_veh_kgm2, road=road_load(veh))
+
+
+def actuator(cfg: Config) -> tuple[float, float, float]:
+    """(K [N*m per U], a [rad/s], b [N*m*s/rad]) the feedforward inverts: the rig's physics
+    (feedforward.k_source: rig) or the feedback model's (K = k J / a, b = p_slow J)."""
+    ff = cfg.controller.feedforward
+    j = cfg.rig.j_shaft_kgm2
+    if ff.k_source == "rig":
+        return cfg.rig.k_nm_per_u, cfg.rig.a_rad_s, cfg.rig.damping_nms_per_rad
+    m = cfg.controller.feedback.model
+    a, bj = (m.p1, m.p2) if m.p1 >= m.p2 else (m.p2, m.p1)
+    return m.k * j / a, a, bj * j
+
+
+def feedback(cfg: Config) -> FeedbackParams:
+    f = cfg.controller.feedback
+    return FeedbackParams(
+        structure=f.structure, model_k=f.model.k, model_p1=f.model.p1, model_p2=f.model.p2,
+        omega_n_rad_s=f.omega_n_rad_s, zeta=f.zeta, prewarp_rad_s=f.prewarp_rad_s, kp_inner=f.kp_inner,
+        inner_model_num=f.inner_model_num, inner_model_den=tuple(f.inner_model_den),
+        gain_override=f.gain_override, slow_pole_rad_s=f.slow_pole_rad_s, anti_windup=f.anti_windup,
+        recovery_tau_s=f.recovery_tau_s, recovery_torque_nm=f.recovery_torque_nm,
+        recovery_max_tau_s=f.recovery_max_tau_s,
+    )
+
+
+def controller(cfg: Config) -> ControllerParams:
+    c = cfg.controller
+    k, a, b = actuator(cfg)
+    ff = c.feedforward
+    lim = c.limits
+    return ControllerParams(
+        dt_s=cfg.loop.dt_s,
+        j_shaft_kgm2=cfg.rig.j_shaft_kgm2,
+        dp_nominal_pa=cfg.rig.dp_nominal_pa,
+        vehicle=vehicle(cfg.vehicle),
+        observer=ObserverParams(cfg.rig.j_trans_kgm2, c.observer.pole_rad_s, c.observer.order),
+        feedforward=FeedforwardParams(
+            k_nm_per_u=k, a_rad_s=a, damping_nms_per_rad=b, lambda_rad_s=ff.lambda_rad_s,
+            damping_compensation=ff.damping_compensation, pressure_compensation=ff.pressure_compensation,
+            enabled=ff.enabled, inversion=ff.inversion,
+            prediction_s=ff.prediction_s if c.observer.order == 3 else 0.0,
+            adapt_rate_per_s=ff.adapt_rate_per_s, adapt_limits=tuple(ff.adapt_limits),
+        ),
+        feedback=feedback(cfg),
+        limits=LimitsParams(lim.u_min, lim.u_max, lim.u_rate_per_s, lim.safe_u),
+        torque_sign=float(c.sensors.torque_sign),
+        torque_offset_nm=c.sensors.torque_offset_nm,
+    )
+
+
+def design(cfg: Config, *, delay_samples: int = 1):  # noqa: ANN201 - a control.design.FeedbackDesign
+    """The feedback design of a Config (control/design.py synthesize on its feedback parameters)."""
+    from .design import synthesize
+
+    return synthesize(feedback(cfg), cfg.loop.dt_s, delay_samples=delay_samples)

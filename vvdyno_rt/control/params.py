@@ -1,0 +1,93 @@
+"""The control core's parameters as plain frozen dataclasses: what the controller, the observer, the virtual
+vehicle and the feedback design read, and nothing else. No pydantic, no YAML, no CAN: the core is built from
+these (``control/from_config.py`` is the one adapter from a validated :class:`vvdyno_rt.config.Config`), so it
+imports and tests with numpy alone.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True, slots=True)
+class RoadLoadParams:
+    """F_road(v) = A sgn~(v) + B v + C v|v| + F_grade at the wheel; the shaft sees T = ratio F (v = ratio w)."""
+
+    a_n: float
+    b_n_per_mps: float
+    c_n_per_mps2: float
+    f_grade_n: float
+    v_eps_mps: float  # width of the smooth sign (tanh) near v = 0
+    ratio_m_per_rad: float
+
+
+@dataclass(frozen=True, slots=True)
+class VehicleParams:
+    j_veh_kgm2: float  # equivalent vehicle inertia at the transmission output shaft (eq. 4)
+    road: RoadLoadParams
+
+
+@dataclass(frozen=True, slots=True)
+class ObserverParams:
+    j_trans_kgm2: float
+    pole_rad_s: float
+    order: int = 3
+
+
+@dataclass(frozen=True, slots=True)
+class FeedforwardParams:
+    k_nm_per_u: float  # the torque per unit U the inversion assumes (model or rig, see from_config.actuator)
+    a_rad_s: float  # swashplate pole
+    damping_nms_per_rad: float
+    lambda_rad_s: float
+    damping_compensation: bool = True
+    pressure_compensation: bool = True
+    enabled: bool = True
+    inversion: str = "model"  # "model" | "tustin"
+    prediction_s: float = 0.0  # T_veh extrapolated by this much (order-3 observer only)
+    adapt_rate_per_s: float = 0.5
+    adapt_limits: tuple[float, float] = (0.7, 1.4)
+
+
+@dataclass(frozen=True, slots=True)
+class FeedbackParams:
+    """The feedback design's inputs (control/design.py synthesize)."""
+
+    structure: str = "series"  # "series" | "paper"
+    model_k: float = 2835.0  # P(s) = k / ((s + p1)(s + p2)), U -> w [rad/s]
+    model_p1: float = 5.6028
+    model_p2: float = 0.2972
+    omega_n_rad_s: float = 150.0
+    zeta: float = 1.0
+    prewarp_rad_s: float | None = None
+    kp_inner: float = 0.001
+    inner_model_num: float = 2.835
+    inner_model_den: tuple[float, float] = (5.9, 4.5)
+    gain_override: float | None = None
+    slow_pole_rad_s: float | None = 5.0
+    anti_windup: bool = True
+    recovery_tau_s: float = 0.3
+    recovery_torque_nm: float | None = 1.0
+    recovery_max_tau_s: float = 1.0
+
+
+@dataclass(frozen=True, slots=True)
+class LimitsParams:
+    u_min: float = -1.0
+    u_max: float = 1.0
+    u_rate_per_s: float | None = None
+    safe_u: float = 0.0
+
+
+@dataclass(frozen=True, slots=True)
+class ControllerParams:
+    dt_s: float
+    j_shaft_kgm2: float
+    dp_nominal_pa: float
+    vehicle: VehicleParams
+    observer: ObserverParams
+    feedforward: FeedforwardParams
+    feedback: FeedbackParams
+    limits: LimitsParams
+    torque_sign: float = 1.0
+    torque_offset_nm: float = 0.0
