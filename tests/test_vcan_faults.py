@@ -36,8 +36,11 @@ def _no_leftovers():
 def rig(vcan_channel, tmp_path):
     rate = 100.0 if IN_GUEST else 1000.0
     # staleness limit: 4 periods natively (safe within 5 periods of the last frame); in the QEMU guest (TCG,
-    # its vCPUs are host threads) process starts stall the loop for tens of ms, so 20 periods there
-    stale_ms = (20.0 if IN_GUEST else 4.0) * 1000.0 / rate
+    # its vCPUs are host threads) process starts stall the loop for tens of ms, and with a CPU hog on the 2-core
+    # host the guest's emulator and daemon both starve for 100-230 ms during the flood of step 5 (CI run of
+    # 2026-12-16: a 224 ms gap faulted STALE_SENSOR under 200 ms): 50 periods (500 ms) there. What is tested
+    # is that a silent cell faults and a flood does not; how fast is reported (times) and measured in bench/
+    stale_ms = (50.0 if IN_GUEST else 4.0) * 1000.0 / rate
     # kernel filters off: the flood of unknown IDs reaches the daemon and must be counted there
     # the E2E limit (10 errors in the window) is a rate: at 100 Hz a 0.1 s window leaks one error a period, as
     # much as a second sender at the nominal rate adds, so the window scales with the period like stale_ms
