@@ -83,6 +83,11 @@ def run(args) -> int:
     plant_opts = [a for f in getattr(args, "plant", []) for a in ("--plant", f)]
     cyc = ["--cycle", args.cycle] if args.cycle else []
     t_start = time.time()
+    from ..monitor import publish_bus, unpublish_bus
+
+    published = publish_bus(iface, chan, str(db), args.duration)  # `vvdyno-rt monitor` finds this bus
+    print(f"demo: bus {iface}:{chan}, {args.duration:g} s; watch it with `vvdyno-rt monitor`"
+          + ("" if published else f" --interface {iface} --channel {chan}"), file=sys.stderr, flush=True)
     emu = spawn(["emulate", *common, *plant_opts, *bus, *cyc, "--mode", args.mode, "--truth", str(truth), "--json"],
                  work / "emulator.log")
     daemon = None
@@ -115,6 +120,7 @@ def run(args) -> int:
                 p.kill()
         if hub is not None:
             hub.stop()
+        unpublish_bus(published)
     # metrics over the RUNNING part, same keys as sim --json
     run_cfg = load_config(args.config, extra_sets + [s for s in args.sets if not s.startswith("plant.")])
     s = read_samples(db)
