@@ -6,6 +6,8 @@ database (the emulator's truth merged into it)."""
 from __future__ import annotations
 
 import json
+import shutil
+import signal
 import sys
 import tempfile
 import time
@@ -15,6 +17,8 @@ import numpy as np
 
 from .. import metrics as M
 from ..config import load_config
+from ..dbfiles import settle
+from ..fidelity import road_fidelity, store_plant_truth
 from ..emulator import merge_truth
 from ..procs import spawn, stop
 from ..rundb import read_events, read_meta, read_samples
@@ -22,6 +26,7 @@ from ..sim import default_db_path
 from .common import add_config_options, load_both, print_json, print_table, new_db_ok
 from .common import check_design, check_writable_path, positive_float, rundb_need_bytes
 from .common_bus import vcan0_exists
+from .progress import Progress, enabled as progress_enabled
 
 HELP = "emulator + daemon as two processes on the default bus, in real time (no CAN hardware needed)"
 
@@ -88,10 +93,14 @@ def run(args) -> int:
     published = publish_bus(iface, chan, str(db), args.duration)  # `vvdyno-rt monitor` finds this bus
     print(f"demo: bus {iface}:{chan}, {args.duration:g} s; watch it with `vvdyno-rt monitor`"
           + ("" if published else f" --interface {iface} --channel {chan}"), file=sys.stderr, flush=True)
+    stop_sig: list[str] = []  # SIGINT / SIGTERM to the demo: both processes stopped cleanly, then the verdict
+    old_handlers = {sg: signal.signal(sg, lambda n, _f: stop_sig.append(signal.Signals(n).name))
+                    for sg in (signal.SIGINT, signal.SIGTERM)}
     emu = spawn(["emulate", *common, *plant_opts, *bus, *cyc, "--mode", args.mode, "--truth", str(truth), "--json"],
                  work / "emulator.log")
     daemon = None
     rc = 1
+    t_sig = None
     try:
         time.sleep(0.5)
         run_argv = ["run", *common, *bus, "--autostart", "--db", str(db), "--json", "--duration", str(args.duration)]
@@ -100,9 +109,14 @@ def run(args) -> int:
         daemon = spawn(run_argv, work / "daemon.log")
         # the daemon runs its loop for the duration and stops by itself (same path as SIGTERM); then the
         # emulator gets SIGTERM. A daemon that does not finish in time is stopped with SIGTERM.
-        deadline = time.monotonic() + args.duration + 60.0
-        while time.monotonic() < deadline and daemon.poll() is None and emu.poll() is None:
-            time.sleep(0.05)
+        t_run = time.monotonic()
+        deadline = t_run + args.duration + 60.0
+        with Progress(args.duration, "demo", progress_enabled(args)) as bar:
+            while time.monotonic() < deadline and daemon.poll() is None and emu.poll() is None and not stop_sig:
+                time.sleep(0.05)
+                bar.update(time.monotonic() - t_run, f"{iface}:{chan}")
+        if stop_sig:
+            t_sig = time.monotonic() - t_run
         d_rc, d_out = stop(daemon, 20.0)
         e_rc, e_out = stop(emu, 10.0)
         if d_rc not in (0, 3) or e_rc != 0:  # 3: the run ended with a latched fault (reported below)
@@ -113,6 +127,10 @@ def run(args) -> int:
         emu_summary = json.loads(e_out.strip().splitlines()[-1])
         meta = read_meta(db)
         merged = merge_truth(db, truth, int(meta["t0_monotonic_ns"]))
+        from ..emulator import read_truth
+
+        truth_rows = read_truth(truth)
+        store_plant_truth(db, truth_rows, float(cfg.loop.dt_s))  # the emulator steps at the loop's period
         rc = 0 if summary.get("fault", "NONE") == "NONE" else 3
     finally:
         for p in (daemon, emu):
@@ -121,6 +139,9 @@ def run(args) -> int:
         if hub is not None:
             hub.stop()
         unpublish_bus(published)
+        for sg, h in old_handlers.items():
+            signal.signal(sg, h)
+        shutil.rmtree(work, ignore_errors=True)  # its logs, the truth (unless --keep-truth), the relay's log
     # metrics over the RUNNING part, same keys as sim --json
     run_cfg = load_config(args.config, extra_sets + [s for s in args.sets if not s.startswith("plant.")])
     s = read_samples(db)
@@ -134,10 +155,24 @@ def run(args) -> int:
     m = M.compute(run_cfg, sr, dt) if running.sum() > 100 else {"steps": int(running.sum())}
     ticks = int(summary.get("ticks", 0))
     wall = time.time() - t_start
+    t_run_s = sr["t_s"]
+    win = (float(t_run_s[0]), float(t_run_s[-1])) if len(t_run_s) else (None, None)
+    rticks = sr["tick"].astype(np.int64)
+    # road fidelity on the plant's clock (vvdyno_rt/fidelity.py): the same number `report` computes
+    if win[0] is not None:
+        t0n = int(meta["t0_monotonic_ns"])
+        rf = road_fidelity(run_cfg, truth_rows, float(cfg.loop.dt_s), t0n + win[0] * 1e9, t0n + win[1] * 1e9)
+        m["road_fidelity_rms_rpm"], m["road_fidelity_max_rpm"] = rf["road_fidelity_rms_rpm"], rf["road_fidelity_max_rpm"]
+        m["road_fidelity_clock"] = "plant"
+        m["plant_steps_in_window"] = rf["plant_steps"]
     m.update({
         "realtime_factor": 1.0,
         "steps": int(len(s["t_s"])),
         "running_steps": int(running.sum()),
+        "window": (f"RUNNING t = {win[0]:.3f} .. {win[1]:.3f} s ({int(running.sum())} ticks)" if win[0] is not None
+                   else "no RUNNING ticks"),
+        "window_start_s": win[0],
+        "window_end_s": win[1],
         "db": str(db),
         "bus": f"{iface}:{chan}",
         "mode": args.mode,
@@ -150,6 +185,9 @@ def run(args) -> int:
         "frames_missed": int(summary["rx"].get("lost_frames", 0)) + int(summary["rx"].get("rejected", 0)),
         "ticks_without_new_cell": summary.get("ticks_without_cell"),
         "missing_ticks": int(s["tick"][-1] + 1 - len(s["tick"])) if len(s["tick"]) else None,
+        # ticks the schedule skipped (overruns) between the window's first and last RUNNING tick: no row, no command
+        "missing_ticks_in_window": (int(rticks[-1] - rticks[0] + 1) - int(((s["tick"] >= rticks[0]) & (s["tick"] <= rticks[-1])).sum()))
+        if len(rticks) else None,
         "final_state": summary.get("final_state"),
         "fault": summary.get("fault"),
         "truth_rows_merged": merged,
@@ -160,18 +198,29 @@ def run(args) -> int:
     if faults:
         m["fault_t_s"] = round(faults[0][0], 3)
         m["fault_detail"] = faults[0][3]
+    # the verdict, last: completed, the fault that ended the RUNNING part (the metrics cover only that part), or
+    # the signal that stopped the demo
+    if rc == 3 and faults:
+        f = faults[0]
+        verdict = (f"FAULT {f[3].get('fault')} (code {f[3].get('code')}) at t = {f[0]:.3f} s of {args.duration:g}; "
+                   f"the metrics cover the {m['running_steps']} RUNNING ticks before it")
+    elif rc == 3:
+        verdict = f"FAULT {summary.get('fault')} (its time was not recorded)"
+    elif stop_sig:
+        verdict = f"stopped by {stop_sig[0]} at t = {t_sig:.1f} s of {args.duration:g}"
+        rc = 130 if stop_sig[0] == "SIGINT" else 143
+    else:
+        verdict = f"completed {args.duration:g} s without a fault"
+    m["verdict"] = verdict
+    settle(db)  # one file: no -wal/-shm beside the closed run database
     if args.json:
         print_json(m)
     else:
         print(f"demo: {m['bus']} {args.mode}, {m['steps']} ticks ({m['running_steps']} RUNNING), db {db}")
-        print_table(m, ["speed_track_rms_rpm", "torque_err_std_nm", "torque_err_true_std_nm", "road_fidelity_rms_rpm",
-                        "driver_err_std_rpm", "period_jitter_p50_us", "period_jitter_p99_us", "period_jitter_p999_us",
-                        "overruns", "compute_p99_us", "frames_missed", "fault"])
-    # the verdict, last: completed, or the fault that ended the RUNNING part (the metrics cover only that part)
-    if rc == 3 and faults:
-        f = faults[0]
-        print(f"demo: FAULT {f[3].get('fault')} (code {f[3].get('code')}) at t = {f[0]:.3f} s of {args.duration:g}; "
-              f"metrics cover the {m['running_steps']} RUNNING ticks before it", file=sys.stderr if args.json else sys.stdout)
-    elif rc == 0:
-        print(f"demo: completed {args.duration:g} s without a fault", file=sys.stderr if args.json else sys.stdout)
+        print(f"  window                  {m['window']}")
+        print_table(m, ["speed_track_rms_rpm", "speed_track_max_rpm", "torque_err_std_nm", "torque_err_true_std_nm",
+                        "road_fidelity_rms_rpm", "road_fidelity_max_rpm", "driver_err_std_rpm", "u_saturated_fraction",
+                        "period_jitter_p50_us", "period_jitter_p99_us", "period_jitter_p999_us",
+                        "overruns", "overrun_fraction", "missing_ticks_in_window", "compute_p99_us", "frames_missed", "fault"])
+    print(f"demo: {verdict}", file=sys.stderr if args.json else sys.stdout)
     return rc

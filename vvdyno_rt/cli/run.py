@@ -47,6 +47,12 @@ def run(args) -> int:
     log = log_setup()
     args.sets = list(args.sets) + bus_overrides(args)
     cfg = load_controller(args, codec=True)  # ConfigError (also a bad DBC / signal map) -> exit 2, nothing opened
+    if cfg.can.interface == "virtual" and not getattr(args, "interface", None):
+        # the embedded default: python-can's in-process bus, which no torque cell, drive or emulator can reach
+        print("vvdyno-rt run: can.interface is 'virtual' (the default, an in-process bus no other node can reach): "
+              "give --interface/--channel (socketcan can0 on a cell, remote ws://127.0.0.1:PORT/ for the relay) or "
+              "set can: in the config", file=sys.stderr)
+        return 2
     for s in unsafe_settings(cfg) + (["--autostart: the daemon enters RUNNING without a ControlRequest"] if args.autostart else []):
         log.warning("unsafe_setting", setting=s)
     if args.db and args.db_dir:
@@ -81,6 +87,14 @@ def run(args) -> int:
                 db.set_meta("outcome", "failed: the bus could not be opened")
         return 1
     notifier = SdNotifier()
+    first_fault: list[tuple[float, str, int]] = []
+
+    def log_event(t, level, event, detail):
+        # every supervisor event (state changes, faults, resets) as one JSON line in the journal
+        if event == "fault" and not first_fault:
+            first_fault.append((t, str(detail.get("fault")), int(detail.get("code", 0))))
+        getattr(log, level, log.info)(event, t_s=round(t, 4), **detail)
+
     rt = None
     daemon = None
     summary: dict = {}
@@ -90,7 +104,7 @@ def run(args) -> int:
             push_sample=logger.push_sample if logger else None,
             push_frame=logger.push_frame if (logger and args.raw_log) else None,
             push_event=logger.event if logger else None,
-            log_event=lambda t, level, event, detail: getattr(log, level, log.info)(event, t_s=round(t, 4), **detail),
+            log_event=log_event,
             telemetry_alive=logger.is_alive if logger else None,
             notifier=notifier,
             autostart=True if args.autostart else None,
@@ -133,10 +147,34 @@ def run(args) -> int:
     summary["db"] = db_path
     summary["stop_reason"] = daemon.stop_reason
     summary["outcome"] = outcome
+    verdict, rc = _verdict(summary, fault, first_fault, daemon.stop_reason, args.duration)
+    summary["verdict"] = verdict
     log.info("stop", reason=daemon.stop_reason, ticks=summary.get("ticks"), overruns=summary.get("overruns"),
-             final_state=summary.get("final_state"), fault=fault, outcome=outcome)
+             final_state=summary.get("final_state"), fault=fault, outcome=outcome, verdict=verdict)
+    if db_path and daemon is not None:
+        from ..dbfiles import settle
+
+        settle(db_path)  # the logger has closed it: one file, no -wal/-shm beside it
     if args.json:
         print_json(summary)
+    if sys.stderr.isatty():  # a person at a terminal: the verdict in words, last (the journal has it in `stop`)
+        print(f"run: {verdict}", file=sys.stderr)
+    return 1 if rc == 0 and "db_error" in summary else rc
+
+
+def _verdict(summary: dict, fault: str, first_fault: list, stop_reason: str, duration) -> tuple[str, int]:
+    """(one line saying how the run ended, the exit code): a latched fault with its code and time (3); a run with
+    --duration that never received a torque-cell frame (1: nothing was controlled); else completed (the
+    duration) or stopped by a signal (0, the daemon's normal stop)."""
     if fault != "NONE":
-        return EXIT_FAULT
-    return 1 if "db_error" in summary else 0
+        if first_fault:
+            t, name, code = first_fault[0]
+            return f"FAULT {name} (code {code}) at t = {t:.3f} s", EXIT_FAULT
+        return f"FAULT {fault}", EXIT_FAULT
+    ticks = summary.get("ticks") or 0
+    if not summary.get("cells"):
+        why = f"no torque-cell frame in {ticks} ticks: nothing was controlled (is the cell / emulator on this bus?)"
+        return (f"stopped ({stop_reason}): {why}", 1) if stop_reason == "duration" else (f"stopped by {stop_reason}: {why}", 0)
+    if stop_reason == "duration":
+        return f"completed {duration:g} s without a fault", 0
+    return f"stopped by {stop_reason} without a fault after {ticks} ticks", 0

@@ -1,0 +1,108 @@
+"""Road fidelity on the plant's own clock (DESIGN §8), for real-time runs.
+
+Road fidelity compares the shaft speed with the speed the same true vehicle torque would give on the road
+(eq. 4). Both come from the plant, so the comparison belongs on the plant's time base: one row of the emulator's
+truth per plant step, each step ``dt`` of its physics. The daemon's ticks are the wrong base: a tick the schedule
+skipped (an overrun) is a missing row, and integrating the road model over the daemon's rows with a fixed ``dt``
+drops that much time each gap (what `metrics.compute` does, exact only for an offline sim, where every tick is a
+plant step); integrating over the daemon's wall-clock time instead mixes the plant's late steps with real time.
+
+The demo copies the emulator's truth into the run database (table ``plant_truth``) so that `report` computes the
+same number from the same rows; :func:`road_fidelity` is used by both.
+"""
+
+from __future__ import annotations
+
+import sqlite3
+from pathlib import Path
+
+import numpy as np
+
+from .units import RPM_RAD_S
+
+PLANT_TABLE = "plant_truth"
+
+
+def store_plant_truth(db_path: str | Path, truth: dict, dt_s: float) -> int:
+    """Copy the emulator's truth rows (``emulator.read_truth``) into the run database as ``plant_truth``
+    (k, t_mono_ns, w_true_rad_s, t_veh_true_nm) and its step in meta ``plant_dt_s``; the number of rows."""
+    cols = ("k", "t_mono_ns", "w_true_rad_s", "t_veh_true_nm")
+    n = len(truth["k"])
+    con = sqlite3.connect(str(db_path))
+    try:
+        con.execute(f"DROP TABLE IF EXISTS {PLANT_TABLE}")
+        con.execute(f"CREATE TABLE {PLANT_TABLE} (k INTEGER PRIMARY KEY, t_mono_ns INTEGER, w_true_rad_s REAL, "
+                    "t_veh_true_nm REAL)")
+        con.executemany(f"INSERT INTO {PLANT_TABLE} VALUES (?, ?, ?, ?)",
+                        zip(*(truth[c].astype(np.int64 if c in ("k", "t_mono_ns") else float).tolist() for c in cols)))
+        con.execute("INSERT OR REPLACE INTO meta(key, value) VALUES ('plant_dt_s', ?)", (repr(float(dt_s)),))
+        con.commit()
+    finally:
+        con.close()
+    return n
+
+
+def read_plant_truth(db_path: str | Path) -> tuple[dict, float] | None:
+    """(columns, plant dt) from a run database, or None when it has no plant clock (a sim, a real rig)."""
+    con = sqlite3.connect(f"file:{db_path}?mode=ro", uri=True)
+    try:
+        if not con.execute("SELECT 1 FROM sqlite_master WHERE type='table' AND name=?", (PLANT_TABLE,)).fetchone():
+            return None
+        rows = con.execute(f"SELECT k, t_mono_ns, w_true_rad_s, t_veh_true_nm FROM {PLANT_TABLE} ORDER BY k").fetchall()
+        dt = con.execute("SELECT value FROM meta WHERE key='plant_dt_s'").fetchone()
+    finally:
+        con.close()
+    if not rows or dt is None:
+        return None
+    a = np.array(rows, dtype=float)
+    return {"k": a[:, 0], "t_mono_ns": a[:, 1], "w_true_rad_s": a[:, 2], "t_veh_true_nm": a[:, 3]}, float(dt[0])
+
+
+def road_fidelity(cfg, truth: dict, dt_s: float, t_mono_from_ns: float | None = None,
+                  t_mono_to_ns: float | None = None, skip_s: float = 1.0) -> dict:
+    """Road fidelity over the plant steps between two CLOCK_MONOTONIC instants (the daemon's RUNNING window):
+    the road model integrated step by step on the plant's clock from the true shaft speed at the window's start.
+    ``skip_s`` of start-up are left out of the statistics, as in metrics.compute. Returns rms/max rpm, the plant
+    time and error arrays (``t_plant_s`` from the window's first step) and the plant steps missing in the truth."""
+    from .metrics import road_speed
+
+    k, tm = truth["k"], truth["t_mono_ns"]
+    sel = np.ones(len(k), dtype=bool)
+    if t_mono_from_ns is not None:
+        sel &= tm >= t_mono_from_ns
+    if t_mono_to_ns is not None:
+        sel &= tm <= t_mono_to_ns
+    kk = k[sel]
+    if len(kk) < 10:
+        return {"road_fidelity_rms_rpm": None, "road_fidelity_max_rpm": None, "plant_steps": int(len(kk))}
+    w, tv = truth["w_true_rad_s"][sel], truth["t_veh_true_nm"][sel]
+    # the plant's clock: step k is k*dt of its physics; a step missing from the truth (never, unless the file
+    # lost rows) is integrated over as one longer step so its time is not lost
+    steps = np.diff(kk, prepend=kk[0] - 1).astype(int)
+    missing = int((steps - 1).clip(min=0).sum())
+    if missing:
+        w_road = _road_speed_var(cfg, tv, float(w[0]), dt_s * steps)
+    else:
+        w_road = road_speed(cfg, tv, float(w[0]), dt_s)
+    t_plant = (kk - kk[0]) * dt_s
+    i0 = int(np.searchsorted(t_plant, skip_s))
+    e = (w - w_road) / RPM_RAD_S
+    es = e[i0:] if i0 < len(e) - 10 else e
+    return {"road_fidelity_rms_rpm": float(np.sqrt(np.mean(es ** 2))), "road_fidelity_max_rpm": float(np.max(np.abs(es))),
+            "road_fidelity_clock": "plant", "plant_steps": int(len(kk)), "plant_steps_missing": missing,
+            "t_plant_s": t_plant, "t_mono_ns": tm[sel], "e_road_rpm": e, "skip_s": skip_s}
+
+
+def _road_speed_var(cfg, t_veh: np.ndarray, w0: float, dts: np.ndarray) -> np.ndarray:
+    from .control.vehicle import RoadLoad
+
+    road = RoadLoad(cfg.vehicle)
+    j = cfg.vehicle.j_veh_kgm2
+    out = np.empty(len(t_veh))
+    w = w0
+    tv = t_veh.tolist()
+    for i, dt in enumerate(dts.tolist()):
+        if i:
+            w += dt / j * (tv[i - 1] - road.torque(w))
+        out[i] = w
+    return out
