@@ -92,3 +92,48 @@ def test_an_existing_run_database_is_refused(tmp_path, capsys):
     assert str(db) in err and "already exists" in err
     assert db.stat().st_size == size  # untouched
     assert main(["run", "--interface", "virtual", "--channel", "x", "--db", str(db)]) == 2
+
+
+def test_check_rt_steps_say_why_they_are_skipped(capsys):
+    rc, d = run_json(capsys, ["check", "--json"])
+    for name, step in d["rt"]["steps"].items():
+        if isinstance(step, dict) and step.get("status") == "skipped":
+            assert step.get("detail"), (name, step)  # "not requested: ..." rather than nothing
+
+
+@pytest.mark.skipif(__import__("os").path.exists("/sys/class/net/can0"), reason="this machine has a can0")
+def test_check_with_a_bus_that_is_not_there_fails(capsys):
+    rc, d = run_json(capsys, ["check", "--json", "--no-rt-probe", "--interface", "socketcan", "--channel", "can0"])
+    assert rc == 1
+    assert d["bus"]["opened"] is False and any("can0" in f and "cannot open" in f for f in d["failures"])
+
+
+def test_check_listens_to_the_bus_it_is_given(capsys, tmp_path):
+    """The emulator alone on the relay sends TorqueCell (1 ms) and DynoStatus (10 ms): both seen, E2E clean; a
+    silent relay is a failure naming the missing messages."""
+    import subprocess
+    import sys
+
+    from vvdyno_rt.bus.hub import CanHub
+
+    with CanHub("check-bus", log_path=tmp_path / "hub.log") as url:
+        rc, d = run_json(capsys, ["check", "--json", "--no-rt-probe", "--interface", "remote", "--channel", url,
+                                  "--listen", "0.5"])
+        assert rc == 1 and {f.split(" ")[0] for f in d["failures"]} == {"TorqueCell", "DynoStatus"}
+        assert d["bus"]["messages"]["TorqueCell"]["rate_status"] == "missing"
+        emu = subprocess.Popen([sys.executable, "-m", "vvdyno_rt", "emulate", "--interface", "remote", "--channel", url],
+                               stdout=subprocess.DEVNULL, stderr=open(tmp_path / "emu.log", "wb"))
+        try:
+            for _ in range(3):  # the emulator's start (imports) takes ~1 s: listen until it is there
+                rc, d = run_json(capsys, ["check", "--json", "--no-rt-probe", "--interface", "remote", "--channel", url,
+                                          "--listen", "2"])
+                if d["bus"]["messages"]["TorqueCell"]["frames"] > 100:
+                    break
+        finally:
+            emu.terminate()
+            emu.wait(10)
+    assert rc == 0, d["failures"]
+    m = d["bus"]["messages"]
+    assert m["TorqueCell"]["expected"] and m["TorqueCell"]["e2e_errors"] == 0 and m["TorqueCell"]["rate_hz"] > 0
+    assert m["DynoStatus"]["expected"] and m["DynoStatus"]["e2e_errors"] == 0 and m["DynoStatus"]["frames"] > 0
+    assert m["TorqueCell"]["expected_hz"] == 1000.0 and m["DynoStatus"]["expected_hz"] == 100.0

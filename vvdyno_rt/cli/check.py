@@ -1,6 +1,9 @@
 """Check a configuration before a run: config + DBC valid, the feedback design stable, the bus load from the
 DBC cycle times and the bitrate (warning above can.busload_warn_fraction), and what real-time privileges this
-machine would grant the daemon. Exit 0 when usable (warnings allowed), 2 when the config, DBC or design is bad."""
+machine would grant the daemon. With --interface (or a config whose can.interface names a real bus) it opens that
+bus, listens --listen seconds (receive-only) and reports each message the daemon expects: its rate against the
+DBC's cycle time and its E2E status. Exit 0 when usable (warnings allowed), 1 when the bus cannot be opened or an
+expected message is missing or fails its E2E checks, 2 when the config, DBC or design is bad."""
 
 from __future__ import annotations
 
@@ -11,7 +14,7 @@ from ..bus.codec import Codec
 from ..config import unsafe_settings
 from ..control.design import synthesize
 from ..rt import rtsetup
-from .common import add_config_options, load_controller, print_json
+from .common import add_config_options, load_controller, positive_float, print_json
 from .common_bus import add_bus_options, bus_overrides
 
 HELP = "validate config + DBC, bus load, feedback stability and the RT privileges this machine grants"
@@ -21,6 +24,8 @@ def add_arguments(p) -> None:
     add_config_options(p)
     add_bus_options(p)
     p.add_argument("--no-rt-probe", action="store_true", help="skip probing SCHED_FIFO / mlockall / cpu_dma_latency")
+    p.add_argument("--listen", type=positive_float, default=2.0, metavar="S",
+                   help="seconds to listen on the bus for the expected messages (default 2)")
     p.add_argument("--json", action="store_true")
 
 
@@ -59,7 +64,14 @@ def run(args) -> int:
         refused = [k for k, v in (pr.get("steps") or {}).items() if isinstance(v, dict) and v.get("status") == "refused"]
         if refused:
             warnings.append(f"RT privileges refused: {', '.join(refused)} (the loop still runs, with more jitter)")
+    failures: list[str] = []
+    if getattr(args, "interface", None) or cfg.can.interface != "virtual":
+        out["bus"] = listen_to_bus(cfg, codec, args.listen, warnings, failures)
+    else:
+        out["bus"] = {"checked": False, "why": "can.interface is 'virtual' (in-process): give --interface/--channel to "
+                                              "open the cell's bus"}
     out["warnings"] = warnings
+    out["failures"] = failures
     if args.json:
         print_json(out)
     else:
@@ -68,12 +80,80 @@ def run(args) -> int:
         print(f"feedback {des.structure}: discrete closed loop {'stable' if disc['stable'] else 'UNSTABLE'} "
               f"(max |z| {disc['max_pole_radius']:.6f}), PM {disc['phase_margin_deg']:.1f} deg")
         if "rt" in out:
+            if out["rt"].get("error"):
+                print(f"  rt probe failed: {out['rt']['error']}")
             for k, v in (out["rt"].get("steps") or {}).items():
                 if isinstance(v, dict):
                     print(f"  rt {k:16s} {v.get('status'):10s} {v.get('detail') or ''}")
+        b = out["bus"]
+        if not b["checked"]:
+            print(f"bus: not checked: {b['why']}")
+        elif b.get("opened"):
+            print(f"bus {b['bus']}: listened {b['listen_s']:g} s, {b['frames']} frames")
+            for name, m in b["messages"].items():
+                rate = f"{m['rate_hz']:.0f} Hz" if m["rate_hz"] is not None else "-"
+                exp = f"{m['expected_hz']:.0f} Hz" if m["expected_hz"] else "event"
+                e2e = "ok" if m["e2e_errors"] == 0 else ", ".join(f"{k} {n}" for k, n in m["e2e"].items() if n)
+                print(f"  {name:16s} {m['id']}  {'expected' if m['expected'] else 'seen':8s} {rate:>8s} (DBC {exp}) "
+                      f"{m['rate_status']:8s} E2E {e2e}")
         for w in warnings:
             print(f"WARNING: {w}")
+        for f in failures:
+            print(f"FAIL: {f}")
     if not disc["stable"]:
         print("vvdyno-rt check: the feedback design is unstable (see `vvdyno-rt design`)", file=sys.stderr)
         return 2
-    return 0
+    return 1 if failures else 0
+
+
+def listen_to_bus(cfg, codec: Codec, listen_s: float, warnings: list[str], failures: list[str]) -> dict:
+    """Open the configured bus receive-only, listen, and judge what the daemon needs: the torque-cell message(s)
+    and DynoStatus at their DBC rates with clean E2E; another controller's DynoCommand is a warning."""
+    import time
+
+    from ..bus.factory import BusOpenError, open_bus
+    from ..monitor import ListenOnlyBus, Monitor
+
+    label = f"{cfg.can.interface}:{cfg.can.channel}"
+    try:
+        bus = ListenOnlyBus(open_bus(cfg.can.model_copy(update={"kernel_filters": False})))
+    except BusOpenError as e:
+        failures.append(f"bus {label}: {e}")
+        return {"checked": True, "opened": False, "bus": label, "error": str(e)}
+    mon = Monitor(codec, window_s=listen_s)
+    t0 = time.monotonic()
+    try:
+        mon.t0 = t0
+        mon.first_t = t0  # rates over the whole listening time, also when the first frame comes late
+        while (left := t0 + listen_s - time.monotonic()) > 0:
+            try:
+                m = bus.recv(min(left, 0.1))
+            except Exception as e:  # noqa: BLE001 - the bus went down while we listened
+                failures.append(f"bus {label}: receive failed: {type(e).__name__}: {e}")
+                break
+            if m is not None:
+                mon.feed(m, time.monotonic())
+    finally:
+        bus.shutdown()
+    snap = mon.snapshot(time.monotonic(), history=False)
+    expected = {rx.name for rx in codec.checkers.values() if rx.kind == "cell"} | {"DynoStatus"}
+    msgs = {}
+    for name, m in snap["messages"].items():
+        m = dict(m, expected=name in expected)
+        if name in expected or m["frames"]:
+            msgs[name] = m
+        if name in expected:
+            if m["rate_status"] == "missing":
+                failures.append(f"{name} ({m['id']}): no frame in {listen_s:g} s on {label}")
+            elif m["e2e_errors"]:
+                failures.append(f"{name} ({m['id']}): {m['e2e_errors']} frames fail E2E "
+                                f"({', '.join(f'{k} {n}' for k, n in m['e2e'].items() if n)})")
+            elif m["rate_status"] in ("low", "high"):
+                warnings.append(f"{name} ({m['id']}): {m['rate_hz']:.0f} Hz, the DBC says {m['expected_hz']:.0f} Hz")
+    if msgs.get("DynoCommand", {}).get("frames"):
+        warnings.append("DynoCommand is on the bus: another controller is running (a daemon started now would "
+                        "fault SECOND_CONTROLLER)")
+    if snap["unknown_frames"]:
+        warnings.append(f"{snap['unknown_frames']} frames with IDs not in the DBC")
+    return {"checked": True, "opened": True, "bus": label, "listen_s": listen_s, "frames": snap["frames"],
+            "messages": msgs, "unknown_frames": snap["unknown_frames"], "error_frames": snap["error_frames"]}

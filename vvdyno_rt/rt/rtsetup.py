@@ -139,7 +139,7 @@ def _err(e: int) -> str:
 
 def _step_timerslack(libc, ns: int | None) -> StepResult:
     if ns is None:
-        return StepResult("timer_slack", SKIPPED)
+        return StepResult("timer_slack", SKIPPED, "not requested (timer_slack_ns not set)")
     if libc is None or not hasattr(libc, "prctl"):
         return StepResult("timer_slack", UNAVAILABLE, "libc prctl not available")
     prctl = libc.prctl
@@ -167,7 +167,7 @@ def _fifo_refusal_hint(e: int) -> str:
 
 def _step_fifo(priority: int | None) -> StepResult:
     if priority is None:
-        return StepResult("sched_fifo", SKIPPED)
+        return StepResult("sched_fifo", SKIPPED, "not requested (loop.rt_priority 0 / none)")
     if not hasattr(os, "sched_setscheduler"):
         return StepResult("sched_fifo", UNAVAILABLE, "os.sched_setscheduler not available")
     prio = int(priority)
@@ -190,7 +190,7 @@ def _step_fifo(priority: int | None) -> StepResult:
 
 def _step_affinity(cpus: Iterable[int] | None) -> StepResult:
     if cpus is None:
-        return StepResult("cpu_affinity", SKIPPED)
+        return StepResult("cpu_affinity", SKIPPED, "not requested (loop.cpu_affinity not set: any CPU)")
     if not hasattr(os, "sched_setaffinity"):
         return StepResult("cpu_affinity", UNAVAILABLE, "os.sched_setaffinity not available")
     want = sorted({int(c) for c in cpus})
@@ -204,7 +204,7 @@ def _step_affinity(cpus: Iterable[int] | None) -> StepResult:
 
 def _step_gc(freeze: bool) -> StepResult:
     if not freeze:
-        return StepResult("gc_freeze", SKIPPED)
+        return StepResult("gc_freeze", SKIPPED, "not requested")
     collected = gc.collect()
     gc.freeze()
     gc.disable()
@@ -214,7 +214,7 @@ def _step_gc(freeze: bool) -> StepResult:
 
 def _step_mlockall(libc, lock: bool) -> StepResult:
     if not lock:
-        return StepResult("mlockall", SKIPPED)
+        return StepResult("mlockall", SKIPPED, "not requested (loop.lock_memory false)")
     if libc is None or not hasattr(libc, "mlockall"):
         return StepResult("mlockall", UNAVAILABLE, "libc mlockall not available")
     libc.mlockall.argtypes = [ctypes.c_int]
@@ -229,7 +229,7 @@ def _step_mlockall(libc, lock: bool) -> StepResult:
 
 def _step_dma_latency(enable: bool, path: str = DMA_LATENCY_PATH) -> tuple[StepResult, int | None]:
     if not enable:
-        return StepResult("cpu_dma_latency", SKIPPED), None
+        return StepResult("cpu_dma_latency", SKIPPED, "not requested (loop.cpu_dma_latency false)"), None
     try:
         fd = os.open(path, os.O_RDWR | getattr(os, "O_CLOEXEC", 0))
     except OSError as ex:
@@ -253,7 +253,7 @@ def _step_dma_latency(enable: bool, path: str = DMA_LATENCY_PATH) -> tuple[StepR
 
 def _step_switchinterval(seconds: float | None) -> StepResult:
     if seconds is None:
-        return StepResult("switch_interval", SKIPPED)
+        return StepResult("switch_interval", SKIPPED, "not requested: the daemon runs one thread, Python's default switch interval is kept")
     try:
         sys.setswitchinterval(float(seconds))
     except (ValueError, TypeError) as ex:
@@ -263,7 +263,7 @@ def _step_switchinterval(seconds: float | None) -> StepResult:
 
 def _step_thread_stack(nbytes: int | None) -> StepResult:
     if nbytes is None:
-        return StepResult("thread_stack", SKIPPED)
+        return StepResult("thread_stack", SKIPPED, "not requested: the daemon's loop starts no threads, their stack size is moot")
     import threading
 
     try:
