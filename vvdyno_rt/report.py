@@ -48,6 +48,7 @@ class Run:
     dt: float
     notes: list[str] = field(default_factory=list)
     n_total: int = 0
+    missing_ticks: int | None = None  # ticks the daemon's schedule skipped between the first and last RUNNING one
 
     @property
     def emulated(self) -> bool:
@@ -85,6 +86,10 @@ def load_run(path: str | Path) -> Run:
     if n < MIN_SAMPLES:
         raise ReportError(f"{p}: the run has only {n} samples; a report needs at least {MIN_SAMPLES}")
     states = s["state"]
+    tk_all = s["tick"]
+    run_tk = tk_all[states == STATE_RUNNING]
+    missing = (int(run_tk[-1] - run_tk[0] + 1) - int(((tk_all >= run_tk[0]) & (tk_all <= run_tk[-1])).sum())
+               if len(run_tk) else None)
     if np.any(states != STATE_RUNNING):
         keep = states == STATE_RUNNING
         if keep.sum() < 20:
@@ -122,7 +127,7 @@ def load_run(path: str | Path) -> Run:
     if not (DT_RANGE_S[0] <= dt <= DT_RANGE_S[1]):
         raise ReportError(f"{p}: the loop period {dt:.6g} s is outside {DT_RANGE_S[0]:g}..{DT_RANGE_S[1]:g} s "
                           "(loop.rate_hz 10..20000)")
-    return Run(path=p, meta=meta, cfg=cfg, s=s, dt=dt, notes=notes, n_total=n)
+    return Run(path=p, meta=meta, cfg=cfg, s=s, dt=dt, notes=notes, n_total=n, missing_ticks=missing)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -156,6 +161,54 @@ def trace_check(run: Run, tol_mph: float = 2.0, tol_s: float = 1.0) -> dict:
             "max_beyond_mph": float(max((e["max_beyond_mph"] for e in exc), default=0.0)), "excursions": exc}
 
 
+def plant_road_fidelity(run: Run) -> dict | None:
+    """Road fidelity on the plant's own clock over the RUNNING window (vvdyno_rt/fidelity.py), when the run
+    database holds the emulator's steps (a demo); None otherwise. Cached on the run."""
+    if "_rf" in run.__dict__:
+        return run.__dict__["_rf"]
+    from .fidelity import read_plant_truth, road_fidelity
+
+    rf = None
+    try:
+        got = read_plant_truth(run.path)
+    except Exception:  # noqa: BLE001 - an older database without the table
+        got = None
+    t0 = run.meta.get("t0_monotonic_ns")
+    if got is not None and t0 is not None and len(run.s["t_s"]):
+        truth, dt = got
+        t0n = int(t0)
+        rf = road_fidelity(run.cfg, truth, dt, t0n + float(run.s["t_s"][0]) * 1e9, t0n + float(run.s["t_s"][-1]) * 1e9)
+        if rf.get("road_fidelity_rms_rpm") is None:
+            rf = None
+        else:
+            rf["t_run_s"] = (rf["t_mono_ns"] - t0n) * 1e-9  # the daemon's clock, for the time axis
+    run.__dict__["_rf"] = rf
+    return rf
+
+
+def cycle_name(run: Run) -> str:
+    """The cycle as driven: meta cycle (the demo and sim write it), else the plant config's driver."""
+    c = run.meta.get("cycle")
+    if c:
+        return str(c)
+    py = run.meta.get("plant_yaml")
+    if py:
+        try:
+            d = (yaml.safe_load(py) or {}).get("driver") or {}
+            if d.get("cycle"):
+                return f"{str(d['cycle']).upper()} × {d.get('speed_scale', 1):g}"
+        except Exception:  # noqa: BLE001
+            pass
+    return "not recorded"
+
+
+def first_fault(run: Run) -> tuple[str, int, float] | None:
+    for t, _lv, name, d in _events(run.path):
+        if name == "fault":
+            return str(d.get("fault")), int(d.get("code", 0)), float(t)
+    return None
+
+
 def compute_metrics(run: Run) -> dict:
     m = M.compute(run.cfg, run.s, run.dt)
     m.update(M.timing(run.s) if run.realtime else {})
@@ -164,11 +217,23 @@ def compute_metrics(run: Run) -> dict:
         per = per[np.isfinite(per)]
         nominal = run.dt * 1e6
         m["period_overrun_fraction"] = float(np.mean(per > 1.5 * nominal)) if len(per) else None
-        tk = run.s["tick"]
-        m["missing_ticks"] = int(tk[-1] - tk[0] + 1 - len(tk)) if len(tk) else None
+        m["missing_ticks"] = run.missing_ticks  # skipped by the schedule inside the RUNNING window (no row at all)
+    rf = plant_road_fidelity(run)
+    if rf is not None:
+        m["road_fidelity_rms_rpm"], m["road_fidelity_max_rpm"] = rf["road_fidelity_rms_rpm"], rf["road_fidelity_max_rpm"]
+        m["road_fidelity_clock"] = "plant"
+        m["plant_steps_in_window"] = rf["plant_steps"]
+        m["plant_steps_missing"] = rf["plant_steps_missing"]
+    elif m.get("road_fidelity_rms_rpm") is not None:
+        m["road_fidelity_clock"] = ("daemon ticks (no plant clock stored; each row counted as one period, "
+                                    f"{m.get('missing_ticks') or 0} missing ticks)") if run.realtime else "plant (offline: one tick = one plant step)"
     m["trace"] = trace_check(run)
     m["mode"] = run.meta.get("mode")
-    m["cycle"] = run.meta.get("cycle")
+    m["cycle"] = cycle_name(run)
+    m["outcome"] = run.meta.get("outcome")
+    f = first_fault(run)
+    if f is not None:
+        m["fault"], m["fault_code"], m["fault_t_s"] = f
     m["samples_total"] = run.n_total
     m["samples_running"] = int(len(run.s["t_s"]))
     m["duration_s"] = float(run.s["t_s"][-1] - run.s["t_s"][0]) if len(run.s["t_s"]) else 0.0
@@ -231,7 +296,41 @@ def _num(m: dict, key: str) -> float:
     return math.nan if v is None else v
 
 
-def _save(fig, path: Path) -> None:
+_MARKS: list[tuple[float, str, str]] = []  # (t on the figures' time axis, kind, label) of the run being drawn
+
+
+def _event_marks(run: Run, t_zero: float) -> list[tuple[float, str, str]]:
+    """Fault and state-change events on the figures' time axis (seconds from the first RUNNING sample)."""
+    out = []
+    for t, _lv, name, d in _events(run.path):
+        if name == "fault":
+            out.append((t - t_zero, "fault", f"FAULT {d.get('fault')}"))
+        elif name == "state":
+            out.append((t - t_zero, "state", f"{d.get('from')}→{d.get('to')}"))
+    return out
+
+
+def _mark(ax, t_lo: float, t_hi: float) -> None:
+    """Vertical lines at the faults (red, labelled) and state changes (grey dotted) inside [t_lo, t_hi]."""
+    labelled = False
+    for t, kind, label in _MARKS:
+        if not (t_lo <= t <= t_hi):
+            continue
+        if kind == "fault":
+            ax.axvline(t, color="red", lw=1.4, ls="-", alpha=0.9, zorder=5)
+            ax.annotate(label, (t, 1.0), xycoords=("data", "axes fraction"), xytext=(3, -12),
+                        textcoords="offset points", color="red", fontsize=8)
+        else:
+            ax.axvline(t, color="0.35", lw=0.8, ls=":", alpha=0.8, zorder=4,
+                       label=None if labelled else "state change (event)")
+            labelled = True
+
+
+def _save(fig, path: Path, time_axes: bool = True) -> None:
+    if time_axes and _MARKS:
+        for ax in fig.axes:
+            lo, hi = ax.get_xlim()
+            _mark(ax, lo, hi)
     fig.tight_layout()
     fig.savefig(path)
     import matplotlib.pyplot as plt
@@ -249,6 +348,7 @@ def figures(run: Run, out: Path, m: dict) -> list[dict]:
     ratio = cfg.vehicle.ratio_m_per_rad
     figs: list[dict] = []
     title_run = f"{run.path.name} ({run.meta.get('mode', '?')}, {cfg.vehicle.name})"
+    _MARKS[:] = _event_marks(run, float(s["t_s"][0]))
 
     # fig. 8: speeds
     fig, ax = plt.subplots(figsize=(11, 5))
@@ -376,7 +476,7 @@ def figures(run: Run, out: Path, m: dict) -> list[dict]:
         b.set(xlabel="compute time per tick [µs]", ylabel="ticks (log)",
               title=f"Compute: p50 {np.percentile(cmp_, 50):.0f}, p99 {np.percentile(cmp_, 99):.0f} µs")
         b.legend()
-        _save(fig, out / "timing.png")
+        _save(fig, out / "timing.png", time_axes=False)  # histograms: no time axis
         figs.append({"file": "timing.png", "title": "Loop timing",
                      "caption": "Histograms (log counts) of the measured loop period and of the compute time per "
                                 "tick; the dashed line is the nominal period."})
@@ -385,19 +485,33 @@ def figures(run: Run, out: Path, m: dict) -> list[dict]:
                      "caption": "skipped: an offline (sim) run has no wall-clock timing (compute_us is NULL)."})
 
     # road fidelity
+    rf = plant_road_fidelity(run)
     if run.emulated:
         w_true = s["w_true_rad_s"]
-        w_road = road_speed_t(cfg, s["t_s"], s["t_veh_true_nm"], float(w_true[0]))
+        if rf is not None:  # the plant's own steps (a demo): the same numbers as metrics.json and the demo's table
+            tp = rf["t_run_s"] - s["t_s"][0]
+            e_road = rf["e_road_rpm"] / rpm
+            w_true_p = np.interp(rf["t_run_s"], s["t_s"], w_true)  # for the upper panel only
+            w_true, w_road, t_rf = w_true_p, w_true_p - e_road, tp
+            clock = (f"on the plant's clock: {rf['plant_steps']} plant steps; the daemon missed "
+                     f"{m.get('missing_ticks') or 0} ticks")
+        else:
+            # the metric's own definition: one row = one period (exact offline; see road_fidelity_clock)
+            w_road = M.road_speed(cfg, s["t_veh_true_nm"], float(w_true[0]), run.dt)
+            t_rf = t
+            clock = "one sample = one period" + (f"; {m.get('missing_ticks') or 0} missing ticks" if run.realtime else "")
         fig, (a, b) = plt.subplots(2, 1, figsize=(11, 6.5), sharex=True, gridspec_kw={"height_ratios": [2, 1]})
-        tt, r1, r2 = _dec(t, w_true * rpm, w_road * rpm)
+        tt, r1, r2 = _dec(t_rf, w_true * rpm, w_road * rpm)
         a.plot(tt, r2, color="C3", lw=2.2, alpha=0.8, label="on the road: same true T_veh, J_veh and road load")
         a.plot(tt, r1, color="C0", lw=1.0, ls=(0, (4, 2)), label="on the dyno: true shaft speed")
         a.set(ylabel="speed [rpm]", title="Road fidelity: dyno vs road for the same vehicle torque")
         a.legend(loc="best")
-        tt, d = _dec(t, (w_true - w_road) * rpm)
+        tt, d = _dec(t_rf, (w_true - w_road) * rpm)
         b.plot(tt, d, color="C0", lw=0.8)
+        b.axvspan(t_rf[0], t_rf[0] + 1.0, color="0.85", lw=0, label="start-up, left out of RMS / max (1 s)")
         b.set(xlabel="time [s]", ylabel="dyno - road [rpm]",
-              title=f"Difference (RMS {_num(m, 'road_fidelity_rms_rpm'):.2f} rpm, max {_num(m, 'road_fidelity_max_rpm'):.1f} rpm)")
+              title=f"Difference (RMS {_num(m, 'road_fidelity_rms_rpm'):.2f} rpm, max {_num(m, 'road_fidelity_max_rpm'):.2f} rpm; {clock})")
+        b.legend(loc="best", fontsize=8)
         _save(fig, out / "road_fidelity.png")
         figs.append({"file": "road_fidelity.png", "title": "Road fidelity",
                      "caption": "The emulator's true shaft speed against the speed the same true vehicle-torque history "
@@ -446,7 +560,8 @@ def _markdown(run: Run, m: dict, figs: list[dict]) -> str:
         ("speed tracking w - w_v, RMS / max", f"{_fmt(m.get('speed_track_rms_rpm'), 'rpm')} / {_fmt(m.get('speed_track_max_rpm'), 'rpm')}", ""),
         ("torque error T_dyno - T_des (eq. 5), std / max", f"{_fmt(m.get('torque_err_std_nm'), 'N m')} / {_fmt(m.get('torque_err_max_nm'), 'N m')}", "paper: 2 N m std"),
         ("torque error vs the emulator's true T_dyno, std", _fmt(m.get("torque_err_true_std_nm"), "N m"), ""),
-        ("road fidelity (dyno vs road speed), RMS", _fmt(m.get("road_fidelity_rms_rpm"), "rpm"), ""),
+        ("road fidelity (dyno vs road speed), RMS / max", f"{_fmt(m.get('road_fidelity_rms_rpm'), 'rpm')} / {_fmt(m.get('road_fidelity_max_rpm'), 'rpm')}",
+         f"clock: {m.get('road_fidelity_clock') or 'n/a'}"),
         ("driver error vs the cycle, std", _fmt(m.get("driver_err_std_rpm"), "rpm"), "paper: 17 rpm std"),
         ("drive-trace excursions (±2 mph within ±1 s)",
          ((f"{tr.get('count')} ({_fmt(tr.get('time_outside_s'), 's')} outside, worst {_fmt(tr.get('max_beyond_mph'), 'mph')} beyond)"
@@ -461,7 +576,15 @@ def _markdown(run: Run, m: dict, figs: list[dict]) -> str:
             ("missing ticks", _fmt(m.get("missing_ticks")), ""),
         ]
     L = [f"# Run report: {run.path.name}", ""]
-    L.append(f"mode **{meta.get('mode', '?')}**, cycle {meta.get('cycle', 'n/a')}, vehicle **{cfg.vehicle.name}** "
+    f = first_fault(run)
+    if f is not None:
+        L.append(f"**Outcome: FAULT {f[0]} (code {f[1]}) at t = {f[2]:.3f} s** — the run's controlled part ended there; "
+                 f"the metrics and figures cover the RUNNING samples before it (the red line on each time plot). "
+                 f"Recorded outcome: {meta.get('outcome', '?')}.")
+    else:
+        L.append(f"**Outcome: {meta.get('outcome', 'not recorded')}**, no fault.")
+    L.append("")
+    L.append(f"mode **{meta.get('mode', '?')}**, cycle **{m.get('cycle') or 'not recorded'}**, vehicle **{cfg.vehicle.name}** "
              f"(J_veh {cfg.vehicle.j_veh_kgm2:.2f} kg m², J_shaft/J_veh {100 * cfg.rig.j_shaft_kgm2 / cfg.vehicle.j_veh_kgm2:.1f} %), "
              f"feedback {cfg.controller.feedback.structure}, {1 / run.dt:.0f} Hz; "
              f"{m['samples_running']} RUNNING samples of {m['samples_total']} ({m['duration_s']:.1f} s); "

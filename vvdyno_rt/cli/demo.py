@@ -131,6 +131,12 @@ def run(args) -> int:
 
         truth_rows = read_truth(truth)
         store_plant_truth(db, truth_rows, float(cfg.loop.dt_s))  # the emulator steps at the loop's period
+        from ..rundb import RunDB
+
+        drv = pc.driver
+        cycle_label = f"{Path(args.cycle or drv.cycle).stem.upper()} × {drv.speed_scale:g} (min {drv.min_speed_mps:g} m/s)"
+        with RunDB(db, new=False) as rdb:  # the cycle as driven, for `report` (the daemon does not know it)
+            rdb.set_meta("cycle", cycle_label)
         rc = 0 if summary.get("fault", "NONE") == "NONE" else 3
     finally:
         for p in (daemon, emu):
@@ -174,6 +180,7 @@ def run(args) -> int:
         "window_start_s": win[0],
         "window_end_s": win[1],
         "db": str(db),
+        "cycle": cycle_label,
         "bus": f"{iface}:{chan}",
         "mode": args.mode,
         "period_jitter_p50_us": summary.get("period_jitter_p50_us"),
