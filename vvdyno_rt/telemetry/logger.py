@@ -478,8 +478,10 @@ def _main(argv: list[str] | None = None) -> int:
     import structlog
 
     slog = structlog.wrap_logger(structlog.PrintLogger(sys.stderr), processors=[
-        structlog.processors.add_log_level, structlog.processors.TimeStamper(fmt="iso"),
-        structlog.processors.KeyValueRenderer(key_order=["event"]),
+        structlog.processors.add_log_level, structlog.processors.TimeStamper(fmt="iso", utc=True),
+        # the daemon's format (vvdyno_rt/logs.py): one JSON object a line, so the journal of the unit is one format
+        structlog.processors.format_exc_info,
+        structlog.processors.JSONRenderer(sort_keys=True, default=str),
     ]).bind(proc="logger", pid=os.getpid())  # fmt: skip
 
     if a.config_stdin:
