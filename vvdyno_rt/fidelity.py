@@ -64,7 +64,7 @@ def road_fidelity(cfg, truth: dict, dt_s: float, t_mono_from_ns: float | None = 
     the road model integrated step by step on the plant's clock from the true shaft speed at the window's start.
     ``skip_s`` of start-up are left out of the statistics, as in metrics.compute. Returns rms/max rpm, the plant
     time and error arrays (``t_plant_s`` from the window's first step) and the plant steps missing in the truth."""
-    from .metrics import road_speed
+    from .control.vehicle import RoadLoad, road_speed
 
     k, tm = truth["k"], truth["t_mono_ns"]
     sel = np.ones(len(k), dtype=bool)
@@ -80,29 +80,11 @@ def road_fidelity(cfg, truth: dict, dt_s: float, t_mono_from_ns: float | None = 
     # lost rows) is integrated over as one longer step so its time is not lost
     steps = np.diff(kk, prepend=kk[0] - 1).astype(int)
     missing = int((steps - 1).clip(min=0).sum())
-    if missing:
-        w_road = _road_speed_var(cfg, tv, float(w[0]), dt_s * steps)
-    else:
-        w_road = road_speed(cfg, tv, float(w[0]), dt_s)
     t_plant = (kk - kk[0]) * dt_s
+    w_road = road_speed(RoadLoad.from_config(cfg.vehicle), cfg.vehicle.j_veh_kgm2, tv, float(w[0]), t=t_plant)
     i0 = int(np.searchsorted(t_plant, skip_s))
     e = (w - w_road) / RPM_RAD_S
     es = e[i0:] if i0 < len(e) - 10 else e
     return {"road_fidelity_rms_rpm": float(np.sqrt(np.mean(es ** 2))), "road_fidelity_max_rpm": float(np.max(np.abs(es))),
             "road_fidelity_clock": "plant", "plant_steps": int(len(kk)), "plant_steps_missing": missing,
             "t_plant_s": t_plant, "t_mono_ns": tm[sel], "e_road_rpm": e, "skip_s": skip_s}
-
-
-def _road_speed_var(cfg, t_veh: np.ndarray, w0: float, dts: np.ndarray) -> np.ndarray:
-    from .control.vehicle import RoadLoad
-
-    road = RoadLoad(cfg.vehicle)
-    j = cfg.vehicle.j_veh_kgm2
-    out = np.empty(len(t_veh))
-    w = w0
-    tv = t_veh.tolist()
-    for i, dt in enumerate(dts.tolist()):
-        if i:
-            w += dt / j * (tv[i - 1] - road.torque(w))
-        out[i] = w
-    return out

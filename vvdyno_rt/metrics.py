@@ -17,6 +17,8 @@ import numpy as np
 
 from .config import Config
 from .control.vehicle import RoadLoad
+from .control.vehicle import road_speed as _road_speed
+from .flags import SATURATED
 from .units import MPH_MPS, RPM_RAD_S
 
 
@@ -30,9 +32,7 @@ def _lowpass(x: np.ndarray, fc: float, fs: float) -> np.ndarray:
 
 
 def _drag_vec(road: RoadLoad, w: np.ndarray) -> np.ndarray:
-    r = road.ratio
-    v = w * r
-    return r * (road.a * np.tanh(v / road.v_eps) + road.b * v + road.c * v * np.abs(v) + road.f_grade)
+    return road.torque_array(w)
 
 
 def torque_desired(cfg: Config, w: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
@@ -46,16 +46,8 @@ def torque_desired(cfg: Config, w: np.ndarray, dt: float) -> tuple[np.ndarray, n
 
 
 def road_speed(cfg: Config, t_veh: np.ndarray, w0: float, dt: float) -> np.ndarray:
-    """Integrate J_veh dw/dt = T_veh - T_drag(w) (the same vehicle on the road) for a torque history."""
-    road = RoadLoad.from_config(cfg.vehicle)
-    k = dt / cfg.vehicle.j_veh_kgm2
-    out = np.empty(len(t_veh))
-    w = w0
-    tq = road.torque
-    for i, tv in enumerate(t_veh.tolist()):
-        out[i] = w
-        w += k * (tv - tq(w))
-    return out
+    """The same vehicle on the road under the torque history (control/vehicle.py road_speed, uniform step dt)."""
+    return _road_speed(RoadLoad.from_config(cfg.vehicle), cfg.vehicle.j_veh_kgm2, t_veh, w0, dt=dt)
 
 
 def excursions(t: np.ndarray, v: np.ndarray, t_cyc: np.ndarray, v_cyc: np.ndarray, tol_mph: float = 2.0, tol_s: float = 1.0) -> list[dict]:
@@ -135,7 +127,7 @@ def compute(cfg: Config, s: dict[str, np.ndarray], dt: float, skip_s: float = 1.
     else:
         out["driver_err_std_rpm"] = None
     flags = s["flags"].astype(np.int64)
-    out["u_saturated_fraction"] = float(np.mean((flags & 3) != 0))
+    out["u_saturated_fraction"] = float(np.mean((flags & SATURATED) != 0))
     u_ff, u_fb = s["u_ff"][i0:], s["u_fb"][i0:]
     out["u_ff_rms"] = float(np.sqrt(np.mean(u_ff**2)))
     out["u_fb_rms"] = float(np.sqrt(np.mean(u_fb**2)))

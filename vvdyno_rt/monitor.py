@@ -284,7 +284,7 @@ class RunDbTail:
     def poll(self) -> None:
         import sqlite3
 
-        from .rt.loop import FLAG_OVERRUN
+        from .flags import FLAG_OVERRUN
 
         if not self.path.exists():
             self.error = "not created yet"

@@ -24,10 +24,11 @@ import yaml
 from . import metrics as M
 from .config import Config
 from .control.vehicle import RoadLoad
+from .flags import State
 from .rundb import read_events, read_meta, read_samples
 from .units import MPH_MPS, PSI_PA, RPM_RAD_S
 
-STATE_RUNNING = 2
+STATE_RUNNING = int(State.RUNNING)
 TRUTH = ("w_true_rad_s", "t_veh_true_nm", "t_dyno_true_nm")
 MIN_SAMPLES = 20
 DT_RANGE_S = (1.0 / 20_000, 1.0 / 10)  # loop.rate_hz 10..20000
@@ -133,20 +134,6 @@ def load_run(path: str | Path) -> Run:
 # --------------------------------------------------------------------------------------------------
 # Numbers
 # --------------------------------------------------------------------------------------------------
-def road_speed_t(cfg: Config, t: np.ndarray, t_veh: np.ndarray, w0: float) -> np.ndarray:
-    """J_veh dw/dt = T_veh - T_drag(w) on the run's own time base (real-time runs have uneven steps)."""
-    road = RoadLoad.from_config(cfg.vehicle)
-    inv_j = 1.0 / cfg.vehicle.j_veh_kgm2
-    out = np.empty(len(t))
-    w = w0
-    tq = road.torque
-    dts = np.diff(t, append=t[-1]).tolist()
-    for i, (tv, h) in enumerate(zip(t_veh.tolist(), dts)):
-        out[i] = w
-        w += h * inv_j * (tv - tq(w))
-    return out
-
-
 def trace_check(run: Run, tol_mph: float = 2.0, tol_s: float = 1.0) -> dict:
     """Drive-trace excursions of the (measured) vehicle speed beyond +-tol_mph within +-tol_s of the cycle."""
     if not run.has_cycle:

@@ -38,6 +38,7 @@ from .config import Config, PlantConfig, dump_yaml
 from .control.from_config import actuator as actuator_params
 from .control.vehicle import RoadLoad
 from .cycles import Cycle
+from .flags import SATURATED
 from .rundb import SAMPLE_COLUMNS, RunDB
 from .units import MPH_MPS, RPM_RAD_S
 
@@ -450,7 +451,7 @@ def _inertia_measure(cfg: Config, s: dict[str, np.ndarray], v_from: float, v_to:
     a_meas = (v_to - v_from) / (t2 - t1)
     sel = slice(i1, i2)
     # the force recorded at row k acted over the step before it; a_target at the sample instants
-    f_road = road.a * np.tanh(v[sel] / road.v_eps) + road.b * v[sel] + road.c * v[sel] * np.abs(v[sel]) + road.f_grade
+    f_road = road.force_array(v[sel])
     a_t = (s["t_veh_true_nm"][sel] / r - f_road) / veh.effective_mass_kg
     a_target = float(np.mean(a_t))
     flags = s["flags"][sel].astype(np.int64)
@@ -458,7 +459,7 @@ def _inertia_measure(cfg: Config, s: dict[str, np.ndarray], v_from: float, v_to:
         "a_meas_mps2": a_meas, "a_target_mps2": a_target,
         "a_meas_mph_s": a_meas / MPH_MPS, "a_target_mph_s": a_target / MPH_MPS,
         "error_pct": 100.0 * (a_meas - a_target) / a_target, "window_s": t2 - t1,
-        "u_max_abs": float(np.max(np.abs(s["u"][sel]))), "u_saturated_fraction": float(np.mean((flags & 3) != 0)),
+        "u_max_abs": float(np.max(np.abs(s["u"][sel]))), "u_saturated_fraction": float(np.mean((flags & SATURATED) != 0)),
         "speed_track_rms_rpm": float(np.sqrt(np.mean((s["w_rad_s"][sel] - s["w_v_rad_s"][sel]) ** 2)) / RPM_RAD_S),
     }
 
@@ -557,7 +558,7 @@ def band_mean_force(road: RoadLoad, v_hi: float, v_lo: float, n: int = 2001) -> 
     """The force an ideal coastdown through [v_lo, v_hi] measures, M dv/dt = M (v_hi - v_lo)/T: the harmonic
     mean of F over v, (v_hi - v_lo) / integral dv / F(v)."""
     v = np.linspace(v_lo, v_hi, n)
-    f = road.a * np.tanh(v / road.v_eps) + road.b * v + road.c * v * np.abs(v) + road.f_grade
+    f = road.force_array(v)
     return float((v_hi - v_lo) / np.trapezoid(1.0 / f, v))
 
 
@@ -675,7 +676,7 @@ def _settling(cfg: Config, s: dict[str, np.ndarray], road: RoadLoad, t_nom: floa
         "overshoot_pct": float(100.0 * np.max((td[idx] - final) * np.sign(step)) / abs(step)) if step else math.nan,
         "steady_state_error_nm": ss_err, "steady_state_error_pct_of_step": 100.0 * ss_err / abs(step) if step else math.nan,
         "speed_err_max_rpm": float(np.max(np.abs(w[idx] - s["w_v_rad_s"][idx])) / RPM_RAD_S),
-        "u_saturated_s": float(np.sum((s["flags"][idx].astype(np.int64) & 3) != 0) * cfg.loop.dt_s),
+        "u_saturated_s": float(np.sum((s["flags"][idx].astype(np.int64) & SATURATED) != 0) * cfg.loop.dt_s),
     }
 
 

@@ -21,6 +21,7 @@ from ..dbfiles import settle
 from ..fidelity import road_fidelity, store_plant_truth
 from ..emulator import merge_truth
 from ..procs import spawn, stop
+from ..flags import State
 from ..rundb import read_events, read_meta, read_samples
 from ..sim import default_db_path
 from .common import add_config_options, load_both, print_json, print_table, new_db_ok
@@ -151,7 +152,7 @@ def run(args) -> int:
     # metrics over the RUNNING part, same keys as sim --json
     run_cfg = load_config(args.config, extra_sets + [s for s in args.sets if not s.startswith("plant.")])
     s = read_samples(db)
-    running = s["state"] == 2
+    running = s["state"] == int(State.RUNNING)
     dt = run_cfg.loop.dt_s
     sr = {k: v[running] for k, v in s.items()}
     truth_ok = {k: sr[k] for k in ("w_true_rad_s", "t_veh_true_nm", "t_dyno_true_nm", "v_cycle_mps")}
