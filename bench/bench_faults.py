@@ -60,7 +60,7 @@ def _first_safe_after(probe: Probe, t0: float, timeout: float) -> float | None:
 
 
 def _drive_zero_after(truth: Path, t0_mono: float) -> float | None:
-    from vvdyno_rt.emulator import read_truth
+    from vvdyno_rt.rundb import read_truth
 
     try:
         tr = read_truth(truth)

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from twoproc import HUB_STALE_MS, IN_GUEST, Probe, Rig, control_key_file, diagnose, finish, kill_spawned, vvdyno
-from vvdyno_rt.emulator import read_truth
+from vvdyno_rt.rundb import read_truth
 from vvdyno_rt.rundb import read_events, read_meta, read_samples
 from vvdyno_rt.supervisor import State
 
@@ -110,7 +110,7 @@ def test_closed_loop_and_sigterm_last_command_safe(rig, tmp_path):
     # tracking metrics against the offline sim of the same cycle (truth merged by the monotonic clock)
     from vvdyno_rt import metrics as M
     from vvdyno_rt.config import PlantConfig, load_config
-    from vvdyno_rt.emulator import merge_truth
+    from vvdyno_rt.rundb import merge_truth
     from vvdyno_rt.sim import run as sim_run
     from vvdyno_rt.cycles import load_cycle
 

@@ -22,7 +22,6 @@ batches: a large one stalls the loop) and at the end to a small SQLite file for 
 
 from __future__ import annotations
 
-import sqlite3
 import time
 from pathlib import Path
 
@@ -33,12 +32,12 @@ from .config import Config, PlantConfig
 from .cycles import Cycle, load_cycle
 from .plant.emulator import Plant
 from .rt.clock import PeriodicSchedule
+from .rundb import TruthWriter, merge_truth, read_truth  # noqa: F401 - merge/read re-exported for tools
 
 DS_FAULT_COMMAND_CONFLICT = 1 << 6  # DynoStatus DS_FaultBits bit6: latched off on a second DynoCommand sender
 LATCH_CONFLICTS = 3  # counter conflicts (second sender) ...
 LATCH_WINDOW_NS = 250_000_000  # ... within 0.25 s latch the drive; one or two are a controller's restart
 
-TRUTH_COLUMNS = ("k", "t_mono_ns", "t_s", "w_true_rad_s", "t_veh_true_nm", "t_dyno_true_nm", "v_cycle_mps", "u_applied", "dp_pa")
 
 
 class Emulator:
@@ -78,7 +77,7 @@ class Emulator:
         self.truth_path = Path(truth_path) if truth_path else None
         self.flush_every = max(1, int(flush_every_s / self.dt))
         self._truth: list[tuple] = []
-        self._con: sqlite3.Connection | None = None
+        self._writer = TruthWriter(self.truth_path) if self.truth_path else None  # rundb owns the truth file
         self.stop_requested = False
         self.mute_cell = False  # fault injection (SIGUSR1 toggles): the torque cell goes silent
         self.cell_mutes = 0
@@ -150,26 +149,14 @@ class Emulator:
             self.flush()
 
     def flush(self) -> None:
-        if not self.truth_path or not self._truth:
-            self._truth.clear()
-            return
-        if self._con is None:
-            self.truth_path.parent.mkdir(parents=True, exist_ok=True)
-            self._con = sqlite3.connect(str(self.truth_path))
-            self._con.execute("PRAGMA journal_mode=WAL")
-            # a test/bench artifact, written from the loop: no fsync per commit (a 10 s batch used to stall
-            # the plant's loop ~20 ms; 100 rows every 0.1 s cost ~0.1 ms)
-            self._con.execute("PRAGMA synchronous=OFF")
-            self._con.execute(f"CREATE TABLE IF NOT EXISTS truth ({', '.join(TRUTH_COLUMNS)})")
-        self._con.executemany(f"INSERT INTO truth VALUES ({', '.join('?' * len(TRUTH_COLUMNS))})", self._truth)
-        self._con.commit()
+        if self._writer is not None and self._truth:
+            self._writer.append(self._truth)
         self._truth.clear()
 
     def close(self) -> None:
         self.flush()
-        if self._con is not None:
-            self._con.close()
-            self._con = None
+        if self._writer is not None:
+            self._writer.close()
 
     def _newest_command(self, now_ns: int, last_cmd_ns: int) -> tuple[float, int]:
         seq0 = self.rx.dyno_command_seq
@@ -262,45 +249,6 @@ class Emulator:
             "latched_steps": self.latched_steps,
             "latched": self.latched,
         }
-
-
-def read_truth(path: str | Path) -> dict:
-    import numpy as np
-
-    con = sqlite3.connect(f"file:{path}?mode=ro", uri=True)
-    try:
-        rows = con.execute(f"SELECT {', '.join(TRUTH_COLUMNS)} FROM truth ORDER BY k").fetchall()
-    finally:
-        con.close()
-    arr = np.array(rows, dtype=float) if rows else np.zeros((0, len(TRUTH_COLUMNS)))
-    return {c: arr[:, i] for i, c in enumerate(TRUTH_COLUMNS)}
-
-
-def merge_truth(db_path: str | Path, truth_path: str | Path, t0_monotonic_ns: int) -> int:
-    """Fill the truth columns of a daemon's run database from the emulator's truth, matched on the
-    shared CLOCK_MONOTONIC (both processes on one machine). Returns the number of rows updated."""
-    import numpy as np
-
-    tr = read_truth(truth_path)
-    if len(tr["k"]) < 2:
-        return 0
-    con = sqlite3.connect(str(db_path))
-    try:
-        rows = con.execute("SELECT rowid, t_s FROM samples").fetchall()
-        if not rows:
-            return 0
-        rowid = [r[0] for r in rows]
-        t_mono = np.array([r[1] for r in rows]) + t0_monotonic_ns * 1e-9
-        tt = tr["t_mono_ns"] * 1e-9
-        cols = ("w_true_rad_s", "t_veh_true_nm", "t_dyno_true_nm", "v_cycle_mps")
-        vals = [np.interp(t_mono, tt, tr[c]) for c in cols]
-        inside = (t_mono >= tt[0]) & (t_mono <= tt[-1])
-        upd = [tuple(float(v[i]) if inside[i] else None for v in vals) + (rowid[i],) for i in range(len(rowid))]
-        con.executemany(f"UPDATE samples SET {', '.join(c + ' = ?' for c in cols)} WHERE rowid = ?", upd)
-        con.commit()
-        return int(inside.sum())
-    finally:
-        con.close()
 
 
 def default_cycle(plant_cfg: PlantConfig, name: str | None = None) -> Cycle:

@@ -7,56 +7,15 @@ skipped (an overrun) is a missing row, and integrating the road model over the d
 drops that much time each gap (what `metrics.compute` does, exact only for an offline sim, where every tick is a
 plant step); integrating over the daemon's wall-clock time instead mixes the plant's late steps with real time.
 
-The demo copies the emulator's truth into the run database (table ``plant_truth``) so that `report` computes the
-same number from the same rows; :func:`road_fidelity` is used by both.
+The demo copies the emulator's truth into the run database (table ``plant_truth``, rundb.store_plant_truth) so
+that `report` computes the same number from the same rows; :func:`road_fidelity` is used by both.
 """
 
 from __future__ import annotations
 
-import sqlite3
-from pathlib import Path
-
 import numpy as np
 
 from .units import RPM_RAD_S
-
-PLANT_TABLE = "plant_truth"
-
-
-def store_plant_truth(db_path: str | Path, truth: dict, dt_s: float) -> int:
-    """Copy the emulator's truth rows (``emulator.read_truth``) into the run database as ``plant_truth``
-    (k, t_mono_ns, w_true_rad_s, t_veh_true_nm) and its step in meta ``plant_dt_s``; the number of rows."""
-    cols = ("k", "t_mono_ns", "w_true_rad_s", "t_veh_true_nm")
-    n = len(truth["k"])
-    con = sqlite3.connect(str(db_path))
-    try:
-        con.execute(f"DROP TABLE IF EXISTS {PLANT_TABLE}")
-        con.execute(f"CREATE TABLE {PLANT_TABLE} (k INTEGER PRIMARY KEY, t_mono_ns INTEGER, w_true_rad_s REAL, "
-                    "t_veh_true_nm REAL)")
-        con.executemany(f"INSERT INTO {PLANT_TABLE} VALUES (?, ?, ?, ?)",
-                        zip(*(truth[c].astype(np.int64 if c in ("k", "t_mono_ns") else float).tolist() for c in cols)))
-        con.execute("INSERT OR REPLACE INTO meta(key, value) VALUES ('plant_dt_s', ?)", (repr(float(dt_s)),))
-        con.commit()
-    finally:
-        con.close()
-    return n
-
-
-def read_plant_truth(db_path: str | Path) -> tuple[dict, float] | None:
-    """(columns, plant dt) from a run database, or None when it has no plant clock (a sim, a real rig)."""
-    con = sqlite3.connect(f"file:{db_path}?mode=ro", uri=True)
-    try:
-        if not con.execute("SELECT 1 FROM sqlite_master WHERE type='table' AND name=?", (PLANT_TABLE,)).fetchone():
-            return None
-        rows = con.execute(f"SELECT k, t_mono_ns, w_true_rad_s, t_veh_true_nm FROM {PLANT_TABLE} ORDER BY k").fetchall()
-        dt = con.execute("SELECT value FROM meta WHERE key='plant_dt_s'").fetchone()
-    finally:
-        con.close()
-    if not rows or dt is None:
-        return None
-    a = np.array(rows, dtype=float)
-    return {"k": a[:, 0], "t_mono_ns": a[:, 1], "w_true_rad_s": a[:, 2], "t_veh_true_nm": a[:, 3]}, float(dt[0])
-
 
 def road_fidelity(cfg, truth: dict, dt_s: float, t_mono_from_ns: float | None = None,
                   t_mono_to_ns: float | None = None, skip_s: float = 1.0) -> dict:

@@ -153,7 +153,8 @@ def plant_road_fidelity(run: Run) -> dict | None:
     database holds the emulator's steps (a demo); None otherwise. Cached on the run."""
     if "_rf" in run.__dict__:
         return run.__dict__["_rf"]
-    from .fidelity import read_plant_truth, road_fidelity
+    from .fidelity import road_fidelity
+    from .rundb import read_plant_truth
 
     rf = None
     try:

@@ -1,11 +1,15 @@
-"""The run database: one SQLite file per run (WAL, batched commits).
+"""The run database: one SQLite file per run (WAL while written, one file once settled) -- and the only writer
+of its schema and of the emulator's truth file.
 
 Schema (fixed; later tools read it by these names):
   meta(key TEXT, value TEXT)                     config_yaml, plant_yaml, version, started_utc, mode, outcome, ...
-  samples(tick, t_s, w_rad_s, ... v_cycle_mps)   one row per control tick
+  samples(tick, t_s, w_rad_s, ... v_cycle_mps)   one row per control tick (Sample)
   events(t_s, level, event, detail_json)         state changes, faults, RT grants, ...
+  plant_truth(k, t_mono_ns, w_true_rad_s, t_veh_true_nm)   a real-time emulated run's plant steps (demo)
 
-Truth columns (w_true_rad_s, t_veh_true_nm, t_dyno_true_nm, v_cycle_mps) are NULL on a real rig.
+Truth columns (w_true_rad_s, t_veh_true_nm, t_dyno_true_nm, v_cycle_mps) are NULL on a real rig; for a run
+against the emulator process they are merged from its truth file (TruthWriter / merge_truth) on the shared
+CLOCK_MONOTONIC.
 """
 
 from __future__ import annotations
@@ -44,7 +48,7 @@ class Sample(NamedTuple):
 
 
 SAMPLE_COLUMNS: tuple[str, ...] = Sample._fields
-TRUTH_COLUMNS: tuple[str, ...] = SAMPLE_COLUMNS[-4:]
+SAMPLE_TRUTH_COLUMNS: tuple[str, ...] = SAMPLE_COLUMNS[-4:]  # the emulator's, NULL on a real rig
 _INT_COLUMNS = {"tick", "state", "flags"}
 
 _SCHEMA = (
@@ -143,3 +147,138 @@ def read_events(path: str | os.PathLike[str]) -> list[tuple[float, str, str, dic
     finally:
         con.close()
     return [(t, lv, ev, json.loads(d) if d else {}) for t, lv, ev, d in rows]
+
+
+# --------------------------------------------------------------------------------------------------
+# Closing: one file
+# --------------------------------------------------------------------------------------------------
+def settle(path: str | os.PathLike[str]) -> str | None:
+    """A closed run database as one file: checkpoint the WAL into the main file and leave WAL mode, so no
+    ``-wal`` / ``-shm`` stay beside it (a read-only reader, as `report` and `export` are, can never remove them).
+    None when done, else why not (open in another process, or gone). Never raises: a database that could not be
+    settled is still a valid WAL database."""
+    p = Path(path)
+    if not p.is_file():
+        return f"{p}: no such file"
+    try:
+        con = sqlite3.connect(str(p), timeout=2.0)
+        try:
+            con.execute("PRAGMA wal_checkpoint(TRUNCATE)")
+            mode = con.execute("PRAGMA journal_mode=DELETE").fetchone()[0]
+        finally:
+            con.close()
+    except sqlite3.Error as e:
+        return f"{p}: {type(e).__name__}: {e}"
+    return None if str(mode).lower() == "delete" else f"{p}: journal mode stays {mode} (open in another process)"
+
+
+# --------------------------------------------------------------------------------------------------
+# The emulator's truth file, and its merge into a run database
+# --------------------------------------------------------------------------------------------------
+#: one row per plant step of the emulator process
+TRUTH_FILE_COLUMNS = ("k", "t_mono_ns", "t_s", "w_true_rad_s", "t_veh_true_nm", "t_dyno_true_nm", "v_cycle_mps",
+                      "u_applied", "dp_pa")
+PLANT_TABLE = "plant_truth"
+
+
+class TruthWriter:
+    """The emulator's truth file (a small SQLite file; a test/bench artifact written from the plant's loop: no
+    fsync per commit -- a 10 s batch used to stall the loop ~20 ms; 100 rows every 0.1 s cost ~0.1 ms)."""
+
+    def __init__(self, path: str | os.PathLike[str]):
+        self.path = Path(path)
+        self._con: sqlite3.Connection | None = None
+
+    def append(self, rows: Sequence[Sequence[object]]) -> None:
+        if self._con is None:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._con = sqlite3.connect(str(self.path))
+            self._con.execute("PRAGMA journal_mode=WAL")
+            self._con.execute("PRAGMA synchronous=OFF")
+            self._con.execute(f"CREATE TABLE IF NOT EXISTS truth ({', '.join(TRUTH_FILE_COLUMNS)})")
+        self._con.executemany(f"INSERT INTO truth VALUES ({', '.join('?' * len(TRUTH_FILE_COLUMNS))})", rows)
+        self._con.commit()
+
+    def close(self) -> None:
+        if self._con is not None:
+            self._con.close()
+            self._con = None
+
+
+def read_truth(path: str | os.PathLike[str]) -> dict:
+    import numpy as np
+
+    con = sqlite3.connect(f"file:{path}?mode=ro", uri=True)
+    try:
+        rows = con.execute(f"SELECT {', '.join(TRUTH_FILE_COLUMNS)} FROM truth ORDER BY k").fetchall()
+    finally:
+        con.close()
+    arr = np.array(rows, dtype=float) if rows else np.zeros((0, len(TRUTH_FILE_COLUMNS)))
+    return {c: arr[:, i] for i, c in enumerate(TRUTH_FILE_COLUMNS)}
+
+
+def merge_truth(db_path: str | os.PathLike[str], truth_path: str | os.PathLike[str], t0_monotonic_ns: int) -> int:
+    """Fill the truth columns of a daemon's run database from the emulator's truth, matched on the
+    shared CLOCK_MONOTONIC (both processes on one machine). Returns the number of rows updated."""
+    import numpy as np
+
+    tr = read_truth(truth_path)
+    if len(tr["k"]) < 2:
+        return 0
+    con = sqlite3.connect(str(db_path))
+    try:
+        rows = con.execute("SELECT rowid, t_s FROM samples").fetchall()
+        if not rows:
+            return 0
+        rowid = [r[0] for r in rows]
+        t_mono = np.array([r[1] for r in rows]) + t0_monotonic_ns * 1e-9
+        tt = tr["t_mono_ns"] * 1e-9
+        vals = [np.interp(t_mono, tt, tr[c]) for c in SAMPLE_TRUTH_COLUMNS]
+        inside = (t_mono >= tt[0]) & (t_mono <= tt[-1])
+        upd = [tuple(float(v[i]) if inside[i] else None for v in vals) + (rowid[i],) for i in range(len(rowid))]
+        con.executemany(f"UPDATE samples SET {', '.join(c + ' = ?' for c in SAMPLE_TRUTH_COLUMNS)} WHERE rowid = ?",
+                        upd)
+        con.commit()
+        return int(inside.sum())
+    finally:
+        con.close()
+
+
+def store_plant_truth(db_path: str | os.PathLike[str], truth: dict, dt_s: float) -> int:
+    """Copy the emulator's truth rows (read_truth) into the run database as ``plant_truth`` (k, t_mono_ns,
+    w_true_rad_s, t_veh_true_nm) and its step in meta ``plant_dt_s``: the plant's own clock for road fidelity
+    (fidelity.py); the number of rows."""
+    import numpy as np
+
+    cols = ("k", "t_mono_ns", "w_true_rad_s", "t_veh_true_nm")
+    n = len(truth["k"])
+    con = sqlite3.connect(str(db_path))
+    try:
+        con.execute(f"DROP TABLE IF EXISTS {PLANT_TABLE}")
+        con.execute(f"CREATE TABLE {PLANT_TABLE} (k INTEGER PRIMARY KEY, t_mono_ns INTEGER, w_true_rad_s REAL, "
+                    "t_veh_true_nm REAL)")
+        con.executemany(f"INSERT INTO {PLANT_TABLE} VALUES (?, ?, ?, ?)",
+                        zip(*(truth[c].astype(np.int64 if c in ("k", "t_mono_ns") else float).tolist() for c in cols)))
+        con.execute("INSERT OR REPLACE INTO meta(key, value) VALUES ('plant_dt_s', ?)", (repr(float(dt_s)),))
+        con.commit()
+    finally:
+        con.close()
+    return n
+
+
+def read_plant_truth(db_path: str | os.PathLike[str]) -> tuple[dict, float] | None:
+    """(columns, plant dt) from a run database, or None when it has no plant clock (a sim, a real rig)."""
+    import numpy as np
+
+    con = sqlite3.connect(f"file:{db_path}?mode=ro", uri=True)
+    try:
+        if not con.execute("SELECT 1 FROM sqlite_master WHERE type='table' AND name=?", (PLANT_TABLE,)).fetchone():
+            return None
+        rows = con.execute(f"SELECT k, t_mono_ns, w_true_rad_s, t_veh_true_nm FROM {PLANT_TABLE} ORDER BY k").fetchall()
+        dt = con.execute("SELECT value FROM meta WHERE key='plant_dt_s'").fetchone()
+    finally:
+        con.close()
+    if not rows or dt is None:
+        return None
+    a = np.array(rows, dtype=float)
+    return {"k": a[:, 0], "t_mono_ns": a[:, 1], "w_true_rad_s": a[:, 2], "t_veh_true_nm": a[:, 3]}, float(dt[0])

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from .config import Config, PlantConfig, dump_yaml
-from .emulator import merge_truth, read_truth
+from .rundb import merge_truth, read_truth
 from .procs import last_json_line, spawn, stop
 from .rundb import read_events, read_meta, read_samples
 from .verify import Profile, VerifyError

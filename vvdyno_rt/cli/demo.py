@@ -17,12 +17,12 @@ import numpy as np
 
 from .. import metrics as M
 from ..config import load_config
-from ..dbfiles import settle
-from ..fidelity import road_fidelity, store_plant_truth
-from ..emulator import merge_truth
+
+from ..fidelity import road_fidelity
+
 from ..procs import spawn, stop
 from ..flags import State
-from ..rundb import read_events, read_meta, read_samples
+from ..rundb import merge_truth, read_events, read_meta, read_samples, read_truth, settle, store_plant_truth
 from ..sim import default_db_path
 from .common import add_config_options, load_both, print_json, print_table, new_db_ok
 from .common import check_design, check_writable_path, positive_float, rundb_need_bytes
@@ -128,7 +128,7 @@ def run(args) -> int:
         emu_summary = json.loads(e_out.strip().splitlines()[-1])
         meta = read_meta(db)
         merged = merge_truth(db, truth, int(meta["t0_monotonic_ns"]))
-        from ..emulator import read_truth
+
 
         truth_rows = read_truth(truth)
         store_plant_truth(db, truth_rows, float(cfg.loop.dt_s))  # the emulator steps at the loop's period

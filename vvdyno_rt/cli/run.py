@@ -152,7 +152,7 @@ def run(args) -> int:
     log.info("stop", reason=daemon.stop_reason, ticks=summary.get("ticks"), overruns=summary.get("overruns"),
              final_state=summary.get("final_state"), fault=fault, outcome=outcome, verdict=verdict)
     if db_path and daemon is not None:
-        from ..dbfiles import settle
+        from ..rundb import settle
 
         settle(db_path)  # the logger has closed it: one file, no -wal/-shm beside it
     if args.json:
