@@ -1,5 +1,7 @@
-"""Child processes of the orchestrating commands (demo, verify over the bus): `python -m vvdyno_rt ...` with
-stderr to a log file, stdout captured (their --json summary), and a SIGTERM-then-kill stop."""
+"""Child processes, in one place: the environment every child of ours gets (child_env: not the systemd service,
+this package importable), and for the orchestrating commands (demo, verify over the bus) `python -m vvdyno_rt
+...` with stderr to a log file, stdout captured (their --json summary), and a SIGTERM-then-kill stop. The
+logger process (telemetry/logger.py) and the loopback hub (bus/hub.py) start through child_env too."""
 
 from __future__ import annotations
 
@@ -11,12 +13,24 @@ import sys
 from pathlib import Path
 
 
-def spawn(argv: list[str], log_path: Path) -> subprocess.Popen:
+_PACKAGE_ROOT = str(Path(__file__).resolve().parents[1])
+
+
+def child_env(**extra: str) -> dict[str, str]:
+    """os.environ for a child: without systemd's NOTIFY_SOCKET / WATCHDOG_* (only the RT process is the service:
+    a child that pinged the watchdog would hide a stalled daemon), with this package first on PYTHONPATH (a child
+    imports the same code, installed or not), plus ``extra``."""
     env = dict(os.environ)
-    for k in ("NOTIFY_SOCKET", "WATCHDOG_USEC", "WATCHDOG_PID"):  # the children are not the service
+    for k in ("NOTIFY_SOCKET", "WATCHDOG_USEC", "WATCHDOG_PID"):
         env.pop(k, None)
+    env["PYTHONPATH"] = os.pathsep.join(p for p in (_PACKAGE_ROOT, env.get("PYTHONPATH")) if p)
+    env.update(extra)
+    return env
+
+
+def spawn(argv: list[str], log_path: Path) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "vvdyno_rt", *argv], stdout=subprocess.PIPE,
-                            stderr=open(log_path, "wb"), stdin=subprocess.DEVNULL, env=env)  # noqa: SIM115
+                            stderr=open(log_path, "wb"), stdin=subprocess.DEVNULL, env=child_env())  # noqa: SIM115
 
 
 def stop(proc: subprocess.Popen, timeout: float = 10.0) -> tuple[int, str]:

@@ -23,7 +23,6 @@ import yaml
 
 from . import metrics as M
 from .config import Config
-from .control.vehicle import RoadLoad
 from .flags import State
 from .rundb import read_events, read_meta, read_samples
 from .units import MPH_MPS, PSI_PA, RPM_RAD_S

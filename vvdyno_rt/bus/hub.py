@@ -95,9 +95,9 @@ class CanHub:
             self._log = open(self.log_path, "w+b")  # noqa: SIM115 - closed in stop()
         else:
             self._log = tempfile.TemporaryFile()  # noqa: SIM115
-        env = dict(os.environ)
-        pkg_root = str(Path(__file__).resolve().parents[2])
-        env["PYTHONPATH"] = pkg_root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+        from ..procs import child_env
+
+        env = child_env()
         cmd = [sys.executable, "-m", "vvdyno_rt.bus.hub", "--channel", self.channel, "--host", self.host,
                "--port", str(self.port), "--parent-pid", str(os.getpid()), "--rt-priority", str(self.rt_priority)]
         self._proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=self._log, stdin=subprocess.DEVNULL,

@@ -229,10 +229,6 @@ def _dropped(values) -> bool:
     return False
 
 
-def _package_root() -> str:
-    return str(Path(__file__).resolve().parents[2])
-
-
 class LoggerProcess:
     """Owns the rings (creator: unlinks them at ``stop``) and the logger child process.
 
@@ -318,10 +314,9 @@ class LoggerProcess:
             "cpus": self._child_cpus(),
             "nice": self.nice,
         }
-        env = dict(os.environ)
-        env["PYTHONPATH"] = os.pathsep.join(p for p in (_package_root(), env.get("PYTHONPATH")) if p)
-        for k in ("NOTIFY_SOCKET", "WATCHDOG_USEC", "WATCHDOG_PID"):  # only the RT process talks to systemd
-            env.pop(k, None)
+        from ..procs import child_env
+
+        env = child_env()  # only the RT process talks to systemd
         for k in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):  # no idle BLAS pools
             env.setdefault(k, "1")
         self._proc = subprocess.Popen(
