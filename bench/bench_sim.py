@@ -13,7 +13,7 @@ from pathlib import Path
 from vvdyno_rt import sim
 from vvdyno_rt.config import Config, PlantConfig
 from vvdyno_rt.control.core import Controller
-from vvdyno_rt.plant.emulator import Plant
+from vvdyno_rt.plant.model import Plant
 
 
 def per_tick_split(n: int = 100_000) -> dict:

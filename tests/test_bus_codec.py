@@ -8,6 +8,11 @@ import can
 import pytest
 
 from vvdyno_rt.bus import e2e
+
+
+def e2e_ok(payload, data_ids) -> bool:
+    """Byte 0 is the Profile 2 CRC of the payload (the test's own check, independent of the codec's checker)."""
+    return len(payload) >= 2 and e2e.compute_crc(payload, data_ids) == payload[0]
 from vvdyno_rt.bus.codec import (
     BAR_TO_PA,
     KIND_CELL,
@@ -111,7 +116,7 @@ def test_unauthenticated_request_with_a_valid_crc_is_refused_and_counted(control
     rx = keyed(key_file)
     tx = fresh()  # one sender: its E2E counter runs on, so every frame below reaches the authentication
     m = tx.encode_control_request(True, False)  # what anyone on the bus can send: valid E2E, no MAC
-    assert e2e.check(m.data, e2e.data_ids_from_message(rx.messages["ControlRequest"]))
+    assert e2e_ok(m.data, e2e.data_ids_from_message(rx.messages["ControlRequest"]))
     assert rx.check(m) is None
     assert _refusals(rx) == {"auth_failed": 1, "freshness_failed": 0, "accepted": 0}
     # a wrong key, and a genuine frame with its enable bit flipped (CRC fixed up): refused as well
@@ -198,7 +203,7 @@ def test_frames_are_classic_8_byte_standard(codec):
     for m in (codec.encode_torque_cell(1, 2), codec.encode_dyno_command(0.1, True), codec.encode_control_request(1, 0),
               codec.encode_dyno_status(1e7, 0.2, 0), codec.encode_controller_status(1, 2, 1, 0)):
         assert m.dlc == 8 and len(m.data) == 8 and not m.is_extended_id and not m.is_fd
-        assert e2e.check(m.data, e2e.data_ids_from_message(codec.db.get_message_by_frame_id(m.arbitration_id)))
+        assert e2e_ok(m.data, e2e.data_ids_from_message(codec.db.get_message_by_frame_id(m.arbitration_id)))
 
 
 # ----------------------------------------------------------------------------- resolution, clamping, NaN
@@ -442,7 +447,7 @@ def test_config_data_ids_override():
     cfg = CanConfig(data_ids={"DynoCommand": ids})
     tx, rx_default = Codec(cfg), fresh()
     m = tx.encode_dyno_command(0.3, True)
-    assert e2e.check(m.data, ids)
+    assert e2e_ok(m.data, ids)
     assert rx_default.check(m) is None and rx_default.rx_stats().bad_crc == 1
     assert Codec(cfg).check(m) is not None
 

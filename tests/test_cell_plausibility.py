@@ -124,7 +124,7 @@ def test_plant_emulator_cell_never_implausible():
     """The paper rig's emulated cell (0.3 N*m noise, 0.05 N*m resolution, 95 N*m powertrain, 0.1 s lag) and
     verify's near-ideal step (time constant 1e-6 s) of the largest torque the dyno can follow."""
     from vvdyno_rt.config import PlantConfig
-    from vvdyno_rt.plant.emulator import Plant
+    from vvdyno_rt.plant.model import Plant
     from vvdyno_rt.sim import ProfileDriver
     from vvdyno_rt.verify import Profile
 

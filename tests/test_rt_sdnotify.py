@@ -9,7 +9,6 @@ import time
 
 import pytest
 
-from vvdyno_rt.rt import sdnotify
 from vvdyno_rt.rt.sdnotify import SdNotifier, parse_notify_address, watchdog_interval_s
 
 
@@ -103,17 +102,6 @@ def test_parse_address():
     assert parse_notify_address("/run/systemd/notify") == "/run/systemd/notify"
     assert parse_notify_address("vsock:2:1234") is None
     assert parse_notify_address("") is None and parse_notify_address(None) is None
-
-
-def test_module_level_default(receiver, monkeypatch):
-    sock, env_value = receiver
-    monkeypatch.setenv("NOTIFY_SOCKET", env_value)
-    monkeypatch.setattr(sdnotify, "_default", None)
-    assert sdnotify.ready() and sdnotify.watchdog() and sdnotify.status("ok") and sdnotify.stopping()
-    assert [sock.recv(64) for _ in range(4)] == [b"READY=1", b"WATCHDOG=1", b"STATUS=ok", b"STOPPING=1"]
-    assert sdnotify.default() is sdnotify.default()
-    sdnotify.default().close()
-    monkeypatch.setattr(sdnotify, "_default", None)
 
 
 def test_unset_environment(receiver, monkeypatch):

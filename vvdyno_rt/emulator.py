@@ -30,7 +30,7 @@ import can
 from .bus.codec import Codec, DrainStats, RxState, drain
 from .config import Config, PlantConfig
 from .cycles import Cycle, load_cycle
-from .plant.emulator import Plant
+from .plant.model import Plant
 from .rt.clock import PeriodicSchedule
 from .rundb import TruthWriter, merge_truth, read_truth  # noqa: F401 - merge/read re-exported for tools
 

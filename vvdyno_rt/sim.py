@@ -26,7 +26,7 @@ from .control.core import Controller
 from .cycles import Cycle, load_cycle
 from .flags import State
 from .plant.driver import ProfileDriver
-from .plant.emulator import Plant
+from .plant.model import Plant
 from .rundb import SAMPLE_COLUMNS, RunDB
 from .supervisor import Supervisor
 from .tick import Reading, Tick
@@ -155,6 +155,7 @@ def run(
     # latched fault's safe command
     keep = samples["state"] == int(State.RUNNING)
     m = metrics.compute(cfg, samples if keep.all() else {c: v[keep] for c, v in samples.items()}, dt)
+    m["steps"] = n  # every tick of the run; the metrics cover running_ticks of them
     m["running_ticks"] = int(keep.sum())
     m["realtime_factor"] = (n * dt / wall) if wall > 0 else None
     m["wall_s"] = wall

@@ -23,8 +23,6 @@ __all__ = [
     "PROFILE2_POLY",
     "DATA_ID_ATTRIBUTE",
     "compute_crc",
-    "apply",
-    "check",
     "parse_data_id_list",
     "data_ids_from_message",
 ]
@@ -40,19 +38,6 @@ def compute_crc(payload: bytes | bytearray, data_ids: Sequence[int]) -> int:
     if crc is None:  # fewer than 2 bytes
         raise ValueError("Profile 2 needs at least 2 payload bytes")
     return crc
-
-
-def apply(payload: bytearray, data_ids: Sequence[int]) -> bytearray:
-    """Write the CRC into byte 0 (in place) and return the payload."""
-    payload[0] = compute_crc(payload, data_ids)
-    return payload
-
-
-def check(payload: bytes | bytearray, data_ids: Sequence[int]) -> bool:
-    """True if byte 0 is the correct Profile 2 CRC; False (never raises) otherwise."""
-    if len(payload) < 2:
-        return False
-    return compute_profile2_crc(payload, data_ids[payload[1] & 0x0F]) == payload[0]
 
 
 def parse_data_id_list(text: str) -> tuple[int, ...]:

@@ -20,12 +20,7 @@ import socket
 
 __all__ = [
     "SdNotifier",
-    "default",
     "parse_notify_address",
-    "ready",
-    "status",
-    "stopping",
-    "watchdog",
     "watchdog_interval_s",
 ]
 
@@ -141,32 +136,3 @@ class SdNotifier:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
-
-
-# ------------------------------------------------------------- module-level default (one socket)
-
-_default: SdNotifier | None = None
-
-
-def default() -> SdNotifier:
-    """The process-wide notifier, created (and its socket opened) on first use."""
-    global _default
-    if _default is None:
-        _default = SdNotifier()
-    return _default
-
-
-def ready(status: str | None = None) -> bool:
-    return default().ready(status)
-
-
-def watchdog() -> bool:
-    return default().watchdog()
-
-
-def status(text: str) -> bool:
-    return default().status(text)
-
-
-def stopping() -> bool:
-    return default().stopping()
