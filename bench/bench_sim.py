@@ -44,7 +44,7 @@ def main() -> None:
     out["realtime_factor"] = r.metrics["realtime_factor"]
     out["wall_s"] = r.metrics["wall_s"]
     out["steps"] = r.metrics["steps"]
-    out["torque_err_true_std_nm"] = r.metrics["torque_err_true_std_nm"]
+    out["torque_err_true_lowpass_std_nm"] = r.metrics["torque_err_true_lowpass_std_nm"]
     out["speed_track_rms_rpm"] = r.metrics["speed_track_rms_rpm"]
     if a.with_db:
         with tempfile.TemporaryDirectory() as d:

@@ -51,18 +51,18 @@ def test_report_of_a_sim_run_through_the_cli(sim_db, capsys):
     text = capsys.readouterr().out
     assert "drive trace: 0 excursion(s)" in text
     for f in ("fig08_speed.png", "fig09_torque.png", "fig10_errors.png", "fig11_effort.png", "trace.png",
-              "road_fidelity.png"):
+              "road_fidelity.png", "error_spectrum.png"):
         data = (out_dir / f).read_bytes()
         assert data[:8] == PNG and len(data) > 20000, f
     assert not (out_dir / "timing.png").exists()  # sim: no wall-clock timing
     m = json.loads((out_dir / "metrics.json").read_text())
     ref = metrics.compute(Config(), read_samples(sim_db), 0.001)
-    for k in ("speed_track_rms_rpm", "torque_err_std_nm", "road_fidelity_rms_rpm", "driver_err_std_rpm"):
+    for k in ("speed_track_rms_rpm", "torque_err_meas_lowpass_std_nm", "road_fidelity_rms_rpm", "driver_err_std_rpm"):
         assert m[k] == pytest.approx(ref[k], rel=1e-9), k
     assert m["trace"]["available"] and m["trace"]["count"] == 0 and m["trace"]["excursions"] == []
     assert "period_p99_us" not in m
     md = (out_dir / "report.md").read_text()
-    for f in ("fig08_speed.png", "fig09_torque.png", "fig10_errors.png", "fig11_effort.png", "road_fidelity.png"):
+    for f in ("fig08_speed.png", "fig09_torque.png", "fig10_errors.png", "fig11_effort.png", "road_fidelity.png", "error_spectrum.png"):
         assert f"]({f})" in md
     assert "| speed tracking" in md and "paper: 2 N m std" in md
     assert "Loop timing" in md and "compute_us is NULL" in md

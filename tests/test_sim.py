@@ -13,7 +13,8 @@ from vvdyno_rt.config import Config, PlantConfig, load_config
 from vvdyno_rt.rundb import SAMPLE_COLUMNS, read_meta
 
 ROOT = Path(__file__).resolve().parents[1]
-REQUIRED = ["speed_track_rms_rpm", "speed_track_max_rpm", "torque_err_std_nm", "torque_err_true_std_nm",
+REQUIRED = ["speed_track_rms_rpm", "speed_track_max_rpm", "torque_err_true_fullband_std_nm", "torque_err_true_bands_nm",
+            "torque_err_true_mean_nm", "dyno_torque_noise_nm", "torque_err_meas_lowpass_std_nm", "torque_err_true_lowpass_std_nm",
             "road_fidelity_rms_rpm", "driver_err_std_rpm", "u_saturated_fraction", "realtime_factor", "steps", "db"]
 
 
@@ -87,8 +88,8 @@ def test_default_beats_paper_literal_on_udds_segment():
     The full-cycle numbers are in bench/ and the closing notes."""
     ours = sim.run(Config(), PlantConfig(), duration_s=400.0).metrics
     lit = sim.run(load_config([ROOT / "config/paper-rig.yaml", ROOT / "config/paper-literal.yaml"]), PlantConfig(), duration_s=400.0).metrics
-    assert ours["torque_err_true_std_nm"] <= 2.0
+    assert ours["torque_err_true_lowpass_std_nm"] <= 2.0
     assert ours["speed_track_rms_rpm"] <= 3.0
-    assert ours["torque_err_true_std_nm"] / lit["torque_err_true_std_nm"] <= 0.8
+    assert ours["torque_err_true_lowpass_std_nm"] / lit["torque_err_true_lowpass_std_nm"] <= 0.8
     # the paper-method estimate (from the torque cell) agrees with the truth
-    assert ours["torque_err_std_nm"] == pytest.approx(ours["torque_err_true_std_nm"], rel=0.2)
+    assert ours["torque_err_meas_lowpass_std_nm"] == pytest.approx(ours["torque_err_true_lowpass_std_nm"], rel=0.2)

@@ -133,9 +133,9 @@ def test_closed_loop_and_sigterm_last_command_safe(rig, tmp_path):
     # frames come in bursts. Measured on a quiet machine: speed 0.09 vs 0.063 rpm, torque 1.2 vs 0.66 N m (it
     # was 2-3x before the emulator stopped stalling ~20 ms on its 10 s truth flushes); under the full suite more
     assert m["speed_track_rms_rpm"] <= 2.0 * ref["speed_track_rms_rpm"] + 0.1, (m["speed_track_rms_rpm"], ref["speed_track_rms_rpm"])
-    assert m["torque_err_true_std_nm"] <= 2.5 * ref["torque_err_true_std_nm"] + 0.5, (m["torque_err_true_std_nm"], ref["torque_err_true_std_nm"])
+    assert m["torque_err_true_lowpass_std_nm"] <= 2.5 * ref["torque_err_true_lowpass_std_nm"] + 0.5, (m["torque_err_true_lowpass_std_nm"], ref["torque_err_true_lowpass_std_nm"])
     print(f"two-process vs sim ({rig.interface}, lockstep={lockstep}): speed {m['speed_track_rms_rpm']:.3f} vs "
-          f"{ref['speed_track_rms_rpm']:.3f} rpm, torque {m['torque_err_true_std_nm']:.3f} vs {ref['torque_err_true_std_nm']:.3f} N m")
+          f"{ref['speed_track_rms_rpm']:.3f} rpm, torque {m['torque_err_true_lowpass_std_nm']:.3f} vs {ref['torque_err_true_lowpass_std_nm']:.3f} N m")
 
 
 def test_sensor_stop_faults_within_5_periods_and_reset_recovers(hub_rig, tmp_path):

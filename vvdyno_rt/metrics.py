@@ -1,12 +1,18 @@
 """Run metrics (DESIGN §8), computed offline from the samples of a run (numpy/scipy; never in the loop).
 
 speed tracking      w - w_v (RMS / max, rpm)
-torque fidelity     T_dyno - T_des, T_des = -(J_veh - J_shaft) dw/dt - T_drag(w)   (eq. 5, paper's method:
-                    measured shaft speed, zero-phase derivative; dyno torque from the torque cell as
-                    T_dyno = J_dyno dw/dt - T_meas; the "true" variant uses the emulator's dyno torque)
+torque fidelity     T_dyno - T_des, T_des = -(J_veh - J_shaft) dw/dt - T_drag(w)   (eq. 5)
+  *_lowpass_*       the paper's method: measured shaft speed, zero-phase derivative, dyno torque from the cell as
+                    T_dyno = J_dyno dw/dt - T_meas (meas) or the emulator's true dyno torque (true); both torques
+                    through the same zero-phase low-pass (metrics.derivative_cutoff_hz, 10 Hz): blind above it
+  torque_err_true_* the emulator's truth, no filter (full band): e = J_veh dw_true/dt + T_drag(w_true) - T_veh_true,
+                    the torque the road would have needed for the motion the vehicle's side of the shaft made, minus
+                    the torque the vehicle made (rigid shaft: = T_dyno_true + (J_veh - J_shaft) dw_true/dt + T_drag);
+                    split into bands by a one-segment periodogram (Parseval: the bands add up in quadrature to the
+                    full-band std); its mean is the offset the std hides (it makes the road speed drift)
+dyno torque noise   std of the true dyno torque above 10 Hz (what the dyno injects into the driveline)
 road fidelity       w against the speed the same (true) T_veh history gives on the road (eq. 4)
 driver error        w against the cycle speed (paper: 17 rpm std)
-Both torques are compared through the same zero-phase low-pass (metrics.derivative_cutoff_hz).
 """
 
 from __future__ import annotations
@@ -27,6 +33,53 @@ def _lowpass(x: np.ndarray, fc: float, fs: float) -> np.ndarray:
 
     sos = signal.butter(2, fc, fs=fs, output="sos")
     return signal.sosfiltfilt(sos, x)
+
+
+# frequency bands of the full-band torque error [Hz] (the last one ends at Nyquist: 500 Hz at 1 kHz)
+BANDS_HZ: tuple[tuple[float, float], ...] = ((0.0, 1.0), (1.0, 10.0), (10.0, 100.0), (100.0, math.inf))
+NOISE_ABOVE_HZ = 10.0
+
+
+def band_name(lo: float, hi: float, fs: float) -> str:
+    return f"{lo:g}-{(fs / 2 if math.isinf(hi) else hi):g}_hz"
+
+
+def band_std(x: np.ndarray, dt: float, bands=BANDS_HZ) -> list[float]:
+    """Std of x (mean removed) in each frequency band [lo, hi) Hz from the one-segment periodogram of the whole
+    record (rectangular window: Parseval, so the squares of the bands add up to the variance)."""
+    x = np.asarray(x, float)
+    n = len(x)
+    if n < 2:
+        return [math.nan] * len(bands)
+    X = np.fft.rfft(x - np.mean(x))
+    p = np.abs(X) ** 2
+    # one-sided: every bin but DC (and Nyquist for even n) counts twice
+    p[1:] *= 2.0
+    if n % 2 == 0:
+        p[-1] /= 2.0
+    p /= n * n
+    f = np.fft.rfftfreq(n, dt)
+    return [float(math.sqrt(np.sum(p[(f >= lo) & (f < hi)]))) for lo, hi in bands]
+
+
+def error_psd(x: np.ndarray, dt: float, nperseg: int = 4096) -> tuple[np.ndarray, np.ndarray]:
+    """(f [Hz], one-sided PSD [unit^2/Hz]) by Welch (Hann, 50 % overlap): for the report's spectrum figure."""
+    from scipy import signal  # offline only
+
+    n = min(nperseg, len(x))
+    return signal.welch(np.asarray(x, float), fs=1.0 / dt, nperseg=n)
+
+
+def torque_error_true(cfg: Config, s: dict[str, np.ndarray], dt: float) -> np.ndarray:
+    """The full-band eq. 5 error from the emulator's truth (no filter), one value per tick but the last:
+    e[k] = J_veh (w[k+1] - w[k]) / dt + T_drag(w[k]) - T_veh[k+1]. The plant advances w[k] -> w[k+1] with
+    T_veh[k+1] and T_dyno[k] (the samples' order), so for a rigid shaft this is exactly
+    T_dyno[k] + (J_veh - J_shaft) dw/dt + T_drag(w[k])."""
+    w = s["w_true_rad_s"]
+    tv = s["t_veh_true_nm"]
+    road = RoadLoad(cfg.vehicle)
+    dw = np.diff(w) / dt
+    return cfg.vehicle.j_veh_kgm2 * dw + _drag_vec(road, w[:-1]) - tv[1:]
 
 
 def _drag_vec(road: RoadLoad, w: np.ndarray) -> np.ndarray:
@@ -111,13 +164,23 @@ def compute(cfg: Config, s: dict[str, np.ndarray], dt: float, skip_s: float = 1.
     t_des, dw = torque_desired(cfg, w, dt)
     t_dyno_meas = cfg.rig.j_dyno_kgm2 * dw - _lowpass(s["t_meas_nm"] * cfg.controller.sensors.torque_sign - cfg.controller.sensors.torque_offset_nm, fc, fs)
     e_tq = (t_dyno_meas - t_des)[i0:i1]
-    out["torque_err_std_nm"] = float(np.std(e_tq))
-    out["torque_err_max_nm"] = float(np.max(np.abs(e_tq)))
-    truth = "t_dyno_true_nm" in s and np.all(np.isfinite(s["t_dyno_true_nm"]))
+    out["torque_err_lowpass_hz"] = fc
+    out["torque_err_meas_lowpass_std_nm"] = float(np.std(e_tq))
+    out["torque_err_meas_lowpass_max_nm"] = float(np.max(np.abs(e_tq)))
+    truth = all(k in s and np.all(np.isfinite(s[k])) for k in ("t_dyno_true_nm", "w_true_rad_s", "t_veh_true_nm"))
     if truth:
-        e_true = (_lowpass(s["t_dyno_true_nm"], fc, fs) - t_des)[i0:i1]
-        out["torque_err_true_std_nm"] = float(np.std(e_true))
-        out["torque_err_true_max_nm"] = float(np.max(np.abs(e_true)))
+        e_lp = (_lowpass(s["t_dyno_true_nm"], fc, fs) - t_des)[i0:i1]
+        out["torque_err_true_lowpass_std_nm"] = float(np.std(e_lp))
+        out["torque_err_true_lowpass_max_nm"] = float(np.max(np.abs(e_lp)))
+        e_true = torque_error_true(cfg, s, dt)[i0:]
+        out["torque_err_true_fullband_std_nm"] = float(np.std(e_true))
+        out["torque_err_true_fullband_max_nm"] = float(np.max(np.abs(e_true)))
+        out["torque_err_true_mean_nm"] = float(np.mean(e_true))
+        out["torque_err_true_bands_nm"] = {band_name(lo, hi, fs): v for (lo, hi), v in zip(BANDS_HZ, band_std(e_true, dt))}
+        lo10, hi10 = band_std(e_true, dt, ((0.0, NOISE_ABOVE_HZ), (NOISE_ABOVE_HZ, math.inf)))
+        out["torque_err_true_below_10hz_std_nm"] = lo10
+        out["torque_err_true_above_10hz_std_nm"] = hi10
+        out["dyno_torque_noise_nm"] = band_std(s["t_dyno_true_nm"][i0:], dt, ((NOISE_ABOVE_HZ, math.inf),))[0]
         w_true = s["w_true_rad_s"]
         w_road = road_speed(cfg, s["t_veh_true_nm"], float(w_true[0]), dt)
         e_road = (w_true - w_road) / RPM_RAD_S
@@ -126,8 +189,9 @@ def compute(cfg: Config, s: dict[str, np.ndarray], dt: float, skip_s: float = 1.
         t_veh_err = (s["t_veh_hat_nm"] - s["t_veh_true_nm"])[i0:]
         out["observer_err_std_nm"] = float(np.std(t_veh_err))
     else:
-        out["torque_err_true_std_nm"] = None
-        out["road_fidelity_rms_rpm"] = None
+        for k in ("torque_err_true_lowpass_std_nm", "torque_err_true_fullband_std_nm", "torque_err_true_mean_nm",
+                  "torque_err_true_bands_nm", "dyno_torque_noise_nm", "road_fidelity_rms_rpm"):
+            out[k] = None
     if "v_cycle_mps" in s and np.all(np.isfinite(s["v_cycle_mps"])):
         ratio = cfg.vehicle.ratio_m_per_rad
         e_drv = (w - s["v_cycle_mps"] / ratio)[i0:] / RPM_RAD_S
@@ -139,6 +203,7 @@ def compute(cfg: Config, s: dict[str, np.ndarray], dt: float, skip_s: float = 1.
     u_ff, u_fb = s["u_ff"][i0:], s["u_fb"][i0:]
     out["u_ff_rms"] = float(np.sqrt(np.mean(u_ff**2)))
     out["u_fb_rms"] = float(np.sqrt(np.mean(u_fb**2)))
+    out["u_noise_above_10hz"] = band_std(s["u"][i0:], dt, ((NOISE_ABOVE_HZ, math.inf),))[0]
     return out
 
 

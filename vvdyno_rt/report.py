@@ -7,6 +7,7 @@
     trace.png               vehicle speed vs the cycle with the +-2 mph / +-1 s drive-trace envelope
     timing.png              loop period and compute time histograms (real-time runs only)
     road_fidelity.png       emulated runs: w vs the speed the same true T_veh gives on the road
+    error_spectrum.png      emulated runs: PSD of the full-band eq. 5 error (truth), each band labelled with its std
 Only RUNNING samples (state 2) are used when the run has other states. matplotlib is imported here only
 (`pip install 'vvdyno-rt[report]'`); the core install does not need it.
 """
@@ -302,7 +303,7 @@ def figures(run: Run, out: Path, m: dict) -> list[dict]:
     b.plot(tt, e2, color="C3", lw=0.8)
     b.axhspan(-2.0, 2.0, color="C2", alpha=0.15, label="±2 N m (paper: 2 N m std)")
     b.set(xlabel="time [s]", ylabel="T_dyno - T_des [N m]",
-          title=f"Torque error (std {_num(m, 'torque_err_std_nm'):.2f} N m; max "
+          title=f"Torque error (std {_num(m, 'torque_err_meas_lowpass_std_nm'):.2f} N m; max "
                 f"{np.max(np.abs(e_tq)) if len(e_tq) else math.nan:.1f} N m away from the filter edges)")
     b.legend(loc="best")
     fig.suptitle("Tracking errors (paper fig. 10)", fontweight="bold")
@@ -310,6 +311,32 @@ def figures(run: Run, out: Path, m: dict) -> list[dict]:
     figs.append({"file": "fig10_errors.png", "title": "Errors (fig. 10)",
                  "caption": "Top: speed tracking error w - w_v (rpm). Bottom: torque fidelity T_dyno - T_des (N m), "
                             "the shaded band is the paper's 2 N m std."})
+
+    # the error's spectrum (emulator truth, no filter): where the full-band error lives
+    if run.emulated:
+        e_true = M.torque_error_true(cfg, s, run.dt)[min(int(1.0 / run.dt), len(t) // 2):]
+        f, pxx = M.error_psd(e_true, run.dt)
+        fig, ax = plt.subplots(figsize=(11, 5))
+        ax.loglog(f[1:], pxx[1:], color="C3", lw=1.0, label="eq. 5 error from the truth (Welch, Hann, 4096 samples)")
+        bands = m.get("torque_err_true_bands_nm") or {}
+        fs_ = 1.0 / run.dt
+        for i, ((lo, hi), (name, val)) in enumerate(zip(M.BANDS_HZ, bands.items())):
+            hi_ = fs_ / 2 if math.isinf(hi) else hi
+            ax.axvspan(max(lo, f[1]), hi_, color=f"C{i}", alpha=0.08)
+            ax.text(math.sqrt(max(lo, f[1]) * hi_), 0.9, f"{name.replace('_hz', ' Hz')}\n{_num(bands, name):.2f} N m",
+                    transform=ax.get_xaxis_transform(), ha="center", va="top", fontsize=9)
+        ax.axvline(cfg.metrics.derivative_cutoff_hz, color="0.4", ls="--", lw=1.0,
+                   label=f"{cfg.metrics.derivative_cutoff_hz:g} Hz: the paper-method metric's low-pass")
+        ax.set(xlabel="frequency [Hz]", ylabel="PSD [N² m² / Hz]",
+               title=f"Torque error spectrum (full band std {_num(m, 'torque_err_true_fullband_std_nm'):.2f} N m, "
+                     f"mean {_num(m, 'torque_err_true_mean_nm'):+.3f} N m; dyno torque noise "
+                     f"{_num(m, 'dyno_torque_noise_nm'):.3f} N m above 10 Hz)")
+        ax.legend(loc="lower left")
+        _save(fig, out / "error_spectrum.png")
+        figs.append({"file": "error_spectrum.png", "title": "Torque error spectrum",
+                     "caption": "PSD of the eq. 5 error from the emulator's truth, J_veh dw/dt + T_drag(w) - T_veh, with no "
+                                "filter; each shaded band is labelled with its std (one-segment periodogram: the bands add up "
+                                "in quadrature to the full band). The paper's method sees only what lies left of the dashed line."})
 
     # fig. 11: effort and pressure
     fig, (a, b) = plt.subplots(2, 1, figsize=(11, 6.5), sharex=True, gridspec_kw={"height_ratios": [2, 1]})
@@ -444,8 +471,18 @@ def _markdown(run: Run, m: dict, figs: list[dict]) -> str:
     tr = m.get("trace", {})
     rows = [
         ("speed tracking w - w_v, RMS / max", f"{_fmt(m.get('speed_track_rms_rpm'), 'rpm')} / {_fmt(m.get('speed_track_max_rpm'), 'rpm')}", ""),
-        ("torque error T_dyno - T_des (eq. 5), std / max", f"{_fmt(m.get('torque_err_std_nm'), 'N m')} / {_fmt(m.get('torque_err_max_nm'), 'N m')}", "paper: 2 N m std"),
-        ("torque error vs the emulator's true T_dyno, std", _fmt(m.get("torque_err_true_std_nm"), "N m"), ""),
+        ("torque error vs eq. 5 from the emulator's truth, full band (no filter), std / max",
+         f"{_fmt(m.get('torque_err_true_fullband_std_nm'), 'N m')} / {_fmt(m.get('torque_err_true_fullband_max_nm'), 'N m')}",
+         "truth, 0-500 Hz"),
+        ("  ... by band (std)", ", ".join(f"{k.replace('_hz', ' Hz')}: {_fmt(v, 'N m')}" for k, v in
+                                   (m.get("torque_err_true_bands_nm") or {}).items()) or "n/a", "truth, periodogram"),
+        ("  ... mean (an offset the std hides)", _fmt(m.get("torque_err_true_mean_nm"), "N m"), "truth"),
+        ("dyno torque noise (std of the true dyno torque above 10 Hz)", _fmt(m.get("dyno_torque_noise_nm"), "N m"), "truth, 10-500 Hz"),
+        (f"torque error T_dyno - T_des (eq. 5, paper's method), std / max",
+         f"{_fmt(m.get('torque_err_meas_lowpass_std_nm'), 'N m')} / {_fmt(m.get('torque_err_meas_lowpass_max_nm'), 'N m')}",
+         f"measured, through a {m.get('torque_err_lowpass_hz', 10):g} Hz zero-phase low-pass; paper: 2 N m std"),
+        ("torque error vs the emulator's true T_dyno through the same low-pass, std", _fmt(m.get("torque_err_true_lowpass_std_nm"), "N m"),
+         f"truth dyno torque, measured speed, {m.get('torque_err_lowpass_hz', 10):g} Hz low-pass"),
         ("road fidelity (dyno vs road speed), RMS", _fmt(m.get("road_fidelity_rms_rpm"), "rpm"), ""),
         ("driver error vs the cycle, std", _fmt(m.get("driver_err_std_rpm"), "rpm"), "paper: 17 rpm std"),
         ("drive-trace excursions (±2 mph within ±1 s)",

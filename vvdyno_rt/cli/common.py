@@ -58,6 +58,8 @@ def print_table(d: dict, keys: list[str] | None = None, out=None) -> None:
         v = d.get(k)
         if isinstance(v, float):
             v = f"{v:.4g}"
+        elif isinstance(v, dict):
+            v = ", ".join(f"{kk} {vv:.4g}" if isinstance(vv, float) else f"{kk} {vv}" for kk, vv in v.items())
         print(f"  {k:<{width}}  {v}", file=out)
 
 

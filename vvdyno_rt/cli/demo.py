@@ -158,7 +158,9 @@ def run(args) -> int:
         print_json(m)
     else:
         print(f"demo: {m['bus']} {args.mode}, {m['steps']} ticks ({m['running_steps']} RUNNING), db {db}")
-        print_table(m, ["speed_track_rms_rpm", "torque_err_std_nm", "torque_err_true_std_nm", "road_fidelity_rms_rpm",
+        print_table(m, ["speed_track_rms_rpm", "torque_err_true_fullband_std_nm", "torque_err_true_bands_nm",
+                        "torque_err_true_mean_nm", "dyno_torque_noise_nm", "torque_err_meas_lowpass_std_nm",
+                        "torque_err_true_lowpass_std_nm", "road_fidelity_rms_rpm",
                         "driver_err_std_rpm", "period_jitter_p50_us", "period_jitter_p99_us", "period_jitter_p999_us",
                         "overruns", "compute_p99_us", "frames_missed", "fault"])
     # the verdict, last: completed, or the fault that ended the RUNNING part (the metrics cover only that part)

@@ -47,7 +47,7 @@ def run(args) -> int:
     tr = m.get("trace", {})
     print(f"report: {res['report']}")
     print(f"  figures: {', '.join(res['figures'])}")
-    for k, unit in (("speed_track_rms_rpm", "rpm"), ("torque_err_std_nm", "N m"), ("road_fidelity_rms_rpm", "rpm"),
+    for k, unit in (("speed_track_rms_rpm", "rpm"), ("torque_err_meas_lowpass_std_nm", "N m"), ("road_fidelity_rms_rpm", "rpm"),
                     ("driver_err_std_rpm", "rpm"), ("period_p99_us", "us"), ("compute_p99_us", "us")):
         v = m.get(k)
         if v is not None:
