@@ -3,7 +3,8 @@
 # T0 = 100/(s^2+20s+100); 158.7 = 4.5x that), observer poles at 500 rad/s, no damping or pressure compensation.
 # Layer it on the rig:  vvdyno-rt sim -c config/paper-rig.yaml -c config/paper-literal.yaml
 controller:
-  observer: {pole_rad_s: 500, order: 2}
+  observer: {kind: poles, pole_rad_s: 500, order: 2}   # eq. 14: bandwidth only, no noise model
+  sensors: {speed_filter_rad_s: null}            # the feedback sees the encoder as it is
   feedforward:
     lambda_rad_s: 60
     damping_compensation: false

@@ -7,7 +7,8 @@ from __future__ import annotations
 import sys
 
 from ..control.core import actuator_params
-from ..control.design import synthesize, tf_str
+from ..control.design import noise_gains, synthesize, tf_str
+from ..control.kalman import ObserverParams, build_observer
 from .common import add_config_options, load_controller, print_json
 
 HELP = "show the synthesized feedback (continuous and discrete), margins and closed-loop poles"
@@ -28,6 +29,11 @@ def run(args) -> int:
     out["observer"] = cfg.controller.observer.model_dump(mode="json")
     out["vehicle"] = {"j_veh_kgm2": cfg.vehicle.j_veh_kgm2, "j_shaft_kgm2": cfg.rig.j_shaft_kgm2,
                       "j_shaft_over_j_veh": cfg.rig.j_shaft_kgm2 / cfg.vehicle.j_veh_kgm2}
+    obs = build_observer(ObserverParams.from_config(cfg))
+    out["noise_gain"] = noise_gains(cfg, des, obs)
+    out["sensors"] = cfg.controller.sensors.model_dump(mode="json")
+    if cfg.controller.observer.kind == "kalman":
+        out["observer"]["poles_rad_s"] = {"t_hat": obs.fast.design.poles_rad_s(), "t_ff": obs.slow.design.poles_rad_s()}
     disc = des.checks["discrete"]
     if args.json:
         print_json(out)
@@ -57,6 +63,16 @@ def run(args) -> int:
         print(f"discrete closed-loop poles (|z| max {disc['max_pole_radius']:.6f}, delay {disc['delay_samples']} sample):")
         for re_, im in disc["closed_loop_poles"]:
             print(f"   {re_:+.6f} {im:+.6f}j")
+        ng = out["noise_gain"]
+        sn = cfg.controller.sensors
+        print(f"noise gain     sensors ({sn.torque_noise_std_nm:g} N·m cell noise, {sn.torque_resolution_nm:g} N·m / "
+              f"{sn.speed_resolution_rpm:g} rpm resolution) -> dyno torque {ng['band_hz'][0]:g}-{ng['band_hz'][1]:g} Hz: "
+              f"{ng['dyno_torque_noise_nm']:.3g} N·m std (cell {ng['torque_cell_to_dyno_torque_nm']:.3g}, encoder "
+              f"{ng['encoder_to_dyno_torque_nm']:.3g}); x J_veh/J_shaft = {ng['vehicle_side_equivalent_nm']:.3g} N·m at the vehicle")
+        if "poles_rad_s" in out["observer"]:
+            pr = out["observer"]["poles_rad_s"]
+            print(f"observer       Kalman: virtual vehicle |s| {', '.join(f'{x:.4g}' for x in pr['t_hat'])} rad/s; "
+                  f"feedforward {', '.join(f'{x:.4g}' for x in pr['t_ff'])} rad/s")
         print(f"feedforward    K {k:.4g} N·m/U, a {a:.4g} rad/s, b {b:.4g} N·m·s/rad, lambda {cfg.controller.feedforward.lambda_rad_s:g} rad/s")
     if not disc["stable"]:
         print(f"vvdyno-rt design: the discrete closed loop is unstable (max |z| = {disc['max_pole_radius']:.6f} >= 1); "

@@ -13,7 +13,7 @@ from ..config import Config
 from .design import DesignError, FeedbackDesign, synthesize
 from .feedback import Feedback
 from .feedforward import Feedforward
-from .observer import TorqueObserver
+from .kalman import ObserverParams, build_observer
 from .vehicle import VirtualVehicle
 
 FLAG_SAT_HIGH = 1
@@ -43,7 +43,7 @@ class Controller:
             raise DesignError(
                 f"the feedback design gives an unstable discrete closed loop (max |z| = "
                 f"{self.design.checks['discrete']['max_pole_radius']:.4f}); see `vvdyno-rt design`")
-        self.observer = TorqueObserver(cfg.rig.j_trans_kgm2, c.observer.pole_rad_s, dt, c.observer.order)
+        self.observer = build_observer(ObserverParams.from_config(cfg))  # i11: kalman.py (or eq. 14's TorqueObserver)
         self.vehicle = VirtualVehicle(cfg.vehicle, dt)
         k, a, b = actuator_params(cfg)
         self.k_nm_per_u, self.a_rad_s, self.b_damping = k, a, b
@@ -119,10 +119,10 @@ class Controller:
         obs = self.observer
         t_hat = obs.step(t_meas, w)
         w_v = self.vehicle.step(t_hat)
-        t_use = t_hat + self.prediction_s * obs.t_rate if self.prediction_s else t_hat
+        t_use = obs.t_ff + self.prediction_s * obs.t_rate if self.prediction_s else obs.t_ff  # i11: the feedforward's estimate
         u_ff = self.ff.step(t_use, self.vehicle.road.torque(w_v), w_v, dp_pa)
         fb = self.fb
-        e = w_v - w
+        e = w_v - obs.w_fb  # i11: the speed the feedback sees (the observer's low-pass on w, if any)
         flags = 0
         if self.rec_on:
             sat = self.flags & (FLAG_SAT_HIGH | FLAG_SAT_LOW)

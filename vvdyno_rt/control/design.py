@@ -178,6 +178,7 @@ class FeedbackDesign:
     k_tustin: float  # the s -> k_tustin (z-1)/(z+1) factor
     c_discrete: Tf = field(default=None)  # type: ignore[assignment]
     checks: dict = field(default_factory=dict)
+    speed_filter_rad_s: float | None = None  # the first-order low-pass on the speed the feedback sees (sensors.*)
 
     def summary(self) -> dict:
         d = {
@@ -258,6 +259,7 @@ def synthesize(cfg: Config, *, delay_samples: int = 1) -> FeedbackDesign:
     des = FeedbackDesign(
         structure=fb.structure, model=model, plant_ol=plant_ol, target=target, c=c_tf, gain=g,
         gain_synthesized=g_syn, ki=ki, kf=kf, pole_c=c_pole, kp_inner=kp_inner, dt=dt, prewarp=prewarp, k_tustin=k_t,
+        speed_filter_rad_s=cfg.controller.sensors.speed_filter_rad_s,
     )
     des.c_discrete = tustin_tf(c_tf, dt, prewarp)
     des.checks = closed_loop_checks(des, delay_samples=delay_samples)
@@ -281,13 +283,13 @@ def closed_loop_checks(des: FeedbackDesign, *, delay_samples: int = 1) -> dict:
     # discrete C against continuous C below 100 rad/s
     fgrid = np.logspace(-1, 2, 60)
     c_err = np.abs(des.c_discrete.freq(fgrid) - des.c.freq(fgrid)) / np.abs(des.c.freq(fgrid))
-    # continuous margins of the loop the open-loop plant sees
+    # continuous margins of the loop the open-loop plant sees (with the speed low-pass, if any)
     l_cont = effective_controller(des, des.c) * des.plant_ol
+    if des.speed_filter_rad_s:
+        l_cont = l_cont * Tf([des.speed_filter_rad_s], [1.0, des.speed_filter_rad_s])
     gm_c, pm_c, wc_c = margins(l_cont, None)
-    # discrete loop: ZOH plant, Tustin C, measurement delay
-    pd = zoh_tf(des.plant_ol, des.dt)
-    delay = Tf([1.0], [1.0] + [0.0] * delay_samples, des.dt)
-    l_disc = effective_controller(des, des.c_discrete) * pd * delay
+    # discrete loop: ZOH plant, Tustin C, measurement delay, the speed low-pass
+    l_disc = discrete_loop(des, delay_samples)
     char = np.polyadd(l_disc.den, l_disc.num)
     poles = np.roots(char)
     gm_d, pm_d, wc_d = margins(l_disc, des.dt)
@@ -306,6 +308,71 @@ def closed_loop_checks(des: FeedbackDesign, *, delay_samples: int = 1) -> dict:
             "stable": bool(np.all(np.abs(poles) < 1.0)),
         },
     }
+
+
+def speed_filter_tf(des: FeedbackDesign) -> Tf:
+    """y[k] = y[k-1] + g (w[k] - y[k-1]), g = 1 - e^(-w_f dt): g z / (z - (1 - g)); 1 without a filter."""
+    if not des.speed_filter_rad_s:
+        return Tf([1.0], [1.0], des.dt)
+    g = 1.0 - math.exp(-des.speed_filter_rad_s * des.dt)
+    return Tf([g, 0.0], [1.0, -(1.0 - g)], des.dt)
+
+
+def discrete_loop(des: FeedbackDesign, delay_samples: int = 1) -> Tf:
+    """L(z): Tustin C (as the open-loop plant sees it) x ZOH plant x measurement delay x the speed low-pass."""
+    pd = zoh_tf(des.plant_ol, des.dt)
+    delay = Tf([1.0], [1.0] + [0.0] * delay_samples, des.dt)
+    return effective_controller(des, des.c_discrete) * pd * delay * speed_filter_tf(des)
+
+
+def noise_gains(cfg: Config, des: FeedbackDesign, observer, *, f_lo_hz: float = 10.0, delay_samples: int = 1) -> dict:
+    """Design-level noise gain: the std of the dyno torque above f_lo_hz that the configured sensor noise
+    (controller.sensors.*) makes, through (a) the feedforward: cell -> T_ff filter -> eq. 15 -> inversion + swashplate
+    (a first-order lag at lambda) and (b) the feedback: encoder -> speed low-pass -> C -> swashplate -> K; both
+    closed by the speed loop's sensitivity S = 1 / (1 + L). Times J_veh / J_shaft: the torque the vehicle's side of
+    the shaft would need on the road for the motion it makes (the eq. 5 error it causes above the loop's bandwidth)."""
+    from ..units import RPM_RAD_S
+    from .core import actuator_params
+
+    dt = des.dt
+    sens = cfg.controller.sensors
+    k, a, _b = actuator_params(cfg)
+    lam = cfg.controller.feedforward.lambda_rad_s
+    c_veh = 1.0 - cfg.rig.j_shaft_kgm2 / cfg.vehicle.j_veh_kgm2
+    f = np.linspace(f_lo_hz, 0.5 / dt, 4000)
+    z = np.exp(2j * np.pi * f * dt)
+    s_cl = 1.0 / (1.0 + discrete_loop(des, delay_samples)(z))
+    el = math.exp(-lam * dt)
+    g_inv = (1.0 - el) / (z - el)  # inversion + swashplate: D -> x through a lag at lambda (exact for the model inversion)
+    ea = math.exp(-a * dt)
+    act = (1.0 - ea) / (z - ea)  # the swashplate: U -> D
+    ad, bd = observer_ff_matrices(observer)
+    eye = np.eye(ad.shape[0])
+    h_obs = np.array([np.linalg.solve(zi * eye - ad, bd)[1, :] for zi in z])  # (T_meas, w) -> T_ff estimate
+    h_t = c_veh * g_inv * h_obs[:, 0] * s_cl
+    c_eff = effective_controller(des, des.c_discrete)(z) * speed_filter_tf(des)(z)
+    h_w = (k * act * c_eff + c_veh * g_inv * h_obs[:, 1]) * s_cl
+    var_t = sens.torque_noise_std_nm**2 + sens.torque_resolution_nm**2 / 12.0
+    var_w = (sens.speed_noise_std_rpm**2 + sens.speed_resolution_rpm**2 / 12.0) * RPM_RAD_S**2
+    df = f[1] - f[0]
+    # white noise of variance v per sample: one-sided PSD 2 v dt per Hz
+    std_t = math.sqrt(float(np.sum(np.abs(h_t) ** 2)) * 2.0 * var_t * dt * df)
+    std_w = math.sqrt(float(np.sum(np.abs(h_w) ** 2)) * 2.0 * var_w * dt * df)
+    tot = math.hypot(std_t, std_w)
+    ratio = cfg.vehicle.j_veh_kgm2 / cfg.rig.j_shaft_kgm2
+    return {"band_hz": [f_lo_hz, 0.5 / dt], "torque_cell_to_dyno_torque_nm": std_t, "encoder_to_dyno_torque_nm": std_w,
+            "dyno_torque_noise_nm": tot, "vehicle_side_equivalent_nm": tot * ratio,
+            "gain_cell_to_dyno_torque_at_20_hz": float(abs(np.interp(20.0, f, np.abs(h_t)))),
+            "gain_cell_to_dyno_torque_at_100_hz": float(abs(np.interp(100.0, f, np.abs(h_t))))}
+
+
+def observer_ff_matrices(obs) -> tuple[np.ndarray, np.ndarray]:
+    """(A, B) of the filter whose estimate the feedforward uses, inputs (T_meas, w): the state 1 is the torque."""
+    slow = getattr(obs, "slow", None)
+    if slow is not None:
+        return slow.design.ad, slow.design.bd
+    n = obs.order
+    return np.array(obs._ad).reshape(n, n), np.array(obs._bd).reshape(n, 2)
 
 
 def margins(loop: Tf, dt: float | None) -> tuple[float | None, float | None, float | None]:

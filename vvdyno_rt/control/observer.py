@@ -44,7 +44,12 @@ def zoh(A: np.ndarray, B: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray
 class TorqueObserver:
     """Plain-float realisation; step() costs a handful of multiply-adds."""
 
-    __slots__ = ("order", "_ad", "_bd", "w_hat", "t_hat", "t_rate")
+    __slots__ = ("order", "_ad", "_bd", "w_hat", "t_hat", "t_rate", "w_fb", "_kw")
+
+    @property
+    def t_ff(self) -> float:
+        """The estimate the feedforward uses: the same as the virtual vehicle's (kalman.NoiseAwareObserver differs)."""
+        return self.t_hat
 
     def __init__(self, j_trans: float, pole: float, dt: float, order: int = 2):
         A, B = observer_matrices(j_trans, pole, order)
@@ -55,13 +60,22 @@ class TorqueObserver:
         self.w_hat = 0.0
         self.t_hat = 0.0
         self.t_rate = 0.0
+        self.w_fb = 0.0  # the speed the feedback sees (set_speed_filter: low-passed)
+        self._kw = 1.0
+
+    def set_speed_filter(self, rad_s: float | None, dt: float) -> None:
+        from .kalman import speed_filter_gain
+
+        self._kw = speed_filter_gain(rad_s, dt)
 
     def reset(self, w: float, t_meas: float) -> None:
         self.w_hat = w
         self.t_hat = t_meas
         self.t_rate = 0.0
+        self.w_fb = w
 
     def step(self, t_meas: float, w: float) -> float:
+        self.w_fb += self._kw * (w - self.w_fb)
         x0, x1 = self.w_hat, self.t_hat
         if self.order == 2:
             a00, a01, a10, a11 = self._ad
