@@ -1,5 +1,6 @@
-"""Torque fidelity across the spectrum: ours (config/paper-rig.yaml) and the paper as printed
-(config/paper-literal.yaml) in the same conditions, the table of issue 11.
+"""Torque fidelity across the spectrum: ours (config/paper-rig.yaml), the paper as printed
+(config/paper-literal.yaml) and the noise-aware layer (config/noise-aware.yaml) in the same conditions, the table of
+issue 11.
 
     python bench/bench_fidelity.py [--duration S] [--seed N] [--plant-set k=v ...] [--set k=v ...] [--cycle NAME]
 
@@ -27,6 +28,7 @@ from vvdyno_rt.cycles import load_cycle  # noqa: E402
 CONTROLLERS = {
     "ours": [ROOT / "config/paper-rig.yaml"],
     "paper_literal": [ROOT / "config/paper-rig.yaml", ROOT / "config/paper-literal.yaml"],
+    "noise_aware": [ROOT / "config/paper-rig.yaml", ROOT / "config/noise-aware.yaml"],
 }
 PLANT = [ROOT / "config/plant/paper-rig.yaml"]
 ROW_KEYS = ("torque_err_true_fullband_std_nm", "torque_err_true_below_10hz_std_nm", "torque_err_true_above_10hz_std_nm",
@@ -63,11 +65,13 @@ def main() -> None:
         if a.only and name != a.only:
             continue
         out[name] = one(name, a.set, a.plant_set, a.seed, a.duration, a.cycle)
-    if "ours" in out and "paper_literal" in out:
-        o, p = out["ours"], out["paper_literal"]
-        out["ratio_fullband"] = o["torque_err_true_fullband_std_nm"] / p["torque_err_true_fullband_std_nm"]
-        out["ratio_above_10hz"] = o["torque_err_true_above_10hz_std_nm"] / p["torque_err_true_above_10hz_std_nm"]
-        out["ratio_dyno_torque_noise"] = o["dyno_torque_noise_nm"] / p["dyno_torque_noise_nm"]
+    for name in ("ours", "noise_aware"):
+        if name in out and "paper_literal" in out:
+            o, p = out[name], out["paper_literal"]
+            out[f"{name}_vs_paper_literal"] = {
+                "fullband": o["torque_err_true_fullband_std_nm"] / p["torque_err_true_fullband_std_nm"],
+                "above_10hz": o["torque_err_true_above_10hz_std_nm"] / p["torque_err_true_above_10hz_std_nm"],
+                "dyno_torque_noise": o["dyno_torque_noise_nm"] / p["dyno_torque_noise_nm"]}
     print(json.dumps(out, indent=1))
 
 

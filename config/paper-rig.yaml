@@ -16,12 +16,12 @@ vehicle:
   road_load: {kind: physical, crr: 0.010, cd_a_m2: 0.70, air_density_kg_m3: 1.2}
 controller:
   observer:
-    kind: kalman                  # steady-state Kalman filters designed on the noise model below (kalman.py)
+    kind: poles                   # eq. 14 at pole_rad_s; kalman: config/noise-aware.yaml (issue 11)
     powertrain_bandwidth_hz: 1.6  # the vehicle's torque follows its demand with ~0.1 s of lag ...
     demand_walk_nm_per_sqrt_s: 17 # ... and the demand moves ~17 N*m in a second (UDDS x 0.65, default car)
     ff_noise_weight: null         # the feedforward's filter: noise weighted J_veh / J_shaft (what it costs there)
     ff_gate_nm: 6.0               # a gap beyond this between the two filters is a real step: the feedforward takes it at once
-    pole_rad_s: 500               # kind: poles (eq. 14) only
+    pole_rad_s: 500               # kind: poles (eq. 14)
     order: 3
   sensors:                        # the noise model: what the cell and the encoder really deliver
     torque_sign: 1
@@ -30,7 +30,7 @@ controller:
     torque_resolution_nm: 0.05
     speed_noise_std_rpm: 0.0
     speed_resolution_rpm: 0.1
-    speed_filter_rad_s: 300       # the feedback's speed low-pass (the encoder's steps stay off the swashplate)
+    speed_filter_rad_s: null      # the feedback's speed low-pass (noise-aware.yaml: 300 rad/s)
   feedforward:
     enabled: true
     lambda_rad_s: 300
@@ -43,9 +43,9 @@ controller:
   feedback:
     structure: series
     model: {k: 2835, p1: 5.6028, p2: 0.2972}   # eq. 12
-    omega_n_rad_s: 100             # 150 passed the encoder's 0.1 rpm steps into the dyno torque (issue 11); margins: vvdyno-rt design
+    omega_n_rad_s: 150             # PM 66 deg, GM 19 dB with one sample of delay (vvdyno-rt design)
     zeta: 1.0
-    slow_pole_rad_s: 25.0          # the mechanical pole (0.30 rad/s) moved, not cancelled: the low-frequency gain that 100 rad/s lacks
+    slow_pole_rad_s: 5.0           # the mechanical pole (0.30 rad/s) moved, not cancelled: no slow tail after a disturbance
     recovery_tau_s: 0.3            # after saturation, hand back the speed error gently ...
     recovery_torque_nm: 1.0        # ... with at most 1 N*m of extra dyno torque (verify response: no overshoot)
     recovery_max_tau_s: 1.0        # ... unless a large error would then take longer than this time constant

@@ -180,10 +180,7 @@ def test_slow_pole_design_moves_the_mechanical_pole_and_keeps_the_pid_form():
     wn = cfg.controller.feedback.omega_n_rad_s
     want = sorted([-m.p1, -cfg.controller.feedback.slow_pole_rad_s, -wn, -wn])
     assert sorted(np.roots(char).real) == pytest.approx(want, rel=1e-4, abs=1e-3)
-    # issue 11: the default trades phase margin (66 -> 44 deg, with the 300 rad/s speed low-pass and the slow pole at
-    # 25 rad/s) for the encoder's noise; the floor is what a test-cell loop should never go below
-    d = des.checks["discrete"]
-    assert d["stable"] and d["phase_margin_deg"] > 40 and d["gain_margin_db"] > 10
+    assert des.checks["discrete"]["stable"] and des.checks["discrete"]["phase_margin_deg"] > 60
     youla = synthesize(load_config(sets=["controller.feedback.slow_pole_rad_s=null"]))
     same = synthesize(load_config(sets=[f"controller.feedback.slow_pole_rad_s={m.p2}"]))
     assert same.c.num == pytest.approx(youla.c.num, rel=1e-9) and same.c.den == pytest.approx(youla.c.den, rel=1e-9)
@@ -305,7 +302,7 @@ def test_saturation_recovery_holds_from_each_clamps_own_onset():
     The speed steps here are instantaneous: with the feedback's speed low-pass (issue 11) the clamp is reached while
     the filtered error is still arriving and the hold takes that smaller error (the recovery then hands it back
     over ~recovery_tau_s); this test is about the hold logic, so it runs on the raw speed."""
-    cfg = load_config(sets=["controller.sensors.speed_filter_rad_s=null"])
+    cfg = Config()
     ctl = Controller(cfg)
     dp = cfg.rig.dp_nominal_pa
     ctl.reset(100.0, 0.0, dp)
@@ -378,6 +375,6 @@ def test_discretization_helpers_equal_scipy_signal(prewarp):
 
 def test_design_includes_the_speed_filter_in_the_margins():
     """The feedback's speed low-pass is in the loop: it costs phase at the crossover, and `design` shows that."""
-    with_f = synthesize(Config()).checks["discrete"]
-    without = synthesize(load_config(sets=["controller.sensors.speed_filter_rad_s=null"])).checks["discrete"]
+    with_f = synthesize(load_config(sets=["controller.sensors.speed_filter_rad_s=300"])).checks["discrete"]
+    without = synthesize(Config()).checks["discrete"]
     assert with_f["phase_margin_deg"] < without["phase_margin_deg"] - 5

@@ -9,7 +9,15 @@ from vvdyno_rt.config import Config, load_config
 from vvdyno_rt.control.core import Controller
 from vvdyno_rt.control.design import noise_gains, synthesize
 from vvdyno_rt.control.kalman import KalmanObserver, NoiseAwareObserver, NoiseModel, ObserverParams, build_observer, design
+from pathlib import Path
+
 from vvdyno_rt.units import RPM_RAD_S
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def noise_aware(*sets):
+    return load_config([ROOT / "config/paper-rig.yaml", ROOT / "config/noise-aware.yaml"], list(sets))
 
 DT = 1e-3
 J = 0.0064
@@ -61,9 +69,9 @@ def test_feedforward_filter_passes_less_cell_noise_than_the_eq14_observer():
     """White cell noise only: the std of the feedforward's estimate is far below eq. 14's at 500 rad/s."""
     rng = np.random.default_rng(1)
     n = rng.normal(0.0, 0.3, 20000)
-    cfg = Config()
+    cfg = noise_aware()
     ours = build_observer(ObserverParams.from_config(cfg))
-    lit = build_observer(ObserverParams.from_config(load_config(sets=["controller.observer.kind=poles"])))
+    lit = build_observer(ObserverParams.from_config(Config()))
     for o in (ours, lit):
         o.reset(10.0, 0.0)
     a, b, v = [], [], []
@@ -78,9 +86,9 @@ def test_feedforward_filter_passes_less_cell_noise_than_the_eq14_observer():
 
 
 def test_the_gate_meets_a_step_without_the_slow_filters_lag():
-    cfg = Config()
+    cfg = noise_aware()
     on = build_observer(ObserverParams.from_config(cfg))
-    off = build_observer(ObserverParams.from_config(load_config(sets=["controller.observer.ff_gate_nm=null"])))
+    off = build_observer(ObserverParams.from_config(noise_aware("controller.observer.ff_gate_nm=null")))
     for o in (on, off):
         o.reset(10.0, 0.0)
     for k in range(60):
@@ -90,20 +98,33 @@ def test_the_gate_meets_a_step_without_the_slow_filters_lag():
 
 
 def test_noise_gain_is_lower_for_ours_and_grows_with_the_configured_noise():
-    cfg = Config()
+    cfg = noise_aware()
     ours = noise_gains(cfg, synthesize(cfg), build_observer(ObserverParams.from_config(cfg)))
-    loud_cfg = load_config(sets=["controller.sensors.torque_noise_std_nm=0.6"])
+    loud_cfg = noise_aware("controller.sensors.torque_noise_std_nm=0.6")
     loud = noise_gains(loud_cfg, synthesize(loud_cfg), build_observer(ObserverParams.from_config(loud_cfg)))
     assert loud["torque_cell_to_dyno_torque_nm"] > 1.2 * ours["torque_cell_to_dyno_torque_nm"]
-    old_cfg = load_config(sets=["controller.observer.kind=poles", "controller.sensors.speed_filter_rad_s=null"])
+    old_cfg = Config()
     old = noise_gains(old_cfg, synthesize(old_cfg), build_observer(ObserverParams.from_config(old_cfg)))
     assert old["dyno_torque_noise_nm"] > 3 * ours["dyno_torque_noise_nm"]
 
 
 def test_controller_stays_pure_and_deterministic():
-    a, b = Controller(Config()), Controller(Config())
+    a, b = Controller(noise_aware()), Controller(noise_aware())
     for c in (a, b):
         c.reset(10.0, 5.0, 1.45e7)
     ua = [a.step(10.0 + 0.001 * k, 5.0 + math.sin(k / 50), 1.45e7) for k in range(500)]
     ub = [b.step(10.0 + 0.001 * k, 5.0 + math.sin(k / 50), 1.45e7) for k in range(500)]
     assert ua == ub and all(math.isfinite(u) for u in ua)
+
+
+def test_noise_aware_layer_on_a_cycle_segment_beats_the_default_over_the_full_band():
+    """60 s of UDDS x 0.65: the layer's full-band error and dyno torque noise against today's default's."""
+    from vvdyno_rt import sim
+    from vvdyno_rt.config import PlantConfig
+
+    base = sim.run(Config(), PlantConfig(), duration_s=60.0).metrics
+    ours = sim.run(noise_aware(), PlantConfig(), duration_s=60.0).metrics
+    assert ours["torque_err_true_fullband_std_nm"] < 0.6 * base["torque_err_true_fullband_std_nm"]
+    assert ours["torque_err_true_above_10hz_std_nm"] < 0.4 * base["torque_err_true_above_10hz_std_nm"]
+    # U above 10 Hz (on 60 s the dyno torque above 10 Hz is dominated by the start-up's torque step, for both)
+    assert ours["u_noise_above_10hz"] < 0.3 * base["u_noise_above_10hz"]

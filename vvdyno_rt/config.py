@@ -184,7 +184,7 @@ class PlantModel(_Model):
 class ObserverConfig(_Model):
     # kalman: steady-state Kalman filters designed on the noise model (controller.sensors.* and the two powertrain
     # figures below); poles: eq. 14 with all poles at pole_rad_s (the paper's, bandwidth only)
-    kind: Literal["kalman", "poles"] = "kalman"
+    kind: Literal["kalman", "poles"] = "poles"
     pole_rad_s: Q(ge=1, le=1e5) = 500.0
     order: Annotated[Literal[2, 3], BeforeValidator(_not_bool)] = 3  # 3 adds a torque-rate state (no lag on ramps)
     # the vehicle torque's model (kind kalman): the powertrain follows its demand with this first-order bandwidth,
@@ -220,7 +220,7 @@ class FeedforwardConfig(_Model):
 class FeedbackConfig(_Model):
     structure: Literal["series", "paper"] = "series"
     model: PlantModel = Field(default_factory=PlantModel)
-    omega_n_rad_s: Q(ge=0.1, le=1e5) = 100.0
+    omega_n_rad_s: Q(ge=0.1, le=1e5) = 150.0
     zeta: Q(ge=0.01, le=10) = 1.0
     prewarp_rad_s: Q(ge=0.1, le=1e6) | None = None  # Tustin pre-warp frequency; default omega_n
     kp_inner: Q(ge=1e-7, le=10) = 0.001  # structure 'paper': inner proportional loop gain [U per rad/s]
@@ -229,7 +229,7 @@ class FeedbackConfig(_Model):
     gain_override: Q(ge=1e-6, le=1e6) | None = None  # replaces the synthesized gain (158.7 reproduces eq. 19 as printed)
     # Where the closed loop puts the model's slow (mechanical, ~0.3 rad/s) pole. null: C cancels it (the
     # paper's Youla design, T = T0 exactly), so a disturbance at the plant input decays at that pole's rate.
-    slow_pole_rad_s: Q(ge=1e-4, le=1e4) | None = 25.0
+    slow_pole_rad_s: Q(ge=1e-4, le=1e4) | None = 5.0
     anti_windup: StrictBool = True
     # Saturation recovery: the speed error built up while U was at its limit is handed back to the feedback
     # gently (time constant recovery_tau_s, at most recovery_torque_nm of extra dyno torque) instead of being
@@ -272,7 +272,7 @@ class SensorsConfig(_Model):
     speed_resolution_rpm: Q(ge=0, le=1e3) = 0.1
     # first-order low-pass on the speed the feedback sees [rad/s] (null: none): the encoder's resolution steps
     # would otherwise reach the swashplate through the feedback's high-frequency gain; `design` includes it
-    speed_filter_rad_s: Q(ge=1, le=1e5) | None = 300.0
+    speed_filter_rad_s: Q(ge=1, le=1e5) | None = None
 
     @model_validator(mode="after")
     def _some_noise(self) -> SensorsConfig:

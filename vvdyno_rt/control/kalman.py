@@ -183,7 +183,8 @@ class NoiseAwareObserver:
         self.w_hat = self.w_fb = w
 
     def step(self, t_meas: float, w: float) -> float:
-        self.w_fb += self._kw * (w - self.w_fb)
+        kw = self._kw
+        self.w_fb = w if kw == 1.0 else self.w_fb + kw * (w - self.w_fb)
         s = self.slow
         tf = s.step(t_meas, w)
         f = self.fast

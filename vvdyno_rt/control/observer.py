@@ -75,7 +75,8 @@ class TorqueObserver:
         self.w_fb = w
 
     def step(self, t_meas: float, w: float) -> float:
-        self.w_fb += self._kw * (w - self.w_fb)
+        kw = self._kw
+        self.w_fb = w if kw == 1.0 else self.w_fb + kw * (w - self.w_fb)
         x0, x1 = self.w_hat, self.t_hat
         if self.order == 2:
             a00, a01, a10, a11 = self._ad
