@@ -299,7 +299,10 @@ def test_saturation_recovery_never_latches_the_clamp():
 
 def test_saturation_recovery_holds_from_each_clamps_own_onset():
     """A clamp after an earlier one starts its hold from its own error, not the old clamp's: a shaft too slow
-    (upper clamp), back to w_v, then too fast (lower clamp) must see the feedback keep pushing U down."""
+    (upper clamp), back to w_v, then too fast (lower clamp) must see the feedback keep pushing U down.
+    The speed steps here are instantaneous: with the feedback's speed low-pass (issue 11) the clamp is reached while
+    the filtered error is still arriving and the hold takes that smaller error (the recovery then hands it back
+    over ~recovery_tau_s); this test is about the hold logic, so it runs on the raw speed."""
     cfg = Config()
     ctl = Controller.from_config(cfg)
     dp = cfg.rig.dp_nominal_pa
@@ -369,3 +372,10 @@ def test_discretization_helpers_equal_scipy_signal(prewarp):
         bn, bd = signal.bilinear(t.num, t.den, fs=fs)
         tt = tustin_tf(t, dt, prewarp)
         assert np.allclose(bn, tt.num, rtol=1e-9, atol=1e-15) and np.allclose(bd, tt.den, rtol=1e-9)
+
+
+def test_design_includes_the_speed_filter_in_the_margins():
+    """The feedback's speed low-pass is in the loop: it costs phase at the crossover, and `design` shows that."""
+    with_f = design_of(load_config(sets=["controller.sensors.speed_filter_rad_s=300"])).checks["discrete"]
+    without = design_of(Config()).checks["discrete"]
+    assert with_f["phase_margin_deg"] < without["phase_margin_deg"] - 5

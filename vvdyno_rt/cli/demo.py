@@ -226,7 +226,9 @@ def run(args) -> int:
     else:
         print(f"demo: {m['bus']} {args.mode}, {m['steps']} ticks ({m['running_steps']} RUNNING), db {db}")
         print(f"  window                  {m['window']}")
-        print_table(m, ["speed_track_rms_rpm", "speed_track_max_rpm", "torque_err_std_nm", "torque_err_true_std_nm",
+        print_table(m, ["speed_track_rms_rpm", "speed_track_max_rpm", "torque_err_true_fullband_std_nm",
+                        "torque_err_true_bands_nm", "torque_err_true_mean_nm", "dyno_torque_noise_nm",
+                        "torque_err_meas_lowpass_std_nm", "torque_err_true_lowpass_std_nm",
                         "road_fidelity_rms_rpm", "road_fidelity_max_rpm", "driver_err_std_rpm", "u_saturated_fraction",
                         "period_jitter_p50_us", "period_jitter_p99_us", "period_jitter_p999_us",
                         "overruns", "overrun_fraction", "missing_ticks_in_window", "compute_p99_us", "frames_missed", "fault"])

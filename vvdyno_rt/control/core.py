@@ -18,7 +18,7 @@ from .adaptive import AdaptiveGain
 from .design import DesignError, FeedbackDesign, synthesize
 from .feedback import Feedback
 from .feedforward import Feedforward
-from .observer import TorqueObserver
+from .kalman import build_observer
 from .params import ControllerParams
 from .recovery import SaturationRecovery
 from .vehicle import VirtualVehicle
@@ -49,7 +49,7 @@ class Controller:
                 f"the feedback design gives an unstable discrete closed loop (max |z| = "
                 f"{self.design.checks['discrete']['max_pole_radius']:.4f}); see `vvdyno-rt design`")
         o, ff, fb, lim = p.observer, p.feedforward, p.feedback, p.limits
-        self.observer = TorqueObserver(o.j_trans_kgm2, o.pole_rad_s, dt, o.order)
+        self.observer = build_observer(o)  # eq. 14's pole-placed observer, or the noise-aware one (kalman.py)
         self.vehicle = VirtualVehicle(p.vehicle, dt)
         self.k_nm_per_u, self.a_rad_s, self.b_damping = ff.k_nm_per_u, ff.a_rad_s, ff.damping_nms_per_rad
         self.ff = Feedforward(
@@ -118,10 +118,10 @@ class Controller:
         obs = self.observer
         t_hat = obs.step(t_meas, w)
         w_v = self.vehicle.step(t_hat)
-        t_use = t_hat + self.prediction_s * obs.t_rate if self.prediction_s else t_hat
+        t_use = obs.t_ff + self.prediction_s * obs.t_rate if self.prediction_s else obs.t_ff  # i11: the feedforward's estimate
         u_ff = self.ff.step(t_use, self.vehicle.road.torque(w_v), w_v, dp_pa)
         rec = self.recovery
-        e = w_v - w
+        e = w_v - obs.w_fb  # the speed the feedback sees (the observer's low-pass on w, if any)
         if rec.on and (self.flags & SATURATED or rec.delta != 0.0 or rec.hold is not None):
             e = rec.error(e, self.flags)  # (otherwise it would return e unchanged)
         flags = FLAG_RECOVERING if rec.delta != 0.0 else 0

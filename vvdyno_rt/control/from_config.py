@@ -10,7 +10,7 @@ import math
 
 from ..config import CoastdownRoadLoad, Config, VehicleConfig
 from ..units import G
-from .params import (ControllerParams, FeedbackParams, FeedforwardParams, LimitsParams, ObserverParams,
+from .params import (ControllerParams, FeedbackParams, FeedforwardParams, LimitsParams, NoiseModel, ObserverParams,
                      RoadLoadParams, VehicleParams)
 
 
@@ -44,6 +44,21 @@ def actuator(cfg: Config) -> tuple[float, float, float]:
     return m.k * j / a, a, bj * j
 
 
+def observer(cfg: Config) -> ObserverParams:
+    """The observer's parameters: eq. 14's pole-placed one, or the noise-aware Kalman filters (kalman.py) designed
+    against the stated sensor noise (controller.sensors.*) and the powertrain's bandwidth."""
+    from ..units import RPM_RAD_S
+
+    o, s = cfg.controller.observer, cfg.controller.sensors
+    model = NoiseModel(s.torque_noise_std_nm, s.torque_resolution_nm, s.speed_noise_std_rpm * RPM_RAD_S,
+                       s.speed_resolution_rpm * RPM_RAD_S, 2.0 * math.pi * o.powertrain_bandwidth_hz,
+                       o.demand_walk_nm_per_sqrt_s)
+    w = o.ff_noise_weight if o.ff_noise_weight is not None else cfg.vehicle.j_veh_kgm2 / cfg.rig.j_shaft_kgm2
+    return ObserverParams(kind=o.kind, j_trans=cfg.rig.j_trans_kgm2, dt=cfg.loop.dt_s, pole_rad_s=o.pole_rad_s,
+                          order=o.order, model=model, ff_noise_weight=max(1.0, w),
+                          speed_filter_rad_s=s.speed_filter_rad_s, ff_gate_nm=o.ff_gate_nm)
+
+
 def feedback(cfg: Config) -> FeedbackParams:
     f = cfg.controller.feedback
     return FeedbackParams(
@@ -52,7 +67,7 @@ def feedback(cfg: Config) -> FeedbackParams:
         inner_model_num=f.inner_model_num, inner_model_den=tuple(f.inner_model_den),
         gain_override=f.gain_override, slow_pole_rad_s=f.slow_pole_rad_s, anti_windup=f.anti_windup,
         recovery_tau_s=f.recovery_tau_s, recovery_torque_nm=f.recovery_torque_nm,
-        recovery_max_tau_s=f.recovery_max_tau_s,
+        recovery_max_tau_s=f.recovery_max_tau_s, speed_filter_rad_s=cfg.controller.sensors.speed_filter_rad_s,
     )
 
 
@@ -66,7 +81,7 @@ def controller(cfg: Config) -> ControllerParams:
         j_shaft_kgm2=cfg.rig.j_shaft_kgm2,
         dp_nominal_pa=cfg.rig.dp_nominal_pa,
         vehicle=vehicle(cfg.vehicle),
-        observer=ObserverParams(cfg.rig.j_trans_kgm2, c.observer.pole_rad_s, c.observer.order),
+        observer=observer(cfg),
         feedforward=FeedforwardParams(
             k_nm_per_u=k, a_rad_s=a, damping_nms_per_rad=b, lambda_rad_s=ff.lambda_rad_s,
             damping_compensation=ff.damping_compensation, pressure_compensation=ff.pressure_compensation,

@@ -27,11 +27,39 @@ class VehicleParams:
     road: RoadLoadParams
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(frozen=True)
+class NoiseModel:
+    """The stated model the filter is designed against (all SI)."""
+
+    torque_noise_std_nm: float  # the cell's white noise, per sample
+    torque_resolution_nm: float  # the cell's quantization step (adds step^2 / 12)
+    speed_noise_std_rad_s: float  # the encoder's white noise, per sample
+    speed_resolution_rad_s: float  # the encoder's quantization step (adds step^2 / 12)
+    powertrain_bandwidth_rad_s: float  # the vehicle's torque follows its demand with this first-order bandwidth
+    demand_walk_nm_per_sqrt_s: float  # the demand's random walk: its change over 1 s has about this std
+
+    @property
+    def torque_var(self) -> float:
+        return self.torque_noise_std_nm**2 + self.torque_resolution_nm**2 / 12.0
+
+    @property
+    def speed_var(self) -> float:
+        return self.speed_noise_std_rad_s**2 + self.speed_resolution_rad_s**2 / 12.0
+
+
+@dataclass(frozen=True)
 class ObserverParams:
-    j_trans_kgm2: float
-    pole_rad_s: float
-    order: int = 3
+    """Everything the observer needs, in plain numbers (built from the Config by from_config)."""
+
+    kind: str  # "kalman" | "poles"
+    j_trans: float
+    dt: float
+    pole_rad_s: float = 500.0  # poles
+    order: int = 3  # poles
+    model: NoiseModel | None = None  # kalman
+    ff_noise_weight: float = 1.0  # kalman
+    ff_gate_nm: float | None = None  # kalman: the feedforward filter takes the fast one's state beyond this gap
+    speed_filter_rad_s: float | None = None  # the feedback's speed low-pass (both kinds)
 
 
 @dataclass(frozen=True, slots=True)
@@ -69,6 +97,7 @@ class FeedbackParams:
     recovery_tau_s: float = 0.3
     recovery_torque_nm: float | None = 1.0
     recovery_max_tau_s: float = 1.0
+    speed_filter_rad_s: float | None = None  # the low-pass on the speed the feedback sees (controller.sensors)
 
 
 @dataclass(frozen=True, slots=True)
