@@ -23,6 +23,8 @@ from __future__ import annotations
 import math
 from .config import SupervisorConfig
 from .flags import Fault, State
+
+_RUNNING = State.RUNNING
 from .units import RPM_RAD_S
 
 
@@ -142,17 +144,15 @@ class Supervisor:
         the codec refused so far, the last reason). Sets ``started`` / ``resumed`` (StartRule)."""
         rule = self._rule
         before = self.state
-        rule.h2, rule.h1 = rule.h1, before  # rule.begin(before), inlined: this runs every tick
-        st = self._decide(now, r)
-        started = st == State.RUNNING and before != State.RUNNING
+        rule.h2, rule.h1 = rule.h1, before  # rule.begin(before), inlined: this runs every tick of every mode
+        if before is _RUNNING and self._steady(now, r):  # RUNNING stays RUNNING: nothing started
+            rule.started = rule.resumed = self.started = self.resumed = False
+            return _RUNNING
+        st = self._decide_full(now, r)
+        started = st == _RUNNING and before != _RUNNING
         rule.started = self.started = started
-        rule.resumed = self.resumed = started and rule.h2 == State.RUNNING
+        rule.resumed = self.resumed = started and rule.h2 == _RUNNING
         return st
-
-    def _decide(self, now: float, r) -> State:  # noqa: ANN001
-        if self.state == State.RUNNING and self._steady(now, r):
-            return State.RUNNING
-        return self._decide_full(now, r)
 
     def _steady(self, now: float, r) -> bool:  # noqa: ANN001
         """The common tick, decided cheaply: RUNNING, nothing new on any error count, every bucket empty, the

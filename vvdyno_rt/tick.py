@@ -22,6 +22,7 @@ from .rundb import Sample
 _NAN = math.nan
 _new = tuple.__new__  # Sample(...) without the generated __new__'s frame: the sim builds one per tick
 _NO_TRUTH = (_NAN, _NAN, _NAN, _NAN)
+_RUNNING = State.RUNNING
 
 
 @dataclass(slots=True)
@@ -92,7 +93,7 @@ class Tick:
         if sup.started:
             ctl.reset(r.w, r.t_meas, r.dp, resume=sup.resumed)  # resumed: after a gap (the swashplate near where it was)
         flags = (0 if r.cell_new else FLAG_NO_NEW_CELL) | (FLAG_OVERRUN if r.stalled_periods else 0)
-        running = state == State.RUNNING
+        running = state is _RUNNING
         if running and late_ms is not None:
             late = late_ms()
             if late is not None:
