@@ -34,6 +34,7 @@ from cantools.autosar.end_to_end import compute_profile2_crc
 
 from . import e2e
 from .config import OWN_MESSAGES, CanConfig, read_control_key
+from ..units import RPM_RAD_S
 
 __all__ = [
     "Codec",
@@ -66,8 +67,8 @@ __all__ = [
     "BAR_TO_PA",
 ]
 
-RPM_TO_RAD_S = math.pi / 30.0
-RAD_S_TO_RPM = 30.0 / math.pi
+RPM_TO_RAD_S = RPM_RAD_S  # units.py holds the one definition
+RAD_S_TO_RPM = 1.0 / RPM_RAD_S
 BAR_TO_PA = 1.0e5
 PA_TO_BAR = 1.0e-5
 
