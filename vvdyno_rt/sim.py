@@ -101,6 +101,7 @@ def run(
     t_veh_profile=None,  # optional callable t -> T_veh demand replacing the driver (verification procedures)
     mode: str = "sim",
     hold: bool = False,
+    controller=None,  # identify: a duck-typed Controller (reset/step/flags/last) in the tick instead of the real one
 ) -> SimResult:
     dt = cfg.loop.dt_s
     if cycle is None:
@@ -109,7 +110,7 @@ def run(
     plant = Plant(plant_cfg, cfg.vehicle, dt, cycle)
     if t_veh_profile is not None:
         plant.driver = ProfileDriver(t_veh_profile, plant.driver)
-    ctl = Controller.from_config(cfg)
+    ctl = Controller.from_config(cfg) if controller is None else controller
     sup = Supervisor(cfg.supervisor, dt, safe_u=cfg.controller.limits.safe_u)
     tick = Tick(ctl, sup, cfg.controller.limits.safe_u)
     io = PlantIO(plant, dt, hold=hold)

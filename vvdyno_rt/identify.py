@@ -1,0 +1,439 @@
+"""Commissioning: identify the rig's physical model (DESIGN §1) from an excitation run through the supervised tick.
+
+    excitation  the controller's place in the tick (sim.run(controller=...)) is taken by `Excitation`, a duck-typed
+                Controller whose step returns U = hold(w_set) + kp (w_set - w) - c T_meas / K + A prbs(t): a PRBS
+                of amplitude A on a weak speed loop around a staircase of set speeds; a speed guard pushes U back
+                when w leaves [w_lo, w_hi] (w_hi below the supervisor's overspeed). The supervisor, its limits
+                and faults run unchanged (a fault aborts the identification; the command is then the safe one).
+    segments    "passive": the vehicle side passive (T_veh = 0); "vehicle": the vehicle applies torque steps
+                (any torque: only the cell's reading enters the fit).
+    fit         scipy.optimize.least_squares on the measured signals only (U as commanded, w and T_meas from the
+                cell, dP from DynoStatus), output error on w over 2 s windows (each window starts at the measured
+                speed), and, passive, the cell's torque:
+                  dD/dt = a (U - D),  T_dyno = -b w + K_q (dP/dP_nom) D,  K_q = K_pump (D w < 0) or K_motor
+                  passive  (J_dyno + J_trans) dw/dt = T_dyno,   T_meas = -(J_trans/J_shaft) T_dyno
+                  vehicle  J_dyno dw/dt = T_meas + T_dyno      (the dyno side of the cell, whatever T_veh is)
+
+Identifiability: with T_veh = 0 the cell reads T_meas = -(J_trans/J_shaft) T_dyno = -J_trans dw/dt, so the
+passive data give a, K/J_shaft, b/J_shaft and J_trans, never K and J apart (scaling K, b and J_dyno together
+leaves w and T_meas unchanged). The torque cell separates them only when a torque other than the dyno's acts:
+the vehicle segment (J_dyno dw/dt = T_meas + T_dyno with T_meas an independent input). Without it (vehicle
+torque 0) the scale comes from rig.j_dyno_kgm2 (stated in the result as assumed, not identified).
+
+The controller's eq.-12-form model follows from the physical one (eq. 10): k = a K / J_shaft, p1 = a,
+p2 = b / J_shaft, K = the mean of the two quadrants (the adaptive gain learns their split).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .config import Config, PlantConfig
+from .control.core import Step
+from .units import PSI_PA, RPM_RAD_S
+
+
+class IdentifyError(ValueError):
+    """The identification cannot run or did not converge (exit 2 / 1 at the CLI)."""
+
+
+PARAMS = ("k_pump_nm_per_u", "k_motor_nm_per_u", "a_rad_s", "damping_nms_per_rad", "j_dyno_kgm2", "j_trans_kgm2")
+
+
+# --------------------------------------------------------------------------------------------------
+# Excitation design
+# --------------------------------------------------------------------------------------------------
+def prbs(n: int, dt: float, hold_min_s: float, hold_max_s: float, rng: np.random.Generator) -> np.ndarray:
+    """A random binary sequence of +-1, n samples, each level held a uniform random time in [hold_min, hold_max]
+    (broadband from ~1/hold_max to ~1/hold_min rad/s: the swashplate pole and the mechanical one)."""
+    out = np.empty(n)
+    i, level = 0, 1.0
+    while i < n:
+        m = max(1, int(round(rng.uniform(hold_min_s, hold_max_s) / dt)))
+        out[i:i + m] = level
+        level = -level
+        i += m
+    return out
+
+
+@dataclass
+class SegmentPlan:
+    kind: str  # "passive" | "vehicle"
+    duration_s: float
+    set_speeds_rad_s: list[float]  # staircase, equal time each
+    seed: int
+    vehicle_torque_nm: float = 0.0
+
+
+@dataclass
+class Plan:
+    segments: list[SegmentPlan]
+    amplitude_u: float
+    w_lo: float
+    w_hi: float
+    kp_u_per_rad_s: float
+    torque_comp: float  # share of -T_meas / K fed forward (holds the speed against the vehicle's torque)
+    hold_min_s: float = 0.02
+    hold_max_s: float = 0.6
+
+    def as_dict(self) -> dict:
+        return {"segments": [s.__dict__ for s in self.segments], "amplitude_u": self.amplitude_u,
+                "speed_band_rpm": [self.w_lo / RPM_RAD_S, self.w_hi / RPM_RAD_S],
+                "kp_u_per_rad_s": self.kp_u_per_rad_s, "torque_comp": self.torque_comp,
+                "prbs_hold_s": [self.hold_min_s, self.hold_max_s]}
+
+
+def plan(cfg: Config, *, max_rpm: float = 2000.0, amplitude_u: float = 0.15, passive_s: float = 30.0,
+         vehicle_s: float = 30.0, vehicle_torque_nm: float = 20.0, seed: int = 1) -> Plan:
+    """The default excitation: a passive segment and (vehicle_torque_nm > 0) a vehicle-torque one, each over set
+    speeds at 40 / 70 / 100 % of the top speed min(max_rpm, 0.8 x overspeed)."""
+    lim = cfg.controller.limits
+    over = cfg.supervisor.overspeed_rpm
+    for name, v, ok in (("max_rpm", max_rpm, max_rpm > 0 and math.isfinite(max_rpm)),
+                        ("amplitude_u", amplitude_u, 0 < amplitude_u <= 0.5 * min(lim.u_max, -lim.u_min)
+                         if lim.u_min < 0 < lim.u_max else False),
+                        ("passive_s", passive_s, passive_s >= 5 and math.isfinite(passive_s)),
+                        ("vehicle_s", vehicle_s, vehicle_s >= 5 and math.isfinite(vehicle_s)),
+                        ("vehicle_torque_nm", vehicle_torque_nm, 0 <= vehicle_torque_nm <= 1000)):
+        if not ok:
+            why = {"amplitude_u": f"in (0, half the command range]; controller.limits u_min {lim.u_min:g} / u_max "
+                                  f"{lim.u_max:g} (identify needs an over-centre unit, u_min < 0 < u_max)",
+                   "passive_s": ">= 5 s", "vehicle_s": ">= 5 s", "max_rpm": "> 0",
+                   "vehicle_torque_nm": "in [0, 1000] N m"}[name]
+            raise IdentifyError(f"{name} = {v!r}: expected {why}")
+    top = min(max_rpm, 0.8 * over) * RPM_RAD_S
+    rig = cfg.rig
+    k, j = rig.k_nm_per_u, rig.j_shaft_kgm2
+    speeds = [0.4 * top, 0.7 * top, top]
+    segs = [SegmentPlan("passive", passive_s, speeds, seed)]
+    if vehicle_torque_nm > 0:
+        segs.append(SegmentPlan("vehicle", vehicle_s, speeds[::-1], seed + 1, vehicle_torque_nm))
+    return Plan(segs, amplitude_u, w_lo=0.2 * top, w_hi=1.15 * top, kp_u_per_rad_s=2.0 * j / k, torque_comp=0.7)
+
+
+class Excitation:
+    """Duck-typed Controller for the tick (reset/step/flags/last): the excitation's U. Deterministic."""
+
+    def __init__(self, cfg: Config, p: Plan, seg: SegmentPlan):
+        dt = cfg.loop.dt_s
+        n = int(round(seg.duration_s / dt)) + 1000
+        rng = np.random.default_rng(seg.seed)
+        self.prbs = p.amplitude_u * prbs(n, dt, p.hold_min_s, p.hold_max_s, rng)
+        self.n_per_set = max(1, int(round(seg.duration_s / dt / len(seg.set_speeds_rad_s))))
+        self.sets = seg.set_speeds_rad_s
+        rig = cfg.rig
+        self.k_rig, self.b_rig = rig.k_nm_per_u, rig.damping_nms_per_rad
+        self.kp, self.comp, self.amp = p.kp_u_per_rad_s, p.torque_comp, p.amplitude_u
+        self.w_lo, self.w_hi = p.w_lo, p.w_hi
+        lim = cfg.controller.limits
+        self.u_min, self.u_max = 0.9 * lim.u_min, 0.9 * lim.u_max
+        s = cfg.controller.sensors
+        self.t_sign, self.t_off = float(s.torque_sign), s.torque_offset_nm
+        self.k = 0
+        self.flags = 0
+        self.last = Step(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0)
+
+    def reset(self, w: float, t_meas: float, dp: float, u_now: float | None = None, resume: bool = False) -> None:
+        if not resume:
+            self.k = 0
+        self.flags = 0
+        self.last = Step(0.0, w, self.t_sign * t_meas - self.t_off, 0.0, 0.0, 0.0, 0)
+
+    def step(self, w: float, t_meas: float, dp: float) -> Step:
+        k = self.k
+        self.k = k + 1
+        w_set = self.sets[min(k // self.n_per_set, len(self.sets) - 1)]
+        tm = self.t_sign * t_meas - self.t_off
+        u_ff = (self.b_rig * w_set - self.comp * tm) / self.k_rig
+        u_fb = self.kp * (w_set - w)
+        u = u_ff + u_fb + self.prbs[min(k, len(self.prbs) - 1)]
+        if w > self.w_hi:  # speed guard: never toward the overspeed
+            u = min(u, u_ff - self.amp)
+        elif w < self.w_lo:
+            u = max(u, u_ff + self.amp)
+        u = self.u_max if u > self.u_max else self.u_min if u < self.u_min else u
+        if not math.isfinite(u):
+            u = 0.0
+        self.last = Step(u, w_set, tm, 0.0, u_ff, u_fb, 0)
+        return self.last
+
+
+class VehicleTorque:
+    """T_veh(t): steps between +-level, each held a random 0.3-1.5 s (the vehicle in gear, any torque)."""
+
+    def __init__(self, level: float, duration_s: float, seed: int):
+        rng = np.random.default_rng(seed + 1000)
+        t, ts, vs = 0.0, [], []
+        while t < duration_s + 2.0:
+            ts.append(t)
+            vs.append(level * rng.choice((-1.0, -0.5, 0.5, 1.0)))
+            t += rng.uniform(0.3, 1.5)
+        self.t, self.v = np.array(ts), np.array(vs)
+
+    def __call__(self, t: float, w: float = 0.0) -> float:
+        return float(self.v[max(0, int(np.searchsorted(self.t, t, side="right")) - 1)])
+
+
+# --------------------------------------------------------------------------------------------------
+# Running the excitation (offline, through the supervised tick)
+# --------------------------------------------------------------------------------------------------
+def run_excitation(cfg: Config, pc: PlantConfig, p: Plan) -> list[dict]:
+    """Each segment through sim.run with the Excitation as the tick's controller; the RUNNING ticks' measured
+    signals (and the emulator's truth, for tests only)."""
+    from . import sim
+    from .verify import const_cycle
+
+    dt = cfg.loop.dt_s
+    ratio = cfg.vehicle.ratio_m_per_rad
+    out = []
+    for seg in p.segments:
+        exc = Excitation(cfg, p, seg)
+        profile = VehicleTorque(seg.vehicle_torque_nm, seg.duration_s, seg.seed) if seg.kind == "vehicle" else \
+            (lambda t, w=0.0: 0.0)
+        lead = 0.1
+        res = sim.run(cfg, pc, duration_s=seg.duration_s + lead, cycle=const_cycle(seg.set_speeds_rad_s[0] * ratio,
+                      seg.duration_s + lead), t_veh_profile=profile, mode="identify", hold=True, controller=exc)
+        if res.fault != "NONE":
+            t, _, _, e = next(ev for ev in res.events if ev[2] == "fault")
+            raise IdentifyError(f"segment {seg.kind}: the supervisor faulted ({res.fault}, {e}) at t = {t:.3f} s; "
+                                "the excitation was stopped (safe command)")
+        i0 = sim.running_from(res.samples)
+        s = res.samples
+        n = int(round(seg.duration_s / dt))
+        out.append({"kind": seg.kind, "u": s["u"][i0:i0 + n], "w": s["w_rad_s"][i0:i0 + n],
+                    "tm": cfg.controller.sensors.torque_sign * s["t_meas_nm"][i0:i0 + n]
+                    - cfg.controller.sensors.torque_offset_nm,
+                    "dp": s["dp_pa"][i0:i0 + n], "w_max": float(np.max(s["w_rad_s"][i0:i0 + n]))})
+    return out
+
+
+# --------------------------------------------------------------------------------------------------
+# The fit
+# --------------------------------------------------------------------------------------------------
+@dataclass
+class FitResult:
+    params: dict[str, float]
+    ci95: dict[str, float]  # half-width of the 95 % interval
+    fixed: list[str]
+    residuals: dict[str, dict]
+    delay_samples: int
+    cost: float
+    nfev: int
+    notes: list[str] = field(default_factory=list)
+
+
+def _filter(c: np.ndarray | float, g: float, x: np.ndarray, y0: float) -> np.ndarray:
+    """y[0] = y0, y[j+1] = c y[j] + g x[j] (len(x) outputs: y[0..n-1])."""
+    from scipy.signal import lfilter
+
+    y = lfilter([g], [1.0, -c], x[:-1], zi=[c * y0])[0]
+    return np.concatenate(([y0], y))
+
+
+def _segment_residuals(th: dict, seg: dict, dt: float, dp_nom: float, delay: int, window: int,
+                       sw: float, st: float) -> tuple[np.ndarray, np.ndarray | None]:
+    from scipy.signal import lfilter
+
+    u, wm, tm, dp = seg["u"], seg["w"], seg["tm"], seg["dp"]
+    n = len(u) - delay
+    phi = 1.0 - math.exp(-th["a_rad_s"] * dt)
+    d = np.concatenate(([0.0], lfilter([phi], [1.0, -(1.0 - phi)], u[:n - 1])))
+    w_true_meas = wm[delay:delay + n]  # the cell's speed of state j
+    tm_state = tm[delay:delay + n]
+    kq = np.where(d * w_true_meas < 0.0, th["k_pump_nm_per_u"], th["k_motor_nm_per_u"])
+    thyd = kq * (dp[:n] / dp_nom) * d
+    b = th["damping_nms_per_rad"]
+    if seg["kind"] == "passive":
+        j = th["j_dyno_kgm2"] + th["j_trans_kgm2"]
+        x = thyd
+    else:
+        j = th["j_dyno_kgm2"]
+        # the torque across the cell during step j: the emulator's shaft takes the vehicle torque of the step's end
+        # with the dyno torque of its start (forward Euler), so the cell's reading of state j + 1 (the vehicle's
+        # torque then; the dyno's share J_trans/J_shaft of it moves little in a step). With state j's reading
+        # instead, every vehicle-torque step would leave J_dyno^-1 dt (J_dyno/J_shaft) dT_veh in the window's speed.
+        x = thyd + np.concatenate((tm[delay + 1:delay + n], tm[-1:]))
+    c, g = 1.0 - dt * b / j, dt / j
+    wmod = np.empty(n)
+    for s0 in range(0, n, window):
+        s1 = min(n, s0 + window)
+        wmod[s0:s1] = _filter(c, g, x[s0:s1], w_true_meas[s0])
+    rw = (wmod - w_true_meas) / sw
+    rt = None
+    if seg["kind"] == "passive":
+        tmod = -(th["j_trans_kgm2"] / j) * (thyd - b * wmod)
+        rt = (tmod - tm_state) / st
+    return rw, rt
+
+
+def fit(segments: list[dict], cfg: Config, *, delay_samples: int | None = None, window_s: float = 2.0,
+        j_dyno_fixed: float | None = None) -> FitResult:
+    """The physical model's parameters from the excitation's measured signals (module doc). delay_samples: the
+    cell's transport delay in samples (None: the best of 0..3 by cost). j_dyno_fixed: the scale when no segment
+    has a vehicle torque (K and J not separable otherwise)."""
+    from scipy.optimize import least_squares
+
+    if not segments:
+        raise IdentifyError("no excitation segments to fit")
+    dt = cfg.loop.dt_s
+    rig = cfg.rig
+    dp_nom = rig.dp_nominal_pa
+    s = cfg.controller.sensors
+    sw = max(s.speed_resolution_rpm * RPM_RAD_S / math.sqrt(12.0), s.speed_noise_std_rpm * RPM_RAD_S, 1e-4)
+    st = max(math.hypot(s.torque_noise_std_nm, s.torque_resolution_nm / math.sqrt(12.0)), 1e-3)
+    window = max(10, int(round(window_s / dt)))
+    has_vehicle = any(sg["kind"] == "vehicle" for sg in segments)
+    notes = []
+    fixed: dict[str, float] = {}
+    if not has_vehicle:
+        fixed["j_dyno_kgm2"] = j_dyno_fixed if j_dyno_fixed is not None else rig.j_dyno_kgm2
+        notes.append(f"no vehicle-torque segment: K and J are not separable with T_veh = 0 (T_meas = -J_trans dw/dt); "
+                     f"J_dyno fixed at {fixed['j_dyno_kgm2']:g} kg m^2 (assumed, not identified), K and b scale with it")
+    p0 = {"k_pump_nm_per_u": rig.k_nm_per_u, "k_motor_nm_per_u": rig.k_nm_per_u, "a_rad_s": rig.a_rad_s,
+          "damping_nms_per_rad": max(rig.damping_nms_per_rad, 1e-3), "j_dyno_kgm2": rig.j_dyno_kgm2,
+          "j_trans_kgm2": rig.j_trans_kgm2}
+    free = [k for k in PARAMS if k not in fixed]
+    scale = np.array([p0[k] for k in free])
+
+    def unpack(x: np.ndarray) -> dict:
+        th = dict(fixed)
+        th.update({k: float(v) for k, v in zip(free, x * scale)})
+        return th
+
+    def solve(delay: int, weights: dict[tuple[int, str], float]):
+        def res(x):
+            th = unpack(x)
+            parts = []
+            for i, sg in enumerate(segments):
+                rw, rt = _segment_residuals(th, sg, dt, dp_nom, delay, window, sw, st)
+                parts.append(rw / weights.get((i, "w"), 1.0))
+                if rt is not None:
+                    parts.append(rt / weights.get((i, "t"), 1.0))
+            return np.concatenate(parts)
+
+        lb = np.array([0.0 if k == "damping_nms_per_rad" else 1e-3 for k in free])
+        r = least_squares(res, np.ones(len(free)), bounds=(lb, np.full(len(free), np.inf)), x_scale="jac",
+                          method="trf", xtol=1e-10, ftol=1e-10, gtol=1e-10, max_nfev=200)
+        return r, res
+
+    def group_rms(th: dict, delay: int) -> dict:
+        out = {}
+        for i, sg in enumerate(segments):
+            rw, rt = _segment_residuals(th, sg, dt, dp_nom, delay, window, sw, st)
+            out[(i, "w")] = float(np.sqrt(np.mean(rw**2))) or 1.0
+            if rt is not None:
+                out[(i, "t")] = float(np.sqrt(np.mean(rt**2))) or 1.0
+        return out
+
+    delays = [delay_samples] if delay_samples is not None else [0, 1, 2, 3]
+    best = None
+    for dl in delays:
+        r, _ = solve(dl, {})
+        if best is None or r.cost < best[1].cost:
+            best = (dl, r)
+    delay = best[0]
+    # second pass: each residual group weighted by its own rms (a segment's output-error residual is not the
+    # sensor's noise alone: the integrated cell noise of a vehicle segment, quantization, model error)
+    wts = group_rms(unpack(best[1].x), delay)
+    r, resf = solve(delay, wts)
+    th = unpack(r.x)
+    rr = resf(r.x)
+    # covariance from the Jacobian, inflated by the residuals' integrated autocorrelation time (they are not white)
+    tau = _autocorr_time(rr)
+    jac = r.jac / scale  # d res / d (natural parameter): x is the parameter over its scale
+    try:
+        cov = np.linalg.inv(jac.T @ jac) * float(np.mean(rr**2)) * tau
+        half = 1.96 * np.sqrt(np.clip(np.diag(cov), 0.0, None))
+    except np.linalg.LinAlgError:
+        half = np.full(len(free), math.inf)
+        notes.append("the Jacobian is singular: a parameter is not identifiable from this excitation")
+    ci = {k: float(h) for k, h in zip(free, half)}
+    for k in fixed:
+        ci[k] = math.nan
+    residuals = {}
+    for i, sg in enumerate(segments):
+        rw, rt = _segment_residuals(th, sg, dt, dp_nom, delay, window, sw, st)
+        residuals[f"{i}:{sg['kind']}"] = {
+            "speed_rms_rpm": float(np.sqrt(np.mean((rw * sw) ** 2)) / RPM_RAD_S),
+            "speed_max_rpm": float(np.max(np.abs(rw * sw)) / RPM_RAD_S),
+            **({"torque_rms_nm": float(np.sqrt(np.mean((rt * st) ** 2)))} if rt is not None else {}),
+        }
+    if not r.success:
+        notes.append(f"least_squares did not converge: {r.message}")
+    return FitResult(params=th, ci95=ci, fixed=list(fixed), residuals=residuals, delay_samples=delay,
+                     cost=float(r.cost), nfev=int(r.nfev), notes=notes)
+
+
+def _autocorr_time(r: np.ndarray, max_lag: int = 2000) -> float:
+    """1 + 2 sum of the residuals' autocorrelation up to its first sign change (>= 1): the factor by which
+    correlated residuals have fewer independent samples than they have samples."""
+    x = r - r.mean()
+    v = float(np.dot(x, x))
+    if v <= 0:
+        return 1.0
+    n = len(x)
+    m = min(max_lag, n // 4)
+    f = np.fft.rfft(x, 2 * n)
+    ac = np.fft.irfft(f * np.conj(f))[:m] / v
+    neg = np.nonzero(ac <= 0)[0]
+    end = int(neg[0]) if len(neg) else m
+    return max(1.0, 1.0 + 2.0 * float(np.sum(ac[1:end])))
+
+
+# --------------------------------------------------------------------------------------------------
+# From the physical model to the controller's
+# --------------------------------------------------------------------------------------------------
+def controller_model(p: dict) -> dict:
+    """eq. 10 -> eq.-12 form: k = a K / J_shaft, p1 = a, p2 = b / J_shaft, K the mean of the quadrants."""
+    k_mean = 0.5 * (p["k_pump_nm_per_u"] + p["k_motor_nm_per_u"])
+    j = p["j_dyno_kgm2"] + p["j_trans_kgm2"]
+    return {"k": p["a_rad_s"] * k_mean / j, "p1": p["a_rad_s"], "p2": p["damping_nms_per_rad"] / j,
+            "k_nm_per_u": k_mean, "j_shaft_kgm2": j}
+
+
+def plant_truth(pc: PlantConfig, cfg: Config) -> dict:
+    """The emulator's parameters in the fit's terms (K at the controller's nominal dP): for tests and benches."""
+    a = pc.actuator
+    kd = a.displacement_max_cc_per_rev * 1e-6 / (2 * math.pi) * cfg.rig.dp_nominal_pa
+    return {"k_pump_nm_per_u": a.efficiency_pumping * kd, "k_motor_nm_per_u": a.efficiency_motoring * kd,
+            "a_rad_s": 1.0 / a.swash_time_constant_s, "damping_nms_per_rad": pc.shaft.damping_nms_per_rad,
+            "j_dyno_kgm2": pc.shaft.j_dyno_kgm2, "j_trans_kgm2": pc.shaft.j_trans_kgm2}
+
+
+def fragment(p: dict, cfg: Config) -> dict:
+    """The config fragment that layers on the rig config: rig.* physical (efficiency from the mean K at the rig's
+    nominal dP and displacement; if that efficiency would be outside (0.05, 1], the displacement instead) and
+    controller.feedback.model from them."""
+    m = controller_model(p)
+    rig = cfg.rig
+    per_eff = rig.dp_nominal_pa * rig.displacement_max_cc_per_rev * 1e-6 / (2 * math.pi)
+    eta = m["k_nm_per_u"] / per_eff
+    r = {"j_dyno_kgm2": _r(p["j_dyno_kgm2"]), "j_trans_kgm2": _r(p["j_trans_kgm2"]),
+         "damping_nms_per_rad": _r(p["damping_nms_per_rad"]), "swash_time_constant_s": _r(1.0 / p["a_rad_s"])}
+    if 0.05 <= eta <= 1.0:
+        r["efficiency"] = _r(eta)
+    else:
+        r["displacement_max_cc_per_rev"] = _r(m["k_nm_per_u"] / (rig.efficiency * rig.dp_nominal_pa * 1e-6 / (2 * math.pi)))
+    return {"rig": r, "controller": {"feedback": {"model": {"k": _r(m["k"]), "p1": _r(m["p1"]), "p2": _r(m["p2"])}}}}
+
+
+def _r(x: float) -> float:
+    return float(f"{x:.6g}")
+
+
+def identify(cfg: Config, pc: PlantConfig, p: Plan | None = None, **fit_kw) -> dict:
+    """Plan (default), run offline, fit; a JSON-able result."""
+    p = p or plan(cfg)
+    segs = run_excitation(cfg, pc, p)
+    fr = fit(segs, cfg, **fit_kw)
+    return {"plan": p.as_dict(), "params": fr.params, "ci95": fr.ci95, "fixed": fr.fixed,
+            "residuals": fr.residuals, "delay_samples": fr.delay_samples, "cost": fr.cost, "nfev": fr.nfev,
+            "notes": fr.notes, "controller_model": controller_model(fr.params), "fragment": fragment(fr.params, cfg),
+            "max_speed_rpm": max(s["w_max"] for s in segs) / RPM_RAD_S}
+
+
+__all__ = ["IdentifyError", "Excitation", "Plan", "plan", "run_excitation", "fit", "controller_model", "fragment",
+           "identify", "plant_truth", "PSI_PA"]
