@@ -220,6 +220,9 @@ class FeedforwardConfig(_Model):
 class FeedbackConfig(_Model):
     structure: Literal["series", "paper"] = "series"
     model: PlantModel = Field(default_factory=PlantModel)
+    # `check` warns when the model's frequency response differs from the one of the rig's physics (rig.*) by more
+    # than this fraction at any frequency (identify.model_vs_rig)
+    model_check_fraction: Q(gt=0, le=10) = 0.10
     omega_n_rad_s: Q(ge=0.1, le=1e5) = 150.0
     zeta: Q(ge=0.01, le=10) = 1.0
     prewarp_rad_s: Q(ge=0.1, le=1e6) | None = None  # Tustin pre-warp frequency; default omega_n

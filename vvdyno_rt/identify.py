@@ -437,3 +437,58 @@ def identify(cfg: Config, pc: PlantConfig, p: Plan | None = None, **fit_kw) -> d
 
 __all__ = ["IdentifyError", "Excitation", "Plan", "plan", "run_excitation", "fit", "controller_model", "fragment",
            "identify", "plant_truth", "PSI_PA"]
+
+
+# --------------------------------------------------------------------------------------------------
+# check: the controller's model against the rig's physics
+# --------------------------------------------------------------------------------------------------
+def model_vs_rig(cfg: Config) -> dict:
+    """Compare controller.feedback.model (k, p1, p2) with the eq.-10 model of the rig's physical parameters
+    (K = efficiency dP D_max / 2 pi, a = 1 / swash_time_constant_s, b / J_shaft). The rule: the largest relative
+    error of the frequency response, max over w of |P_model(jw) / P_rig(jw) - 1| (DC: the K/b gain; high frequency:
+    the loop gain k = a K / J the feedback's crossover sees), against controller.feedback.model_check_fraction.
+    Each parameter's own relative difference is reported beside it (K = k J / p1, a = p1, b / J = p2, k)."""
+    m = cfg.controller.feedback.model
+    rig = cfg.rig
+    j = rig.j_shaft_kgm2
+    a_m, p2_m = (m.p1, m.p2) if m.p1 >= m.p2 else (m.p2, m.p1)
+    k_rig, a_rig, bj_rig = rig.k_nm_per_u, rig.a_rad_s, rig.damping_nms_per_rad / j
+    kk_rig = a_rig * k_rig / j
+    lo = 1e-3 * max(min(p2_m, bj_rig), 1e-6)
+    hi = 1e3 * max(a_m, a_rig)
+    w = np.concatenate(([0.0], np.logspace(math.log10(lo), math.log10(hi), 600)))
+    s = 1j * w
+    ratio = (m.k / kk_rig) * (s + a_rig) * (s + bj_rig) / ((s + a_m) * (s + p2_m))
+    err = np.abs(ratio - 1.0)
+    err_inf = abs(m.k / kk_rig - 1.0)
+    i = int(np.argmax(err))
+    worst, w_worst = (float(err[i]), float(w[i])) if err[i] >= err_inf else (err_inf, math.inf)
+    tol = cfg.controller.feedback.model_check_fraction
+
+    def rel(model: float, rigv: float) -> float:
+        return model / rigv - 1.0 if rigv > 0 else math.inf
+
+    params = {
+        "K_nm_per_u": {"model": m.k * j / a_m, "rig": k_rig},
+        "a_rad_s": {"model": a_m, "rig": a_rig},
+        "b_over_j_per_s": {"model": p2_m, "rig": bj_rig},
+        "k_loop_gain": {"model": m.k, "rig": kk_rig},
+    }
+    for v in params.values():
+        v["rel_diff"] = rel(v["model"], v["rig"])
+    return {"tolerance_fraction": tol, "freq_response_max_rel_error": worst,
+            "at_rad_s": w_worst if math.isfinite(w_worst) else "inf", "params": params,
+            "rig_model": {"k": kk_rig, "p1": a_rig, "p2": bj_rig}, "warn": bool(worst > tol)}
+
+
+def model_vs_rig_warning(c: dict) -> str | None:
+    if not c["warn"]:
+        return None
+    worst = sorted(c["params"].items(), key=lambda kv: -abs(kv[1]["rel_diff"]))
+    diffs = ", ".join(f"{k} {v['model']:.4g} vs {v['rig']:.4g} ({100 * v['rel_diff']:+.1f} %)" for k, v in worst[:3])
+    at = c["at_rad_s"]
+    where = "at high frequency" if at == "inf" else f"at {at:.3g} rad/s"
+    return (f"controller.feedback.model disagrees with the rig's physics (rig.*) by "
+            f"{100 * c['freq_response_max_rel_error']:.1f} % of the frequency response {where} (limit "
+            f"{100 * c['tolerance_fraction']:.0f} %, controller.feedback.model_check_fraction): {diffs}; "
+            "identify the rig (vvdyno-rt identify --out) or fix rig.* / the model")

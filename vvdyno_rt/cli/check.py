@@ -1,5 +1,6 @@
 """Check a configuration before a run: config + DBC valid, the feedback design stable, the bus load from the
-DBC cycle times and the bitrate (warning above can.busload_warn_fraction), and what real-time privileges this
+DBC cycle times and the bitrate (warning above can.busload_warn_fraction), the controller's plant model against
+the rig's physical parameters (warning above controller.feedback.model_check_fraction), and what real-time privileges this
 machine would grant the daemon. With --interface (or a config whose can.interface names a real bus) it opens that
 bus, listens --listen seconds (receive-only) and reports each message the daemon expects: its rate against the
 DBC's cycle time and its E2E status. Exit 0 when usable (warnings allowed), 1 when the bus cannot be opened or an
@@ -13,6 +14,7 @@ from ..bus.busload import bus_load_for_config
 from ..bus.codec import Codec
 from ..config import unsafe_settings
 from ..control.from_config import design as design_of
+from ..identify import model_vs_rig, model_vs_rig_warning
 from ..rt import rtsetup
 from .common import add_config_options, load_controller, positive_float, print_json
 from .common_bus import add_bus_options, bus_overrides
@@ -47,6 +49,11 @@ def run(args) -> int:
     }
     # every protection knowingly weakened (supervisor.unsafe_acknowledge) and autostart
     warnings = [f"unsafe setting: {s}" for s in unsafe_settings(cfg)]
+    # the controller's model against the rig's physics (non-fatal: a mismatch costs fidelity, not safety)
+    mvr = model_vs_rig(cfg)
+    out["model_vs_rig"] = mvr
+    if (w := model_vs_rig_warning(mvr)) is not None:
+        warnings.append(w)
     if cfg.can.control_auth and cfg.can.control_key_file is None:
         warnings.append("no can.control_key_file: every ControlRequest is refused (enable, reset), so the daemon can "
                         "run only with --autostart / supervisor.autostart (benches)")
@@ -79,6 +86,10 @@ def run(args) -> int:
         print(load.summary())
         print(f"feedback {des.structure}: discrete closed loop {'stable' if disc['stable'] else 'UNSTABLE'} "
               f"(max |z| {disc['max_pole_radius']:.6f}), PM {disc['phase_margin_deg']:.1f} deg")
+        pm = mvr["params"]
+        print(f"model vs rig: frequency responses differ by up to {100 * mvr['freq_response_max_rel_error']:.1f} % "
+              f"(limit {100 * mvr['tolerance_fraction']:.0f} %); "
+              + ", ".join(f"{k} {v['model']:.4g}/{v['rig']:.4g}" for k, v in pm.items()))
         if "rt" in out:
             if out["rt"].get("error"):
                 print(f"  rt probe failed: {out['rt']['error']}")
