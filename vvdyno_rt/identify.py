@@ -33,11 +33,16 @@ import numpy as np
 
 from .config import Config, PlantConfig
 from .control.core import Step
-from .units import PSI_PA, RPM_RAD_S
+from .units import RPM_RAD_S
 
 
 class IdentifyError(ValueError):
-    """The identification cannot run or did not converge (exit 2 / 1 at the CLI)."""
+    """The identification cannot run or did not converge (exit 2 / 1 at the CLI). field: the plan's parameter at
+    fault, when it is one."""
+
+    def __init__(self, msg: str, field: str | None = None):
+        super().__init__(msg)
+        self.field = field
 
 
 PARAMS = ("k_pump_nm_per_u", "k_motor_nm_per_u", "a_rad_s", "damping_nms_per_rad", "j_dyno_kgm2", "j_trans_kgm2")
@@ -89,7 +94,7 @@ class Plan:
 def plan(cfg: Config, *, max_rpm: float = 2000.0, amplitude_u: float = 0.15, passive_s: float = 30.0,
          vehicle_s: float = 30.0, vehicle_torque_nm: float = 20.0, seed: int = 1) -> Plan:
     """The default excitation: a passive segment and (vehicle_torque_nm > 0) a vehicle-torque one, each over set
-    speeds at 40 / 70 / 100 % of the top speed min(max_rpm, 0.8 x overspeed)."""
+    speeds at 40 / 70 / 100 % of the top speed min(max_rpm, 0.75 x overspeed)."""
     lim = cfg.controller.limits
     over = cfg.supervisor.overspeed_rpm
     for name, v, ok in (("max_rpm", max_rpm, max_rpm > 0 and math.isfinite(max_rpm)),
@@ -103,8 +108,8 @@ def plan(cfg: Config, *, max_rpm: float = 2000.0, amplitude_u: float = 0.15, pas
                                   f"{lim.u_max:g} (identify needs an over-centre unit, u_min < 0 < u_max)",
                    "passive_s": ">= 5 s", "vehicle_s": ">= 5 s", "max_rpm": "> 0",
                    "vehicle_torque_nm": "in [0, 1000] N m"}[name]
-            raise IdentifyError(f"{name} = {v!r}: expected {why}")
-    top = min(max_rpm, 0.8 * over) * RPM_RAD_S
+            raise IdentifyError(f"{name} = {v!r}: expected {why}", field=name)
+    top = min(max_rpm, 0.75 * over) * RPM_RAD_S  # the guard band (1.15 x top) stays below 0.87 x overspeed
     rig = cfg.rig
     k, j = rig.k_nm_per_u, rig.j_shaft_kgm2
     speeds = [0.4 * top, 0.7 * top, top]
@@ -436,7 +441,7 @@ def identify(cfg: Config, pc: PlantConfig, p: Plan | None = None, **fit_kw) -> d
 
 
 __all__ = ["IdentifyError", "Excitation", "Plan", "plan", "run_excitation", "fit", "controller_model", "fragment",
-           "identify", "plant_truth", "PSI_PA"]
+           "identify", "plant_truth", "model_vs_rig", "model_vs_rig_warning"]
 
 
 # --------------------------------------------------------------------------------------------------
