@@ -1,0 +1,205 @@
+"""identify (issue 12, item 1) and check's model-vs-rig warning (item 3).
+
+The identification runs the excitation through the supervised tick on plant variants whose parameters are not the
+paper's (the controller config, i.e. the fit's starting point, stays the paper rig's), and must find the plant's
+truth; the identifiability limit (T_veh = 0 alone gives K/J, not K and J) is shown, not only stated."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from vvdyno_rt import identify as ident
+from vvdyno_rt.cli import main
+from vvdyno_rt.config import ConfigError, load_config, load_plant
+from vvdyno_rt.units import RPM_RAD_S
+
+ROOT = Path(__file__).resolve().parents[1]
+RIG = str(ROOT / "config/paper-rig.yaml")
+PLANT = str(ROOT / "config/plant/paper-rig.yaml")
+
+VARIANTS = {
+    "j_dyno": ["shaft.j_dyno_kgm2=0.55"],
+    "displacement_efficiency": ["actuator.displacement_max_cc_per_rev=85", "actuator.efficiency_pumping=0.9",
+                                "actuator.efficiency_motoring=0.72"],
+    "swash": ["actuator.swash_time_constant_s=0.07"],
+    "damping": ["shaft.damping_nms_per_rad=0.25"],
+    "combined": ["shaft.j_dyno_kgm2=0.15", "actuator.displacement_max_cc_per_rev=50",
+                 "actuator.swash_time_constant_s=0.3", "shaft.damping_nms_per_rad=0.02", "shaft.j_trans_kgm2=0.012"],
+}
+REQUIRED = ("k_pump_nm_per_u", "k_motor_nm_per_u", "a_rad_s", "damping_nms_per_rad", "j_dyno_kgm2")
+
+
+def _cfg(*sets):
+    return load_config([RIG], list(sets))
+
+
+@pytest.fixture(scope="module")
+def results():
+    cfg = _cfg()
+    out = {}
+    for name, sets in VARIANTS.items():
+        pc = load_plant([PLANT], sets)
+        out[name] = (ident.identify(cfg, pc), ident.plant_truth(pc, cfg), pc)
+    return out
+
+
+@pytest.mark.parametrize("name", sorted(VARIANTS))
+def test_identifies_the_plant_within_3_percent(results, name):
+    res, truth, pc = results[name]
+    cfg = _cfg()
+    assert not res["notes"], res["notes"]
+    for k in REQUIRED:
+        err = res["params"][k] / truth[k] - 1
+        assert abs(err) < 0.03, f"{name}: {k} {res['params'][k]:.6g} vs true {truth[k]:.6g} ({100 * err:+.2f} %)"
+        ci = res["ci95"][k]
+        assert math.isfinite(ci) and 0 < ci < 0.03 * truth[k], f"{name}: {k} interval {ci}"
+    # the parameter this variant moved is found far from the fit's starting point (the paper rig's)
+    start = {"k_pump_nm_per_u": cfg.rig.k_nm_per_u, "k_motor_nm_per_u": cfg.rig.k_nm_per_u, "a_rad_s": cfg.rig.a_rad_s,
+             "damping_nms_per_rad": cfg.rig.damping_nms_per_rad, "j_dyno_kgm2": cfg.rig.j_dyno_kgm2}
+    moved = [k for k in REQUIRED if abs(truth[k] / start[k] - 1) > 0.2]
+    assert moved, f"{name}: a variant must move a parameter"
+    for k in moved:
+        assert abs(res["params"][k] / start[k] - 1) > 0.15
+    # the derived controller model is eq. 10 of the identified parameters
+    m, p = res["controller_model"], res["params"]
+    j = p["j_dyno_kgm2"] + p["j_trans_kgm2"]
+    assert m["p1"] == pytest.approx(p["a_rad_s"])
+    assert m["p2"] == pytest.approx(p["damping_nms_per_rad"] / j)
+    assert m["k"] == pytest.approx(p["a_rad_s"] * 0.5 * (p["k_pump_nm_per_u"] + p["k_motor_nm_per_u"]) / j)
+    # the excitation stayed inside its band, far below the supervisor's overspeed
+    assert res["max_speed_rpm"] < 0.6 * cfg.supervisor.overspeed_rpm
+
+
+def test_quadrants_differ_as_the_efficiencies_do(results):
+    res, truth, _ = results["displacement_efficiency"]
+    ratio = res["params"]["k_pump_nm_per_u"] / res["params"]["k_motor_nm_per_u"]
+    assert ratio == pytest.approx(0.9 / 0.72, rel=0.01)
+
+
+def test_passive_alone_gives_ratios_not_k_and_j():
+    """T_veh = 0: T_meas = -J_trans dw/dt, so K, b and J_dyno scale together. With the config's J_dyno wrong by
+    2.26x, K and b come out wrong by about the same factor while K/J, b/J and a are right."""
+    cfg = _cfg()
+    pc = load_plant([PLANT], VARIANTS["j_dyno"])
+    truth = ident.plant_truth(pc, cfg)
+    p = ident.plan(cfg, vehicle_torque_nm=0.0)
+    assert [s.kind for s in p.segments] == ["passive"]
+    fr = ident.fit(ident.run_excitation(cfg, pc, p), cfg)
+    assert "j_dyno_kgm2" in fr.fixed and any("not separable" in n for n in fr.notes)
+    th = fr.params
+    assert math.isnan(fr.ci95["j_dyno_kgm2"])
+
+    def over_j(d, k):
+        return d[k] / (d["j_dyno_kgm2"] + d["j_trans_kgm2"])
+
+    for k in ("k_pump_nm_per_u", "k_motor_nm_per_u", "damping_nms_per_rad"):
+        assert over_j(th, k) == pytest.approx(over_j(truth, k), rel=0.03)
+        assert abs(th[k] / truth[k] - 1) > 0.3  # the absolute value is off by the inertia's error
+    assert th["a_rad_s"] == pytest.approx(truth["a_rad_s"], rel=0.03)
+
+
+def test_low_overspeed_limits_the_excitation():
+    cfg = _cfg("supervisor.overspeed_rpm=1200")
+    pc = load_plant([PLANT])
+    p = ident.plan(cfg)
+    assert p.w_hi < 1200 * RPM_RAD_S
+    segs = ident.run_excitation(cfg, pc, p)
+    assert max(s["w_max"] for s in segs) < 1200 * RPM_RAD_S
+
+
+def test_supervisor_fault_aborts(tmp_path, capsys):
+    cfg = _cfg()
+    pc = load_plant([PLANT], ["faults.cell_silent_from_s=3"])
+    with pytest.raises(ident.IdentifyError, match="STALE|faulted"):
+        ident.run_excitation(cfg, pc, ident.plan(cfg, passive_s=6, vehicle_torque_nm=0))
+    rc = main(["identify", "-c", RIG, "--plant", PLANT, "--set", "plant.faults.cell_silent_from_s=3",
+               "--passive-s", "6", "--vehicle-torque", "0"])
+    assert rc == 1
+    assert "faulted" in capsys.readouterr().err
+
+
+def test_excitation_is_a_controller_for_the_tick():
+    cfg = _cfg()
+    p = ident.plan(cfg)
+    e = ident.Excitation(cfg, p, p.segments[0])
+    e.reset(100.0, 0.0, 1.4e7)
+    s = [e.step(100.0, 0.0, 1.4e7) for _ in range(2000)]
+    u = np.array([x.u for x in s])
+    assert e.last is s[-1] and e.flags == 0
+    assert np.all(np.abs(u) <= 0.9 * max(-cfg.controller.limits.u_min, cfg.controller.limits.u_max))
+    assert len(np.unique(np.sign(u - np.mean(u)))) == 2  # both directions: pumping and motoring
+    # far above the band the guard pushes U down whatever the PRBS says
+    e.reset(1e4 * RPM_RAD_S, 0.0, 1.4e7)
+    assert all(e.step(p.w_hi * 1.01, 0.0, 1.4e7).u < 0 for _ in range(500))
+
+
+@pytest.mark.parametrize("opt,val", [("--amplitude", "0.9"), ("--passive-s", "1"), ("--max-rpm", "nan")])
+def test_bad_options_exit_2_naming_them(capsys, opt, val):
+    try:
+        rc = main(["identify", "-c", RIG, opt, val])
+    except SystemExit as e:  # argparse's own refusal (a non-finite number)
+        rc = e.code
+    assert rc == 2
+    assert opt in capsys.readouterr().err
+
+
+def test_cli_fragment_layers_and_passes_check(tmp_path, capsys):
+    frag = tmp_path / "frag.yaml"
+    sets = [a for s in VARIANTS["displacement_efficiency"] for a in ("--set", f"plant.{s}")]
+    rc = main(["identify", "-c", RIG, "--plant", PLANT, *sets, "--passive-s", "12", "--vehicle-s", "12",
+               "--out", str(frag), "--json"])
+    assert rc == 0
+    res = json.loads(capsys.readouterr().out)
+    doc = yaml.safe_load(frag.read_text())
+    assert doc == res["fragment"]
+    assert "95 %" in frag.read_text()
+    cfg = load_config([RIG, str(frag)])
+    truth = res["emulator_truth"]
+    k_true = 0.5 * (truth["k_pump_nm_per_u"] + truth["k_motor_nm_per_u"])
+    assert cfg.rig.k_nm_per_u == pytest.approx(k_true, rel=0.01)
+    assert cfg.controller.feedback.model.k == pytest.approx(res["controller_model"]["k"], rel=1e-5)
+    rc = main(["check", "-c", RIG, "-c", str(frag), "--no-rt-probe", "--json"])
+    out = json.loads(capsys.readouterr().out)
+    assert rc == 0 and not out["model_vs_rig"]["warn"]
+    assert out["model_vs_rig"]["freq_response_max_rel_error"] < 1e-4
+    # the paper's eq. 12 model on this rig: the identified rig.* alone, the model left at eq. 12 -> a warning
+    rig_only = tmp_path / "rig_only.yaml"
+    rig_only.write_text(yaml.safe_dump({"rig": doc["rig"]}))
+    rc = main(["check", "-c", RIG, "-c", str(rig_only), "--no-rt-probe", "--json"])
+    out = json.loads(capsys.readouterr().out)
+    assert rc == 0  # non-fatal
+    assert out["model_vs_rig"]["warn"]
+    assert any("controller.feedback.model disagrees" in w for w in out["warnings"])
+
+
+def _check(capsys, *extra):
+    rc = main(["check", "-c", RIG, "--no-rt-probe", *extra])
+    return rc, capsys.readouterr().out
+
+
+def test_check_paper_rig_does_not_warn_other_rig_does(capsys):
+    c = ident.model_vs_rig(_cfg())
+    # eq. 12 vs eq. 10 on the paper rig: K 126.5 vs 116.8 (+8.3 %), loop gain k 2835 vs 2595 (+9.25 %, the largest
+    # frequency-response error), b/J 0.2972 vs 0.2668 (+11.4 %, but it only moves the response below ~1 rad/s)
+    assert c["params"]["K_nm_per_u"]["rel_diff"] == pytest.approx(126.5 / 116.77 - 1, abs=2e-3)
+    assert c["freq_response_max_rel_error"] == pytest.approx(2835 / (5.5556 * 116.77 / 0.25) - 1, abs=2e-3)
+    assert not c["warn"]
+    rc, out = _check(capsys)
+    assert rc == 0 and "disagrees" not in out and "model vs rig" in out
+    for sets in (["rig.swash_time_constant_s=0.07"], ["rig.j_dyno_kgm2=0.55"], ["rig.damping_nms_per_rad=0.25"],
+                 ["rig.efficiency=0.95"]):
+        rc, out = _check(capsys, *[a for s in sets for a in ("--set", s)])
+        assert rc == 0 and "WARNING: controller.feedback.model disagrees" in out, sets
+
+
+def test_check_tolerance_is_the_config_key(capsys):
+    rc, out = _check(capsys, "--set", "controller.feedback.model_check_fraction=0.05")
+    assert rc == 0 and "WARNING: controller.feedback.model disagrees" in out and "limit 5 %" in out
+    with pytest.raises(ConfigError, match="model_check_fraction"):
+        _cfg("controller.feedback.model_check_fraction=0")
