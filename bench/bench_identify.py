@@ -63,7 +63,7 @@ def main(argv=None) -> int:
             r = sim.run(cfg, pc, duration_s=a.duration)
             m = r.metrics
             out[name] = {k: m.get(k) for k in ("torque_err_true_lowpass_std_nm", "torque_err_true_fullband_std_nm",
-                                               "speed_err_rms_rpm")} | {"fault": r.fault, "wall_s": time.perf_counter() - t0}
+                                               "speed_track_rms_rpm")} | {"fault": r.fault, "wall_s": time.perf_counter() - t0}
         ti, tt = out["identified"]["torque_err_true_lowpass_std_nm"], out["true"]["torque_err_true_lowpass_std_nm"]
         out["lowpass_ratio_identified_over_true"] = ti / tt
     json.dump(out, sys.stdout, indent=1, default=float)

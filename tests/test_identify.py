@@ -203,3 +203,24 @@ def test_check_tolerance_is_the_config_key(capsys):
     assert rc == 0 and "WARNING: controller.feedback.model disagrees" in out and "limit 5 %" in out
     with pytest.raises(ConfigError, match="model_check_fraction"):
         _cfg("controller.feedback.model_check_fraction=0")
+
+
+@pytest.mark.slow
+def test_controller_from_identified_model_matches_true_on_full_udds(results, tmp_path):
+    """Full UDDS x 0.65 on the "combined" variant: the controller designed from the identified fragment within 10 %
+    of the torque error (torque_err_true_lowpass_std_nm) of the one designed from the plant's true parameters; the
+    paper's model on this rig is clearly worse (the comparison can tell a wrong model apart)."""
+    from vvdyno_rt import sim
+
+    res, truth, pc = results["combined"]
+    cfg0 = _cfg()
+    f_id, f_true = tmp_path / "identified.yaml", tmp_path / "true.yaml"
+    f_id.write_text(yaml.safe_dump(res["fragment"]))
+    f_true.write_text(yaml.safe_dump(ident.fragment(truth, cfg0)))
+    err = {}
+    for name, files in (("identified", [RIG, str(f_id)]), ("true", [RIG, str(f_true)]), ("paper", [RIG])):
+        r = sim.run(load_config(files), pc)
+        assert r.fault == "NONE", (name, r.fault)
+        err[name] = r.metrics["torque_err_true_lowpass_std_nm"]
+    assert err["identified"] == pytest.approx(err["true"], rel=0.10), err
+    assert err["paper"] > 1.2 * err["true"], err
