@@ -29,8 +29,12 @@ VARIANTS = {
                                 "actuator.efficiency_motoring=0.72"],
     "swash": ["actuator.swash_time_constant_s=0.07"],
     "damping": ["shaft.damping_nms_per_rad=0.25"],
-    "combined": ["shaft.j_dyno_kgm2=0.15", "actuator.displacement_max_cc_per_rev=50",
-                 "actuator.swash_time_constant_s=0.3", "shaft.damping_nms_per_rad=0.02", "shaft.j_trans_kgm2=0.012"],
+    # a small, slow rig (too weak for the UDDS with the default car: it saturates; identification only)
+    "small_slow": ["shaft.j_dyno_kgm2=0.15", "actuator.displacement_max_cc_per_rev=50",
+                   "actuator.swash_time_constant_s=0.3", "shaft.damping_nms_per_rad=0.02", "shaft.j_trans_kgm2=0.012"],
+    # four parameters moved at once (= bench/bench_identify.py's "combined"; the full-UDDS comparison below)
+    "combined": ["shaft.j_dyno_kgm2=0.35", "actuator.displacement_max_cc_per_rev=75",
+                 "actuator.swash_time_constant_s=0.12", "shaft.damping_nms_per_rad=0.15"],
 }
 REQUIRED = ("k_pump_nm_per_u", "k_motor_nm_per_u", "a_rad_s", "damping_nms_per_rad", "j_dyno_kgm2")
 
@@ -224,3 +228,14 @@ def test_controller_from_identified_model_matches_true_on_full_udds(results, tmp
         err[name] = r.metrics["torque_err_true_lowpass_std_nm"]
     assert err["identified"] == pytest.approx(err["true"], rel=0.10), err
     assert err["paper"] > 1.2 * err["true"], err
+
+
+def test_cell_sign_is_the_configs():
+    """A cell mounted the other way round (plant torque_cell.sign -1, controller.sensors.torque_sign -1): the fit
+    reads the torque through the controller's sign, as the controller does."""
+    cfg = _cfg("controller.sensors.torque_sign=-1")
+    pc = load_plant([PLANT], VARIANTS["j_dyno"] + ["torque_cell.sign=-1"])
+    res = ident.identify(cfg, pc, ident.plan(cfg, passive_s=12, vehicle_s=12))
+    truth = ident.plant_truth(pc, cfg)
+    for k in REQUIRED:
+        assert res["params"][k] == pytest.approx(truth[k], rel=0.03), k
