@@ -506,6 +506,10 @@ class PlantShaft(_Model):
     j_dyno_kgm2: Q(ge=1e-5, le=1e4) = 0.2436
     j_trans_kgm2: Q(ge=1e-5, le=1e4) = 0.0064
     damping_nms_per_rad: Q(ge=0, le=1e3) = 0.0667
+    # torsionally compliant shaft (off: None = rigid, eq. 1): J_trans and J_dyno joined by a spring and a damper
+    # whose two-mass mode rings at this frequency [Hz]; the torque cell measures the shaft torque between them
+    resonance_hz: Q(ge=5, le=50) | None = None
+    resonance_damping_ratio: Q(ge=0, le=0.7) = 0.02  # of that mode (only with resonance_hz)
 
 
 class PlantActuator(_Model):
@@ -516,6 +520,8 @@ class PlantActuator(_Model):
     u_min: Q(ge=-1, le=1) = -1.0
     u_max: Q(ge=-1, le=1) = 1.0
     command_timeout_ms: Q(ge=0.1, le=10_000) = 10.0  # no DynoCommand for this long -> U = 0 (the drive's own watchdog)
+    # swashplate slew-rate limit |dD/dt| <= this [1/s, full displacement = 1] on the actual displacement (off: None)
+    slew_rate_max_per_s: Q(ge=0.01, le=1e4) | None = None
 
 
 class PlantPressure(_Model):
@@ -524,6 +530,10 @@ class PlantPressure(_Model):
     max_psi: Q(ge=10, le=10_000) = 2200.0
     hpu_time_constant_s: Q(ge=1e-3, le=1e4) = 2.0  # the power unit pulls dP back to nominal
     accumulator_psi_per_kj: Q(ge=0, le=1e4) = 5.0  # dP rises with energy absorbed (charging), falls motoring
+    # the dP the drive reports (DynoStatus; the controller's pressure compensation): sampled at this rate and held
+    # between samples (off: None = the exact dP every step), with its own Gaussian noise (0: none)
+    sensor_rate_hz: Q(ge=1, le=20_000) | None = None
+    sensor_noise_std_psi: Q(ge=0, le=500) = 0.0
 
     @model_validator(mode="after")
     def _band(self) -> PlantPressure:

@@ -1,5 +1,5 @@
-"""Torque cell and speed encoder: T_meas = (J_dyno/J_shaft) T_veh - (J_trans/J_shaft) T_dyno (DESIGN §1),
-with sign, offset, Gaussian noise, resolution and a transport delay of N samples."""
+"""Torque cell and speed encoder: T_meas = (J_dyno/J_shaft) T_veh - (J_trans/J_shaft) T_dyno (DESIGN §1) on a rigid
+shaft, the shaft's twist torque on a compliant one (shaft.py), with sign, offset, Gaussian noise, resolution and a transport delay of N samples."""
 
 from __future__ import annotations
 
@@ -30,8 +30,11 @@ class TorqueCell:
         return round(x / q) * q if q > 0.0 else x
 
     def sample(self, w: float, t_veh: float, t_dyno: float) -> tuple[float, float]:
-        """Push the true state now; return (speed, torque) as the cell reports it (delayed)."""
-        t = self.cd * t_veh - self.ct * t_dyno
+        """Push the true state now (rigid shaft); return (speed, torque) as the cell reports it (delayed)."""
+        return self.sample_torque(w, self.cd * t_veh - self.ct * t_dyno)
+
+    def sample_torque(self, w: float, t: float) -> tuple[float, float]:
+        """The same for a true shaft torque t at the cell (a compliant shaft's twist torque)."""
         if self.noise:
             t += self.rng.gauss(0.0, self.noise)
         t = self.sign * t + self.offset
