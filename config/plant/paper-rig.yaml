@@ -1,6 +1,10 @@
 # The emulator's truth for the paper's rig: the PHYSICAL model of eq. 10 (K 116.8 N*m/U, 1/a 0.18 s,
 # b 0.0667), so the controller's eq. 12 model (K 126.5) is a real mismatch.
 shaft: {j_dyno_kgm2: 0.2436, j_trans_kgm2: 0.0064, damping_nms_per_rad: 0.0667}
+# optional rig features, all off here (the default plant): a compliant shaft
+#   shaft: {resonance_hz: 12, resonance_damping_ratio: 0.02}        # 5-50 Hz; k, c derived from J_trans, J_dyno
+#   actuator: {slew_rate_max_per_s: 5}                              # |dD/dt| limit on the swashplate
+#   pressure: {sensor_rate_hz: 100, sensor_noise_std_psi: 5}        # the reported dP: sampled, held, noisy
 actuator:
   swash_time_constant_s: 0.18
   displacement_max_cc_per_rev: 63.34

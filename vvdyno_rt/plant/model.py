@@ -7,7 +7,8 @@ The drive's own watchdog (U -> 0 when commands stop) lives in the emulator proce
 Optional features of a real rig, each off by default (the default plant is the rigid eq. 1 shaft, the exact dP
 every step, no slew limit):
   shaft.resonance_hz          a torsionally compliant shaft (shaft.CompliantShaft); the cell measures its twist torque,
-                              the encoder the dyno side's speed, the truth `w` is the vehicle side's
+                              the encoder and the virtual driver the dyno side's speed, the truth `w` is the vehicle
+                              side's (the motion the vehicle makes, which the truth metrics judge)
   actuator.slew_rate_max_per_s  the swashplate's slew-rate limit (actuator.py)
   pressure.sensor_rate_hz / sensor_noise_std_psi  the dP the drive reports: sampled every round(1/(rate dt)) steps
                               (100 Hz = DynoStatus's rate at 1 kHz, the emulator sends that value) and held, with
@@ -95,9 +96,14 @@ class Plant:
         shaft = self.shaft
         act = self.actuator
         w = shaft.w
-        t_veh = self.powertrain.step(self.driver.demand(self.t, w, dt))
+        if self.compliant:
+            # the driver reads the test cell's speed (the dyno side): its PI through the powertrain lag on the vehicle
+            # side's speed would be a spring of ~kp ratio^2 / tau = 170 N*m/rad on J_trans, stiffer than a 12 Hz shaft
+            t_veh = self.powertrain.step(self.driver.demand(self.t, shaft.w_dyno, dt))
+        else:
+            t_veh = self.powertrain.step(self.driver.demand(self.t, w, dt))
         t_dyno = self.t_dyno  # the dyno torque at w with the displacement of the last step
-        if self.compliant:  # the driver sees the vehicle side, the dyno its own side
+        if self.compliant:
             act.step(u, shaft.w_dyno)
             shaft.step(t_veh, t_dyno, dt)
             self.k += 1
