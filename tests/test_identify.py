@@ -23,12 +23,11 @@ ROOT = Path(__file__).resolve().parents[1]
 RIG = str(ROOT / "config/paper-rig.yaml")
 PLANT = str(ROOT / "config/plant/paper-rig.yaml")
 
+# three rigs in the suite (each identification is ~20 s of CPU): every parameter moves in at least one, in both
+# directions; bench/bench_identify.py runs more (one parameter at a time) and prints the table
 VARIANTS = {
-    "j_dyno": ["shaft.j_dyno_kgm2=0.55"],
     "displacement_efficiency": ["actuator.displacement_max_cc_per_rev=85", "actuator.efficiency_pumping=0.9",
                                 "actuator.efficiency_motoring=0.72"],
-    "swash": ["actuator.swash_time_constant_s=0.07"],
-    "damping": ["shaft.damping_nms_per_rad=0.25"],
     # a small, slow rig (too weak for the UDDS with the default car: it saturates; identification only)
     "small_slow": ["shaft.j_dyno_kgm2=0.15", "actuator.displacement_max_cc_per_rev=50",
                    "actuator.swash_time_constant_s=0.3", "shaft.damping_nms_per_rad=0.02", "shaft.j_trans_kgm2=0.012"],
@@ -36,6 +35,7 @@ VARIANTS = {
     "combined": ["shaft.j_dyno_kgm2=0.35", "actuator.displacement_max_cc_per_rev=75",
                  "actuator.swash_time_constant_s=0.12", "shaft.damping_nms_per_rad=0.15"],
 }
+J_DYNO_ONLY = ["shaft.j_dyno_kgm2=0.55"]  # one parameter moved: the passive-only and cell-sign cases
 REQUIRED = ("k_pump_nm_per_u", "k_motor_nm_per_u", "a_rad_s", "damping_nms_per_rad", "j_dyno_kgm2")
 
 
@@ -90,7 +90,7 @@ def test_passive_alone_gives_ratios_not_k_and_j():
     """T_veh = 0: T_meas = -J_trans dw/dt, so K, b and J_dyno scale together. With the config's J_dyno wrong by
     2.26x, K and b come out wrong by about the same factor while K/J, b/J and a are right."""
     cfg = _cfg()
-    pc = load_plant([PLANT], VARIANTS["j_dyno"])
+    pc = load_plant([PLANT], J_DYNO_ONLY)
     truth = ident.plant_truth(pc, cfg)
     p = ident.plan(cfg, vehicle_torque_nm=0.0)
     assert [s.kind for s in p.segments] == ["passive"]
@@ -234,7 +234,7 @@ def test_cell_sign_is_the_configs():
     """A cell mounted the other way round (plant torque_cell.sign -1, controller.sensors.torque_sign -1): the fit
     reads the torque through the controller's sign, as the controller does."""
     cfg = _cfg("controller.sensors.torque_sign=-1")
-    pc = load_plant([PLANT], VARIANTS["j_dyno"] + ["torque_cell.sign=-1"])
+    pc = load_plant([PLANT], J_DYNO_ONLY + ["torque_cell.sign=-1"])
     res = ident.identify(cfg, pc, ident.plan(cfg, passive_s=12, vehicle_s=12))
     truth = ident.plant_truth(pc, cfg)
     for k in REQUIRED:

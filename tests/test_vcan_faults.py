@@ -173,9 +173,14 @@ def test_interop_and_faults_on_vcan(rig, tmp_path, capsys):
         assert dmn.poll() is None and emu.poll() is None, f"a process died on link down\n{diagnose(tmp_path, probe)}"
         reset_to_running(probe, ev, tmp_path)
 
-        # 5. a flood of unknown IDs at 10x the nominal TorqueCell rate for 2 s: counted, loop on time
-        gap_ms = max(0.1, 1000.0 / rig.rate_hz / 10.0)
-        n_flood = int(2.0 * rig.rate_hz * 10)
+        # 5. a flood of unknown IDs for 2 s: counted and dropped, the daemon stays RUNNING. Natively at 10x the
+        # nominal TorqueCell rate; in the TCG guest at 2x: each frame's decode costs the emulated CPU ~20x, and at
+        # 10x (1000 frames/s at 100 Hz) a loaded host left the guest's daemon 11 ticks/s, its socket dropping
+        # cell frames (CELL_IMPLAUSIBLE by sequence -- the right reaction to lost frames, but the CPU's speed
+        # tested, not the function; CI run 13). The loop's own timing under a flood is bench/'s business.
+        factor = 2.0 if IN_GUEST else 10.0
+        gap_ms = max(0.1, 1000.0 / rig.rate_hz / factor)
+        n_flood = int(2.0 * rig.rate_hz * factor)
         subprocess.run([need("cangen"), ch, "-g", f"{gap_ms:g}", "-I", "7A5", "-L", "8", "-n", str(n_flood)],
                        check=True, timeout=5 * ev)
         time.sleep(0.5 * slow)
