@@ -210,10 +210,11 @@ def test_check_tolerance_is_the_config_key(capsys):
 
 
 @pytest.mark.slow
-def test_controller_from_identified_model_matches_true_on_full_udds(results, tmp_path):
-    """Full UDDS x 0.65 on the "combined" variant: the controller designed from the identified fragment within 10 %
-    of the torque error (torque_err_true_lowpass_std_nm) of the one designed from the plant's true parameters; the
-    paper's model on this rig is clearly worse (the comparison can tell a wrong model apart)."""
+def test_controller_from_identified_model_matches_true_on_udds(results, tmp_path):
+    """The first 400 s of UDDS x 0.65 (its first hill and the stop-and-go after it) on the "combined" variant: the
+    controller designed from the identified fragment within 10 % of the torque error (torque_err_true_lowpass_std_nm)
+    of the one designed from the plant's true parameters; the paper's model on this rig is clearly worse (the
+    comparison can tell a wrong model apart). The full cycle: bench/bench_identify.py (0.451 vs 0.452 N m)."""
     from vvdyno_rt import sim
 
     res, truth, pc = results["combined"]
@@ -223,7 +224,7 @@ def test_controller_from_identified_model_matches_true_on_full_udds(results, tmp
     f_true.write_text(yaml.safe_dump(ident.fragment(truth, cfg0)))
     err = {}
     for name, files in (("identified", [RIG, str(f_id)]), ("true", [RIG, str(f_true)]), ("paper", [RIG])):
-        r = sim.run(load_config(files), pc)
+        r = sim.run(load_config(files), pc, duration_s=400.0)
         assert r.fault == "NONE", (name, r.fault)
         err[name] = r.metrics["torque_err_true_lowpass_std_nm"]
     assert err["identified"] == pytest.approx(err["true"], rel=0.10), err
