@@ -13,6 +13,8 @@ values are recorded; period_us is the nominal period and compute_us is NULL).
 from __future__ import annotations
 
 import datetime as _dt
+import gc
+import itertools
 import math
 import time
 from dataclasses import dataclass, field
@@ -128,27 +130,21 @@ def run(
         db.set_meta("seed", str(plant_cfg.seed))
         db.event(0.0, "info", "start", {"mode": mode, "steps": n, "cycle": cycle.name})
     period_us = dt * 1e6
-    nan = math.nan
     chunks: list[np.ndarray] = []
     rows: list[tuple] = []
     events: list = []
-    append = rows.append
     read, write, truth = io.read, io.write, io.truth
     update, sample = tick.update, tick.sample
+    # no cyclic garbage is made per tick, but the rows kept (tuples) and the per-tick Step / Reading traffic make
+    # the cyclic collector run and walk them over and over: off for the loop (measured: ~1.4 us of ~10 per tick)
+    gc_on = gc.isenabled()
+    gc.disable()
     wall0 = time.perf_counter()
-    for k in range(n):
-        t_s = k * dt
-        u = update(t_s, read(t_s))
-        append(sample(k, t_s, period_us, nan, 0, truth()))
-        write(u, tick.running)
-        if sup.events:
-            events.extend(_drain(sup, db))
-        if len(rows) >= _BATCH:
-            chunks.append(_flush(rows, db))
-            rows = []
-            append = rows.append
-    if rows:
-        chunks.append(_flush(rows, db))
+    try:
+        _loop(n, dt, period_us, read, write, truth, update, sample, tick, sup, db, rows, chunks, events)
+    finally:
+        if gc_on:
+            gc.enable()
     wall = time.perf_counter() - wall0
     arr = np.concatenate(chunks) if chunks else np.zeros((0, len(SAMPLE_COLUMNS)))
     samples = {c: arr[:, i] for i, c in enumerate(SAMPLE_COLUMNS)}
@@ -178,6 +174,25 @@ def run(
                      final_state=sup.state.name, fault=sup.fault.name, events=events)
 
 
+def _loop(n, dt, period_us, read, write, truth, update, sample, tick, sup, db, rows, chunks, events) -> None:  # noqa: ANN001
+    """The sim's ticks: read the plant, the tick, record, write the plant; rows flushed to chunks (and the db)."""
+    nan = math.nan
+    append = rows.append
+    for k in range(n):
+        t_s = k * dt
+        u = update(t_s, read(t_s))
+        append(sample(k, t_s, period_us, nan, 0, truth()))
+        write(u, tick.running)
+        if sup.events:
+            events.extend(_drain(sup, db))
+        if len(rows) >= _BATCH:
+            chunks.append(_flush(rows, db))
+            rows.clear()
+    if rows:
+        chunks.append(_flush(rows, db))
+        rows.clear()
+
+
 def _drain(sup: Supervisor, db: RunDB | None) -> list:
     ev = sup.drain_events()
     if db:
@@ -190,7 +205,9 @@ def _flush(rows: list[tuple], db: RunDB | None) -> np.ndarray:
     if db:
         db.insert_samples(rows)  # NaN goes in as NULL (SQLite)
         db.commit()
-    return np.array(rows, dtype=float)
+    # the rows flattened through one iterator: half the cost of np.array on a list of (named) tuples
+    return np.fromiter(itertools.chain.from_iterable(rows), float, count=len(rows) * len(SAMPLE_COLUMNS)).reshape(
+        len(rows), len(SAMPLE_COLUMNS))
 
 
 def running_from(samples: dict[str, np.ndarray]) -> int:
