@@ -206,7 +206,8 @@ class Daemon:
         r.control_refused = rx.control_refused  # authentication / freshness refusals: events only
         self._bus_error_this_tick = False
         # ------------------------------------------------------------ update (the same tick as sim and replay)
-        u = core.update(t_s, r, self._late_check(now) if self._late_send_ns else None)
+        self._wake_ns = now
+        u = core.update(t_s, r, self._late_ms if self._late_send_ns else None)
         state, running = core.state, core.running
         # ------------------------------------------------------------ write
         extra = 0
@@ -248,17 +249,14 @@ class Daemon:
                 self._telemetry_detail = {"reason": "telemetry ring full", "tick": tick}
         return state
 
-    def _late_check(self, now: int):  # noqa: ANN202
-        """The tick's late-send check (timer mode): the command would go out gap_safe_periods after the wake-up."""
-        limit = self._late_send_ns
-
-        def late_ms() -> float | None:
-            late_ns = time.monotonic_ns() - now
-            return late_ns * 1e-6 if late_ns >= limit else None
-
-        return late_ms
+    def _late_ms(self) -> float | None:
+        """The tick's late-send check (timer mode): how late the command would go out after this tick's wake-up,
+        when that is gap_safe_periods or more (a bound method, not a closure per tick: nothing allocated at 1 kHz)."""
+        late_ns = time.monotonic_ns() - self._wake_ns
+        return late_ns * 1e-6 if late_ns >= self._late_send_ns else None
 
     _measure_compute = True
+    _wake_ns = 0
     _late_send_ns = 0  # run() sets it: a tick this late after its wake-up before the step sends the safe command
 
     # ------------------------------------------------------------------ the loop
