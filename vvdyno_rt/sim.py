@@ -33,7 +33,9 @@ from .rundb import SAMPLE_COLUMNS, RunDB
 from .supervisor import Supervisor
 from .tick import Reading, Tick
 
-_BATCH = 20000
+# rows flushed (to arrays, and the db) every 2048 ticks: the kept rows and their floats (~1 MB) stay in cache
+# (measured on full UDDS: 113-122x vs 108-115x with 20000)
+_BATCH = 2048
 
 
 @dataclass
@@ -69,8 +71,8 @@ class PlantIO:
 
     def read(self, t_s: float) -> Reading:
         p, r = self.plant, self.r
-        w, tm, dp = p.measure()
-        r.dp = dp
+        w, tm = p.meas
+        r.dp = p.dp_meas if p.dp_sampled else p.actuator.dp  # p.measure(), inlined: it runs every tick
         if self.silent_from <= p.t < self.silent_to:  # the cell is silent: the newest sample ages
             r.cell_new = False
             r.sensor_age_s = t_s - self.t_last_cell

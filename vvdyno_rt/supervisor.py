@@ -69,6 +69,7 @@ class Supervisor:
         self.dt = dt
         self.safe_u = safe_u
         self.stale_s = cfg.stale_ms / 1000.0
+        self._sat_hold_s = cfg.saturation_hold_s
         self.overspeed = cfg.overspeed_rpm * RPM_RAD_S
         self.torque_limit = cfg.torque_limit_nm
         self.fresh_ticks = fresh_ticks
@@ -145,38 +146,31 @@ class Supervisor:
         rule = self._rule
         before = self.state
         rule.h2, rule.h1 = rule.h1, before  # rule.begin(before), inlined: this runs every tick of every mode
-        if before is _RUNNING and self._steady(now, r):  # RUNNING stays RUNNING: nothing started
-            rule.started = rule.resumed = self.started = self.resumed = False
-            return _RUNNING
+        if before is _RUNNING:
+            # The common tick, decided cheaply (inlined here: it runs every tick of every mode): RUNNING, nothing
+            # new on any error count, every bucket empty, the cell fresh and in range, the enable on, not saturated
+            # too long -- then the full rules below would keep RUNNING and change only what this changes. Any
+            # other case changes nothing here (but the idempotent enable bookkeeping): the full rules decide.
+            cs, cb = self._cell_seen, self._cell_bucket
+            w, t_meas = r.w, r.t_meas
+            if (r.bus_ok and r.telemetry_ok and not r.consecutive_overruns and not r.stalled_periods
+                    and not r.dyno_fault_bits and r.e2e_errors_total == self._e2e_seen and not self._e2e_bucket
+                    and r.foreign_commands == self._foreign_seen and r.control_refused[0] == self._refused_seen
+                    and r.cell_status_bad == cs[0] and r.cell_step_bad == cs[1] and r.cell_sequence_bad == cs[2]
+                    and not (cb[0] or cb[1] or cb[2]) and r.sensor_age_s <= self.stale_s
+                    and abs(w) <= self.overspeed and abs(t_meas) <= self.torque_limit):  # NaN fails these too
+                sat_s = self._sat_s + self.dt if r.saturated else 0.0
+                if sat_s <= self._sat_hold_s and (self._enable_fresh(now, r.enable, r.enable_seq) or self.autostart):
+                    self._sat_s = sat_s
+                    self._reset_prev = r.reset
+                    if self.started:  # (the flags are False on every steady tick after the first)
+                        rule.started = rule.resumed = self.started = self.resumed = False
+                    return _RUNNING
         st = self._decide_full(now, r)
         started = st == _RUNNING and before != _RUNNING
         rule.started = self.started = started
         rule.resumed = self.resumed = started and rule.h2 == _RUNNING
         return st
-
-    def _steady(self, now: float, r) -> bool:  # noqa: ANN001
-        """The common tick, decided cheaply: RUNNING, nothing new on any error count, every bucket empty, the
-        cell fresh and in range, the enable on, not saturated too long -- then the full rules below would keep
-        RUNNING and change only what this changes (it runs every tick of every mode). False: not that case, and
-        nothing changed here (but the idempotent enable bookkeeping): the full rules decide."""
-        cs, cb = self._cell_seen, self._cell_bucket
-        if not (r.bus_ok and r.telemetry_ok and not r.consecutive_overruns and not r.stalled_periods
-                and not r.dyno_fault_bits and r.e2e_errors_total == self._e2e_seen and not self._e2e_bucket
-                and r.foreign_commands == self._foreign_seen and r.control_refused[0] == self._refused_seen
-                and r.cell_status_bad == cs[0] and r.cell_step_bad == cs[1] and r.cell_sequence_bad == cs[2]
-                and not (cb[0] or cb[1] or cb[2]) and r.sensor_age_s <= self.stale_s):
-            return False
-        w, t_meas = r.w, r.t_meas
-        if not (abs(w) <= self.overspeed and abs(t_meas) <= self.torque_limit):  # NaN fails these too
-            return False
-        sat_s = self._sat_s + self.dt if r.saturated else 0.0
-        if sat_s > self.cfg.saturation_hold_s:
-            return False
-        if not (self._enable_fresh(now, r.enable, r.enable_seq) or self.autostart):
-            return False
-        self._sat_s = sat_s
-        self._reset_prev = r.reset
-        return True
 
     def _decide_full(self, now: float, r) -> State:  # noqa: ANN001
         sensor_age_s, w, t_meas = r.sensor_age_s, r.w, r.t_meas
@@ -271,7 +265,7 @@ class Supervisor:
             return self.state
         if st == State.RUNNING:
             self._sat_s = self._sat_s + self.dt if saturated else 0.0
-            if self._sat_s > self.cfg.saturation_hold_s:
+            if self._sat_s > self._sat_hold_s:
                 self.trip(now, Fault.SATURATION, held_s=round(self._sat_s, 3))
                 return self.state
             if not (enable or self.autostart):

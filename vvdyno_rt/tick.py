@@ -121,4 +121,5 @@ class Tick:
         else:
             w_v, t_ff, u_ff, u_fb = r.w, 0.0, 0.0, 0.0
         return _new(Sample, (k, t_s, r.w, w_v, r.t_meas, self.ctl.last.t_veh_hat, t_ff, u_ff, u_fb, self.u, r.dp,
-                             int(self.state), self.flags | extra_flags, period_us, compute_us, *truth))
+                             int(self.state), self.flags | extra_flags, period_us, compute_us,
+                             truth[0], truth[1], truth[2], truth[3]))
