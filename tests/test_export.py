@@ -74,3 +74,46 @@ def test_cli_export_default_paths_and_errors(db, capsys, monkeypatch):
     monkeypatch.setitem(sys.modules, "asammdf", None)  # as if the optional extra were not installed
     assert main(["export", str(db), "--to", "mf4"]) == 2
     assert "pip install 'vvdyno-rt[mf4]'" in capsys.readouterr().err
+
+
+def test_csv_in_engineering_units_renames_and_converts(db, tmp_path):
+    ref = read_samples(db)
+    out = tmp_path / "eng.csv"
+    assert main(["export", str(db), "--to", "csv", "--units", "engineering", "--out", str(out)]) == 0
+    with open(out, newline="") as fh:
+        header = next(csv.reader(fh))
+    # converted columns carry their new unit in the name; N*m, s, U and the integer columns stay
+    assert header[:4] == ["tick", "t_s", "w_rpm", "w_v_rpm"] and "dp_bar" in header and "v_cycle_kmh" in header
+    assert "w_true_rpm" in header and "t_meas_nm" in header and "u" in header and "w_rad_s" not in header
+    back = export.read_csv(out)
+    # independent of the code's factors: 1 rad/s = 9.5493 rpm, 1 bar = 1e5 Pa, 1 m/s = 3.6 km/h
+    assert np.allclose(back["w_rpm"], ref["w_rad_s"] * 60 / (2 * np.pi), rtol=1e-12, equal_nan=True)
+    assert np.allclose(back["dp_bar"], ref["dp_pa"] / 1e5, rtol=1e-12)
+    assert np.allclose(back["v_cycle_kmh"], ref["v_cycle_mps"] * 3.6, rtol=1e-12)
+    assert np.array_equal(back["t_meas_nm"], ref["t_meas_nm"]) and np.array_equal(back["tick"], ref["tick"])
+    side = json.loads((tmp_path / "eng.meta.json").read_text())
+    assert side["unit_system"] == "engineering" and side["units"]["w_rpm"] == "rpm"
+    assert side["units"]["dp_bar"] == "bar" and side["stored_as"]["dp_bar"] == "dp_pa"
+    # US: the rig's nominal 2100 psi supply reads back as ~2100 psi
+    out_us = tmp_path / "us.csv"
+    assert export.to_csv(db, out_us, units="engineering-us")["units"] == "engineering-us"
+    us = export.read_csv(out_us)
+    assert 1500 < np.median(us["dp_psi"]) < 2600 and np.allclose(us["v_cycle_mph"], ref["v_cycle_mps"] / 0.44704)
+
+
+def test_mf4_in_engineering_units_and_a_bad_unit_system(db, tmp_path, capsys):
+    from asammdf import MDF
+
+    out = tmp_path / "eng.mf4"
+    export.to_mf4(db, out, units="engineering-us")
+    with MDF(str(out)) as mdf:
+        assert mdf.get("w_rpm").unit == "rpm" and mdf.get("dp_psi").unit == "psi" and mdf.get("v_cycle_mph").unit == "mph"
+        assert mdf.get("t_meas_nm").unit == "N*m"
+    back = export.read_mf4(out, units="engineering-us")
+    assert np.allclose(back["w_rpm"], read_samples(db)["w_rad_s"] * 60 / (2 * np.pi), rtol=1e-12)
+    with pytest.raises(export.ExportError, match="--units 'furlongs'"):
+        export.to_csv(db, tmp_path / "x.csv", units="furlongs")
+    assert not (tmp_path / "x.csv").exists()
+    with pytest.raises(SystemExit) as e:
+        main(["export", str(db), "--to", "csv", "--units", "furlongs"])
+    assert e.value.code == 2 and "--units" in capsys.readouterr().err

@@ -3,6 +3,8 @@
 CSV: one header row of the column names (they carry their units: t_s, w_rad_s, t_meas_nm ...), one row per
 sample, NULL as an empty field, floats at full precision (repr, so the numbers round-trip exactly); the
 `meta` table (and the units and events) in a sidecar `<file>.meta.json`.
+Units (--units): si (as stored: rad/s, Pa, m/s), engineering (rpm, bar, km/h) or engineering-us (rpm, psi, mph);
+N*m, s and the unitless U stay. A converted column is renamed for its unit (w_rad_s -> w_rpm, dp_pa -> dp_bar).
 MF4 (asammdf, an optional extra: pip install 'vvdyno-rt[mf4]'): one channel group, the master channel t_s,
 one channel per other samples column with its unit; the meta JSON embedded as an attachment and in the
 header comment.
@@ -19,6 +21,7 @@ import numpy as np
 
 from .flags import State, describe_flags
 from .rundb import SAMPLE_COLUMNS, read_events, read_meta, read_samples
+from .units import MPH_MPS, PSI_PA, RPM_RAD_S
 
 INT_COLUMNS = ("tick", "state", "flags")
 _SUFFIX_UNITS = (("_rad_s", "rad/s"), ("_mps", "m/s"), ("_nm", "N*m"), ("_pa", "Pa"), ("_us", "us"), ("_s", "s"))
@@ -36,6 +39,15 @@ _COMMENTS = {
 }
 
 
+# unit system -> {stored suffix: (new suffix, unit, SI value per new unit)}: x_new = x_si / factor
+UNIT_SYSTEMS: dict[str, dict[str, tuple[str, str, float]]] = {
+    "si": {},
+    "engineering": {"_rad_s": ("_rpm", "rpm", RPM_RAD_S), "_pa": ("_bar", "bar", 1e5), "_mps": ("_kmh", "km/h", 1 / 3.6)},
+    "engineering-us": {"_rad_s": ("_rpm", "rpm", RPM_RAD_S), "_pa": ("_psi", "psi", PSI_PA),
+                       "_mps": ("_mph", "mph", MPH_MPS)},
+}
+
+
 class ExportError(Exception):
     """The export cannot be made (missing file, empty run, missing asammdf)."""
 
@@ -49,6 +61,27 @@ def unit_of(column: str) -> str:
     return ""
 
 
+def converted(column: str, units: str = "si") -> tuple[str, str, float]:
+    """(exported name, unit, SI per unit) of a samples column in a unit system."""
+    try:
+        table = UNIT_SYSTEMS[units]
+    except KeyError:
+        raise ExportError(f"--units {units!r}: expected one of {', '.join(UNIT_SYSTEMS)}") from None
+    for suffix, (new, unit, factor) in table.items():
+        if column.endswith(suffix):
+            return column[: -len(suffix)] + new, unit, factor
+    return column, unit_of(column), 1.0
+
+
+def _columns(s: dict[str, np.ndarray], units: str) -> list[tuple[str, str, str, np.ndarray]]:
+    """(stored name, exported name, unit, values) per column, converted to the unit system."""
+    out = []
+    for c in SAMPLE_COLUMNS:
+        name, unit, factor = converted(c, units)
+        out.append((c, name, unit, s[c] / factor if factor != 1.0 else s[c]))
+    return out
+
+
 def _load(db: str | Path) -> tuple[dict, dict[str, np.ndarray], list]:
     p = Path(db)
     if not p.is_file():
@@ -59,8 +92,10 @@ def _load(db: str | Path) -> tuple[dict, dict[str, np.ndarray], list]:
         raise ExportError(f"{p}: not a vvdyno-rt run database ({e})") from None
 
 
-def sidecar(meta: dict, events: list, db: str | Path) -> dict:
-    return {"source": str(db), "columns": list(SAMPLE_COLUMNS), "units": {c: unit_of(c) for c in SAMPLE_COLUMNS},
+def sidecar(meta: dict, events: list, db: str | Path, units: str = "si") -> dict:
+    cols = [converted(c, units) for c in SAMPLE_COLUMNS]
+    return {"source": str(db), "unit_system": units, "columns": [n for n, _, _ in cols],
+            "units": {n: u for n, u, _ in cols}, "stored_as": dict(zip((n for n, _, _ in cols), SAMPLE_COLUMNS)),
             "meta": meta, "events": [{"t_s": t, "level": lv, "event": ev, "detail": d} for t, lv, ev, d in events]}
 
 
@@ -69,22 +104,24 @@ def default_out(db: str | Path, fmt: str) -> Path:
     return p.with_suffix(".csv" if fmt == "csv" else ".mf4")
 
 
-def to_csv(db: str | Path, out: str | Path | None = None) -> dict:
+def to_csv(db: str | Path, out: str | Path | None = None, units: str = "si") -> dict:
+    converted("t_s", units)  # a bad unit system fails before anything is read or written
     meta, s, events = _load(db)
     out = Path(out) if out else default_out(db, "csv")
     out.parent.mkdir(parents=True, exist_ok=True)
     n = len(s["t_s"])
-    cols = [s[c] for c in SAMPLE_COLUMNS]
+    table = _columns(s, units)
+    cols = [x for _, _, _, x in table]
     is_int = [c in INT_COLUMNS for c in SAMPLE_COLUMNS]
     with out.open("w", newline="") as fh:
         w = csv.writer(fh)
-        w.writerow(SAMPLE_COLUMNS)
+        w.writerow([name for _, name, _, _ in table])
         for i in range(n):
             w.writerow(["" if not math.isfinite(v := float(col[i])) else (str(int(v)) if ii else repr(v))
                         for col, ii in zip(cols, is_int)])
     side = out.with_name(out.name + ".meta.json") if out.suffix != ".csv" else out.with_suffix(".meta.json")
-    side.write_text(json.dumps(sidecar(meta, events, db), indent=2, sort_keys=True, default=str) + "\n")
-    return {"out": str(out), "meta": str(side), "rows": n, "columns": len(SAMPLE_COLUMNS)}
+    side.write_text(json.dumps(sidecar(meta, events, db, units), indent=2, sort_keys=True, default=str) + "\n")
+    return {"out": str(out), "meta": str(side), "rows": n, "columns": len(SAMPLE_COLUMNS), "units": units}
 
 
 def read_csv(path: str | Path) -> dict[str, np.ndarray]:
@@ -97,7 +134,8 @@ def read_csv(path: str | Path) -> dict[str, np.ndarray]:
     return {c: arr[:, i] for i, c in enumerate(header)}
 
 
-def to_mf4(db: str | Path, out: str | Path | None = None) -> dict:
+def to_mf4(db: str | Path, out: str | Path | None = None, units: str = "si") -> dict:
+    converted("t_s", units)
     try:
         from asammdf import MDF, Signal
     except ImportError:
@@ -111,15 +149,14 @@ def to_mf4(db: str | Path, out: str | Path | None = None) -> dict:
     out.parent.mkdir(parents=True, exist_ok=True)
     t = np.ascontiguousarray(s["t_s"], dtype=np.float64)
     signals = []
-    for c in SAMPLE_COLUMNS:
+    for c, name, unit, x in _columns(s, units):
         if c == "t_s":
             continue
-        x = s[c]
         if c in INT_COLUMNS:
             x = np.nan_to_num(x, nan=-1).astype(np.int64)
-        signals.append(Signal(samples=np.ascontiguousarray(x), timestamps=t, name=c, unit=unit_of(c),
+        signals.append(Signal(samples=np.ascontiguousarray(x), timestamps=t, name=name, unit=unit,
                               comment=_COMMENTS.get(c, ""), master_metadata=("t_s", 1)))
-    side = sidecar(meta, events, db)
+    side = sidecar(meta, events, db, units)
     text = json.dumps(side, sort_keys=True, default=str)
     mdf = MDF(version="4.10")
     try:
@@ -131,11 +168,11 @@ def to_mf4(db: str | Path, out: str | Path | None = None) -> dict:
         mdf.save(out, overwrite=True)
     finally:
         mdf.close()
-    return {"out": str(out), "rows": n, "channels": len(signals), "master": "t_s"}
+    return {"out": str(out), "rows": n, "channels": len(signals), "master": "t_s", "units": units}
 
 
-def read_mf4(path: str | Path) -> dict[str, np.ndarray]:
-    """Read an exported MF4 back into a samples dict (t_s from the master channel)."""
+def read_mf4(path: str | Path, units: str = "si") -> dict[str, np.ndarray]:
+    """Read an exported MF4 back into a samples dict (t_s from the master channel), by the exported names."""
     from asammdf import MDF
 
     with MDF(str(path)) as mdf:
@@ -143,6 +180,7 @@ def read_mf4(path: str | Path) -> dict[str, np.ndarray]:
         for c in SAMPLE_COLUMNS:
             if c == "t_s":
                 continue
+            c = converted(c, units)[0]
             sig = mdf.get(c)
             out[c] = np.asarray(sig.samples)
             out.setdefault("t_s", np.asarray(sig.timestamps))
