@@ -106,6 +106,7 @@ def run(
     mode: str = "sim",
     hold: bool = False,
     controller=None,  # identify: a duck-typed Controller (reset/step/flags/last) in the tick instead of the real one
+    progress=None,  # callable(simulated seconds so far), every few thousand ticks (a terminal's progress bar)
 ) -> SimResult:
     dt = cfg.loop.dt_s
     if cycle is None:
@@ -143,7 +144,7 @@ def run(
     gc.disable()
     wall0 = time.perf_counter()
     try:
-        _loop(n, dt, period_us, read, write, truth, update, sample, tick, sup, db, rows, chunks, events)
+        _loop(n, dt, period_us, read, write, truth, update, sample, tick, sup, db, rows, chunks, events, progress)
     finally:
         if gc_on:
             gc.enable()
@@ -176,8 +177,10 @@ def run(
                      final_state=sup.state.name, fault=sup.fault.name, events=events)
 
 
-def _loop(n, dt, period_us, read, write, truth, update, sample, tick, sup, db, rows, chunks, events) -> None:  # noqa: ANN001
-    """The sim's ticks: read the plant, the tick, record, write the plant; rows flushed to chunks (and the db)."""
+def _loop(n, dt, period_us, read, write, truth, update, sample, tick, sup, db, rows, chunks, events,  # noqa: ANN001
+          progress=None) -> None:
+    """The sim's ticks: read the plant, the tick, record, write the plant; rows flushed to chunks (and the db);
+    progress(simulated seconds) after each flush."""
     nan = math.nan
     append = rows.append
     for k in range(n):
@@ -190,6 +193,8 @@ def _loop(n, dt, period_us, read, write, truth, update, sample, tick, sup, db, r
         if len(rows) >= _BATCH:
             chunks.append(_flush(rows, db))
             rows.clear()
+            if progress is not None:
+                progress((k + 1) * dt)
     if rows:
         chunks.append(_flush(rows, db))
         rows.clear()

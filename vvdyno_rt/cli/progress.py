@@ -20,8 +20,8 @@ def enabled(args=None, stream=None) -> bool:
 class Progress:
     """``with Progress(total, "demo", on) as p: p.update(done, note)``; a no-op when ``on`` is False."""
 
-    def __init__(self, total: float, description: str, on: bool, unit: str = "s") -> None:
-        self.total = float(total)
+    def __init__(self, total: float | None, description: str, on: bool, unit: str = "s") -> None:
+        self.total = None if total is None else float(total)  # None: a count without an end known
         self.description = description
         self.on = on
         self.unit = unit
@@ -34,7 +34,8 @@ class Progress:
             from rich.progress import BarColumn, Progress as RichProgress, TextColumn, TimeElapsedColumn
 
             self._p = RichProgress(TextColumn("[bold]{task.description}"), BarColumn(),
-                                   TextColumn("{task.completed:.0f}/{task.total:.0f} " + self.unit),
+                                   TextColumn(("{task.completed:.0f}/{task.total:.0f} " if self.total is not None
+                                               else "{task.completed:.0f} ") + self.unit),
                                    TimeElapsedColumn(), TextColumn("{task.fields[note]}"),
                                    console=Console(stderr=True), transient=True)
             self._p.start()
@@ -43,7 +44,8 @@ class Progress:
 
     def update(self, done: float, note: str = "") -> None:
         if self._p is not None:
-            self._p.update(self._task, completed=min(float(done), self.total), note=note)
+            done = float(done) if self.total is None else min(float(done), self.total)
+            self._p.update(self._task, completed=done, note=note)
 
     def __exit__(self, *exc) -> None:
         if self._p is not None:

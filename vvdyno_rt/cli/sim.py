@@ -9,6 +9,7 @@ from .. import sim
 from ..cycles import load_cycle
 from .common import (add_config_options, check_writable_path, load_both, new_db_ok, positive_float, print_json,
                      print_table, seed_int)
+from .progress import Progress, enabled as progress_enabled
 
 HELP = "offline closed-loop simulation (controller + emulator, no bus)"
 
@@ -44,7 +45,10 @@ def run(args) -> int:
         return 2
     if db and not args.db:
         check_writable_path(db, "--db (default)")
-    res = sim.run(cfg, pc, duration_s=args.duration, cycle=cycle, db_path=db)
+    total = cycle.duration_s if args.duration is None else args.duration
+    with Progress(total, f"sim {cycle.name}", progress_enabled(args)) as bar:
+        res = sim.run(cfg, pc, duration_s=args.duration, cycle=cycle, db_path=db,
+                      progress=bar.update if bar.on else None)
     m = res.metrics
     if args.json:
         print_json(m)

@@ -16,13 +16,16 @@ run database (meta mode verify-<kind>, verify_json = the full result)."""
 
 from __future__ import annotations
 
+import contextlib
 import math
 import shutil
 import sys
 
 from .. import sim, verify
+from ..units import MPH_MPS
 from .common import add_config_options, load_both, print_json, new_db_ok
 from .common import check_writable_path, positive_float, positive_int, seed_int, unit_fraction
+from .progress import Progress, enabled as progress_enabled
 
 HELP = "verification procedures after 40 CFR 1066 (inertia, coastdown, response) on the emulator"
 
@@ -96,6 +99,7 @@ def run(args) -> int:
     rec = verify.Recorder(db, args.kind, cfg, pc)
     seed = args.seed
     runner, hub = verify.OFFLINE, None
+    stack = contextlib.ExitStack()
     try:
         if args.interface:  # each segment through the daemon and the emulator as processes on this bus
             from ..verify_bus import BusRunner
@@ -107,6 +111,9 @@ def run(args) -> int:
                 hub = CanHub("vvdyno-verify", rt_priority=60)
                 chan = hub.start()
             runner = BusRunner(args.interface, chan)
+        bar = stack.enter_context(Progress(None, f"verify {args.kind}", progress_enabled(args), unit="segments"))
+        if bar.on:
+            runner = _Counted(runner, bar)
         if args.kind == "inertia":
             res = verify.inertia(cfg, pc, rates=rates, decel_rates=decel, runs=args.runs or 5, seed0=seed,
                                  margin=args.margin, powertrain_limit_nm=args.powertrain_limit, recorder=rec,
@@ -120,10 +127,12 @@ def run(args) -> int:
     except verify.VerifyError as e:
         rec.finish({"pass": False, "error": str(e)})
         print(f"{me}: {e}", file=sys.stderr)
-        return 2 if runner is verify.OFFLINE else 1
+        return 2 if getattr(runner, "inner", runner) is verify.OFFLINE else 1
     finally:
+        stack.close()
         if hub is not None:
             hub.stop()
+    runner = getattr(runner, "inner", runner)
     res["runner"] = runner.name
     if runner is not verify.OFFLINE:
         res["bus"] = f"{runner.interface}:{runner.channel}"
@@ -186,3 +195,18 @@ def print_text(res: dict, out=None) -> None:
         w(f"  note: {n}")
     w(f"result: {'PASS' if res['pass'] else 'FAIL'} ({'goal met' if res['goal_met'] else 'goal missed'})"
       + (f"; db {res['db']}" if res.get("db") else ""))
+
+
+class _Counted:
+    """The procedure's runner, counting its segments on the progress bar (a terminal only)."""
+
+    def __init__(self, inner, bar) -> None:  # noqa: ANN001
+        self.inner, self.bar, self.n = inner, bar, 0
+        self.name = inner.name
+
+    def segment(self, cfg, pc, v0_mps, duration_s, profile, mode):  # noqa: ANN001, ANN201
+        self.bar.update(self.n, f"{mode}: {duration_s:.0f} s from {v0_mps / MPH_MPS:.0f} mph")
+        out = self.inner.segment(cfg, pc, v0_mps, duration_s, profile, mode)
+        self.n += 1
+        self.bar.update(self.n, mode)
+        return out
