@@ -545,7 +545,19 @@ def default_out(db: str | Path) -> Path:
 
 
 def make(db: str | Path, out: str | Path | None = None) -> dict:
-    """Write figures, metrics.json and report.md into `out` (default <db dir>/<stem>-report/)."""
+    """Write figures, metrics.json and report.md into `out` (default <db dir>/<stem>-report/). A verify run
+    database gets the procedure's own report (verify_report: each segment on its own, against its tolerance)."""
+    from . import verify_report
+
+    try:
+        meta = read_meta(db)
+    except Exception:  # noqa: BLE001 - load_run below says what is wrong with the file
+        meta = {}
+    if verify_report.is_verify(meta):
+        try:
+            return verify_report.make(db, Path(out) if out else default_out(db))
+        except verify_report.VerifyReportError as e:
+            raise ReportError(str(e)) from None
     run = load_run(db)
     _plt()  # fail early and clearly without matplotlib
     out_dir = Path(out) if out else default_out(db)

@@ -32,7 +32,7 @@ def run(args) -> int:
         print(f"vvdyno-rt report: --out {args.out or report.default_out(args.db)}: cannot write the report "
               f"({e.strerror or e})", file=sys.stderr)
         return 2
-    except (ValueError, TypeError, ArithmeticError, IndexError) as e:
+    except (ValueError, TypeError, ArithmeticError, LookupError) as e:
         # samples load_run's checks let through but no figure can be made of: still bad input, not a crash
         # (VVDYNO_TRACEBACK=1 shows where, for a bug report)
         if os.environ.get("VVDYNO_TRACEBACK"):
