@@ -67,3 +67,16 @@ def test_cli_report_on_verify_db_and_an_unfinished_one(dbs, tmp_path, capsys):
     assert main(["report", str(bad), "--out", str(tmp_path / "u")]) == 2
     err = capsys.readouterr().err
     assert "verify_json missing" in err and "did not finish" in err
+
+
+def test_verify_text_says_which_settling_time_counts_and_design_says_where_k_comes_from(capsys):
+    assert main(["verify", "response", "--no-db"]) in (0, 1)
+    out = capsys.readouterr().out
+    step_lines = [line for line in out.splitlines() if ": settling " in line]
+    assert step_lines and all("the one counted" in line and "not counted" in line for line in step_lines)
+    assert main(["design"]) == 0
+    out = capsys.readouterr().out
+    assert "k_source: model" in out and "K = k J_shaft / a" in out and "116.8" in out  # the rig's 116.8 beside 126.5
+    assert main(["design", "--set", "controller.feedforward.k_source=rig"]) == 0
+    out = capsys.readouterr().out
+    assert "K 116.8 N·m/U" in out and "k_source: rig" in out

@@ -76,6 +76,12 @@ def run(args) -> int:
             print(f"observer       Kalman: virtual vehicle |s| {', '.join(f'{x:.4g}' for x in pr['t_hat'])} rad/s; "
                   f"feedforward {', '.join(f'{x:.4g}' for x in pr['t_ff'])} rad/s")
         print(f"feedforward    K {k:.4g} N·m/U, a {a:.4g} rad/s, b {b:.4g} N·m·s/rad, lambda {cfg.controller.feedforward.lambda_rad_s:g} rad/s")
+        if cfg.controller.feedforward.k_source == "rig":
+            print("               (controller.feedforward.k_source: rig -- the rig's physics, K = eta dP D_max / 2 pi)")
+        else:  # why K here is not the README's / verify's 116.8 on the paper rig
+            print(f"               (k_source: model -- from the feedback model, K = k J_shaft / a = {cfg.controller.feedback.model.k:g}"
+                  f" x {cfg.rig.j_shaft_kgm2:g} / {a:.4g}; the rig's physics gives K = eta dP D_max / 2 pi = "
+                  f"{cfg.rig.k_nm_per_u:.4g} N·m/U, which verify and the emulator use; k_source: rig takes that one)")
     if not disc["stable"]:
         print(f"vvdyno-rt design: the discrete closed loop is unstable (max |z| = {disc['max_pole_radius']:.6f} >= 1); "
               "lower controller.feedback.omega_n_rad_s or raise loop.rate_hz", file=sys.stderr)

@@ -186,11 +186,13 @@ def print_text(res: dict, out=None) -> None:
           f"{res['envelope']['max_accel_mph_s']:.2f} mph/s steady); slew floor = that physical limit for each step")
         for x in res["results"]:
             w(f"  {x['rate_mph_s']:g} mph/s {x['edge']:4s} (T_veh {x['t_veh_step_nm']:+.1f} N m, T_dyno {x['t_dyno_step_nm']:+.1f} N m): "
-              f"settling {1e3 * x['settling_s']:.0f} ms (slew floor {1e3 * x['slew_floor_s']:.0f} ms) "
+              f"settling {1e3 * x['settling_s']:.0f} ms (within +-10 % of the step around its final value: the one counted; "
+              f"slew floor {1e3 * x['slew_floor_s']:.0f} ms) "
               f"[tolerance < {1e3 * x['tolerance_s']:.0f} ms, goal < "
               f"{1e3 * x['goal_s']:.0f} ms]  {_verdict(x)}; steady-state error {x['steady_state_error_nm']:+.2f} N m "
               f"({x['steady_state_error_pct_of_step']:+.2f} % of the step); rise 10-90 % {1e3 * x['rise_10_90_s']:.0f} ms, "
-              f"overshoot {x['overshoot_pct']:.0f} %, +-10 % of the final value (literal) {1e3 * x['settling_cfr_s']:.0f} ms")
+              f"overshoot {x['overshoot_pct']:.0f} %; not counted: +-10 % of the final value itself (a literal reading of "
+              f"§1066.245) {1e3 * x['settling_cfr_s']:.0f} ms")
     for n in res.get("notes", []):
         w(f"  note: {n}")
     w(f"result: {'PASS' if res['pass'] else 'FAIL'} ({'goal met' if res['goal_met'] else 'goal missed'})"
