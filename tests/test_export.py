@@ -117,3 +117,13 @@ def test_mf4_in_engineering_units_and_a_bad_unit_system(db, tmp_path, capsys):
     with pytest.raises(SystemExit) as e:
         main(["export", str(db), "--to", "csv", "--units", "furlongs"])
     assert e.value.code == 2 and "--units" in capsys.readouterr().err
+
+
+def test_a_closed_run_database_is_one_file_and_readers_leave_none_beside_it(db, tmp_path):
+    import sqlite3
+
+    with sqlite3.connect(db) as con:  # settled by RunDB.close: out of WAL mode
+        assert con.execute("PRAGMA journal_mode").fetchone()[0] == "delete"
+    export.to_csv(db, tmp_path / "one.csv")
+    read_samples(db)
+    assert not db.with_name(db.name + "-wal").exists() and not db.with_name(db.name + "-shm").exists()

@@ -107,7 +107,15 @@ class RunDB:
         self._con.commit()
 
     def close(self) -> None:
+        """Commit and close, settled: the WAL checkpointed into the file and WAL mode left (as settle()), so a
+        later read-only reader (report, export) leaves no -wal / -shm beside it. Another connection still open
+        (the run's other writer) keeps WAL mode: its own settle() at the end does it."""
         self._con.commit()
+        try:
+            self._con.execute("PRAGMA busy_timeout=100")  # not sqlite3's 5 s at a shutdown when another has it open
+            self._con.execute("PRAGMA journal_mode=DELETE")
+        except sqlite3.Error:  # locked by another connection: stays a valid WAL database
+            pass
         self._con.close()
 
     def __enter__(self) -> RunDB:
