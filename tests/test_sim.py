@@ -32,7 +32,7 @@ def test_sim_cli_json_and_run_database(tmp_path):
     cols = [r[1] for r in con.execute("PRAGMA table_info(samples)")]
     assert cols == list(SAMPLE_COLUMNS)
     assert con.execute("SELECT COUNT(*) FROM samples").fetchone()[0] == 5000
-    assert con.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+    assert con.execute("PRAGMA journal_mode").fetchone()[0] == "delete"  # settled at close: one file, no -wal beside it
     assert [r[1] for r in con.execute("PRAGMA table_info(events)")] == ["t_s", "level", "event", "detail_json"]
     ticks = [r[0] for r in con.execute("SELECT tick FROM samples ORDER BY tick")]
     assert ticks == list(range(5000))

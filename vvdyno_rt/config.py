@@ -378,6 +378,15 @@ class SupervisorConfig(_Model):
     reset_max_speed_rpm: Q(ge=0, le=1e6) = 50.0
     # ... and, for faults without a measured cause (second controller, overrun), none seen for this long
     reset_quiet_ms: Q(ge=0, le=60_000) = 100.0
+    # Tare (issue 12): at the first READY, with the shaft at rest (|w| <= tare_rest_rpm on every sample) and the
+    # dyno at the safe U, the torque cell is averaged over tare_window_s before RUNNING may start; that zero
+    # replaces controller.sensors.torque_offset_nm (event "tare", run meta tare_json). A zero further than
+    # tare_max_offset_nm from the configured offset is fault TARE; a moving shaft skips the tare (event
+    # "tare_skipped", the configured offset stays). tare: false keeps the configured offset, no wait.
+    tare: StrictBool = True
+    tare_window_s: Q(ge=0.01, le=60) = 1.0
+    tare_rest_rpm: Q(ge=0.01, le=1000) = 2.0
+    tare_max_offset_nm: Q(ge=0, le=1e4) = 5.0
     #: Protections knowingly weakened, e.g. ``[e2e, stale_ms]``: needed for ``can.e2e: false`` (or exempting
     #: one of our own messages from E2E), for a supervisor limit beyond its protective bound (SAFE_LIMITS:
     #: stale_ms <= 1000 ms, overspeed_rpm <= 12000, torque_limit_nm <= 10000, saturation_hold_s <= 60,

@@ -81,7 +81,9 @@ class Daemon:
         sup_cfg = cfg.supervisor.model_copy()
         if autostart is not None:
             sup_cfg.autostart = autostart
-        self.sup = Supervisor(sup_cfg, self.dt, safe_u=cfg.controller.limits.safe_u)
+        sn = cfg.controller.sensors
+        self.sup = Supervisor(sup_cfg, self.dt, safe_u=cfg.controller.limits.safe_u, torque_sign=sn.torque_sign,
+                              torque_offset_nm=sn.torque_offset_nm)
         self.core = Tick(self.ctl, self.sup, cfg.controller.limits.safe_u)
         self.reading = Reading()
         self.rx = RxState(codec, cell_step_limits(sup_cfg, cfg.rig.j_shaft_kgm2, cfg.rig.k_nm_per_u, self.dt))
@@ -328,6 +330,7 @@ class Daemon:
             "telemetry_drops": st.telemetry_drops,
             "final_state": self.sup.state.name,
             "fault": self.sup.fault.name,
+            "tare": self.sup.tare_summary(),
             "rx": self.codec.rx_stats().as_dict(),
             "drain": self.drain_stats.as_dict(),
             **st.timing(),

@@ -99,8 +99,9 @@ class RecordedSupervisor:
     """The supervisor's decisions as recorded: RUNNING where the recorded command had enable set, else READY
     (the safe command). started / resumed by the live supervisor's StartRule on that state sequence."""
 
-    def __init__(self, safe_u: float):
+    def __init__(self, safe_u: float, tare_offset_nm: float | None = None):
         self.safe_u = safe_u
+        self.tare_offset_nm = tare_offset_nm  # the run's tared cell zero (its "tare" event), applied at the start
         self.state = State.READY
         self.started = self.resumed = False
         self.enabled = False  # the recorded command of the tick being replayed
@@ -124,7 +125,7 @@ class RecordedSupervisor:
         return self.safe_u
 
 
-def replay(cfg: Config, messages: list[can.Message]) -> ReplayResult:
+def replay(cfg: Config, messages: list[can.Message], tare_offset_nm: float | None = None) -> ReplayResult:
     codec = Codec(cfg.can)
     out_codec = Codec(cfg.can)
     dc_msg = codec.messages["DynoCommand"]
@@ -132,7 +133,7 @@ def replay(cfg: Config, messages: list[can.Message]) -> ReplayResult:
     u_sig = next(s for s in dc_msg.signals if s.name == "DC_U")
     rx = RxState(codec)
     safe_u = cfg.controller.limits.safe_u
-    sup = RecordedSupervisor(safe_u)
+    sup = RecordedSupervisor(safe_u, tare_offset_nm)
     core = Tick(Controller.from_config(cfg), sup, safe_u)
     r = Reading()
     dp_nominal = cfg.rig.dp_nominal_pa

@@ -116,7 +116,9 @@ def run(
     if t_veh_profile is not None:
         plant.driver = ProfileDriver(t_veh_profile, plant.driver)
     ctl = Controller.from_config(cfg) if controller is None else controller
-    sup = Supervisor(cfg.supervisor, dt, safe_u=cfg.controller.limits.safe_u)
+    sn = cfg.controller.sensors
+    sup = Supervisor(cfg.supervisor, dt, safe_u=cfg.controller.limits.safe_u, torque_sign=sn.torque_sign,
+                     torque_offset_nm=sn.torque_offset_nm)
     tick = Tick(ctl, sup, cfg.controller.limits.safe_u)
     io = PlantIO(plant, dt, hold=hold)
     duration = cycle.duration_s if duration_s is None else duration_s
@@ -163,6 +165,7 @@ def run(
     m["db"] = str(db_path) if db_path else None
     m["final_state"] = sup.state.name
     m["fault"] = sup.fault.name
+    m["tare"] = sup.tare_summary()
     faults = [e for e in events if e[2] == "fault"]
     if faults:
         m["fault_t_s"] = faults[0][0]
@@ -170,6 +173,7 @@ def run(
     outcome = "completed" if sup.fault.name == "NONE" else f"completed; fault {sup.fault.name} latched"
     if db:
         db.set_meta("outcome", outcome)
+        db.set_meta("tare_json", m["tare"])
         db.set_meta("metrics_json", metrics_json(m))
         db.event(n * dt, "info", "stop", {"steps": n})
         db.close()

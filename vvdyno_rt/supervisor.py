@@ -51,6 +51,67 @@ class StartRule:
         self.resumed = self.started and self.h2 == State.RUNNING
 
 
+class Tare:
+    """The torque cell's zero, taken once at the first READY (issue 12): with the shaft at rest and the dyno at the
+    safe U, the newest cell samples are averaged over window_s; t_offset = sign * mean(raw) is the offset the
+    controller then subtracts (T = sign * raw - t_offset). Pure: fed by the supervisor, read by the Tick.
+      pending  collecting (RUNNING waits);  done: offset_nm is the tared zero;  skipped: the shaft moved (the
+      configured offset stays);  failed: the zero is implausible (the supervisor latches fault TARE)."""
+
+    __slots__ = ("n_need", "rest", "max_dev", "sign", "configured", "status", "n", "sum", "sum2", "w_sum",
+                 "offset_nm", "detail")
+
+    def __init__(self, window_s: float, dt: float, rest_rad_s: float, max_offset_nm: float, sign: float,
+                 configured_offset_nm: float):
+        self.n_need = max(1, int(round(window_s / dt)))
+        self.rest, self.max_dev = rest_rad_s, max_offset_nm
+        self.sign, self.configured = float(sign), float(configured_offset_nm)
+        self.status = "pending"
+        self.n = 0
+        self.sum = self.sum2 = self.w_sum = 0.0
+        self.offset_nm: float | None = None
+        self.detail: dict = {}
+
+    @property
+    def pending(self) -> bool:
+        return self.status == "pending"
+
+    def restart(self) -> None:
+        """Take the zero again (after a reset of fault TARE)."""
+        self.status = "pending"
+        self.n = 0
+        self.sum = self.sum2 = self.w_sum = 0.0
+        self.offset_nm = None
+        self.detail = {}
+
+    def feed(self, w: float, t_raw: float) -> str:
+        """One new cell sample (speed, raw torque); returns the status after it."""
+        if abs(w) > self.rest or not math.isfinite(t_raw):
+            self.status = "skipped"
+            self.detail = {"reason": f"shaft moving at {w / RPM_RAD_S:.2f} rpm (rest: |w| <= {self.rest / RPM_RAD_S:g} rpm)"
+                           if math.isfinite(w) and abs(w) > self.rest else "non-finite torque",
+                           "samples": self.n, "offset_nm": self.configured}
+            return self.status
+        self.n += 1
+        self.sum += t_raw
+        self.sum2 += t_raw * t_raw
+        self.w_sum += w
+        if self.n < self.n_need:
+            return self.status
+        mean = self.sum / self.n
+        std = math.sqrt(max(0.0, self.sum2 / self.n - mean * mean))
+        off = self.sign * mean
+        self.detail = {"offset_nm": round(off, 6), "configured_offset_nm": self.configured, "samples": self.n,
+                       "std_nm": round(std, 4), "w_mean_rpm": round(self.w_sum / self.n / RPM_RAD_S, 4),
+                       "max_offset_nm": self.max_dev}
+        if abs(off - self.configured) > self.max_dev:
+            self.status = "failed"
+        else:
+            self.status = "done"
+            self.offset_nm = off
+        return self.status
+
+
 def cell_step_limits(cfg: SupervisorConfig, j_shaft_kgm2: float, k_nm_per_u: float,
                      dt: float) -> tuple[float, float, float, float, float]:
     """The torque cell's physical step limits for :class:`~vvdyno_rt.bus.codec.RxState` (``cell_limits``):
@@ -64,8 +125,12 @@ def cell_step_limits(cfg: SupervisorConfig, j_shaft_kgm2: float, k_nm_per_u: flo
 
 
 class Supervisor:
-    def __init__(self, cfg: SupervisorConfig, dt: float, safe_u: float = 0.0, fresh_ticks: int = 10):
+    def __init__(self, cfg: SupervisorConfig, dt: float, safe_u: float = 0.0, fresh_ticks: int = 10,
+                 torque_sign: float = 1.0, torque_offset_nm: float = 0.0):
         self.cfg = cfg
+        # the cell's zero at the first READY (None: tare off); torque_sign / _offset_nm: controller.sensors
+        self.tare = (Tare(cfg.tare_window_s, dt, cfg.tare_rest_rpm * RPM_RAD_S, cfg.tare_max_offset_nm, torque_sign,
+                          torque_offset_nm) if cfg.tare else None)
         self.dt = dt
         self.safe_u = safe_u
         self.stale_s = cfg.stale_ms / 1000.0
@@ -214,6 +279,8 @@ class Supervisor:
                 self.events.append((now, "warning", "reset_refused", {"fault": self.fault.name, "reason": why}))
             elif reset_edge:
                 self.events.append((now, "info", "reset", {"fault": self.fault.name}))
+                if self.fault == Fault.TARE and self.tare is not None:
+                    self.tare.restart()  # the zero is taken again at the next READY, before RUNNING
                 self.fault = Fault.NONE
                 self.fault_detail = {}
                 self._fresh = 0
@@ -279,10 +346,37 @@ class Supervisor:
             if self._fresh >= self.fresh_ticks:
                 self._to(now, State.READY)
         elif st == State.READY:
+            tare = self.tare
+            if tare is not None and tare.pending:  # the first READY: the cell's zero before anything runs
+                if r.cell_new and fresh:
+                    status = tare.feed(w, t_meas)
+                    if status == "done":
+                        self.events.append((now, "info", "tare", dict(tare.detail)))
+                    elif status == "skipped":
+                        self.events.append((now, "warning", "tare_skipped", dict(tare.detail)))
+                    elif status == "failed":
+                        self.trip(now, Fault.TARE, **tare.detail)
+                        return self.state
+                if tare.pending:
+                    return self.state
             if enable or self.autostart:
                 self._sat_s = 0.0
                 self._to(now, State.RUNNING)
         return self.state
+
+    @property
+    def tare_offset_nm(self) -> float | None:
+        """The tared zero of the torque cell (None: not taken -- tare off, skipped, or pending)."""
+        t = self.tare
+        return t.offset_nm if t is not None else None
+
+    def tare_summary(self) -> dict:
+        """What the tare did, for the run meta (tare_json) and the summary: status, offset used, its detail."""
+        t = self.tare
+        if t is None:
+            return {"status": "off"}
+        return {"status": t.status, "offset_nm": t.offset_nm if t.offset_nm is not None else t.configured,
+                **{k: v for k, v in t.detail.items() if k != "offset_nm"}}
 
     def late(self, now: float, late_ms: float) -> None:
         """This tick's command would go out late_ms after its wake-up (stopped or starved mid-tick): READY for

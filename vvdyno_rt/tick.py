@@ -60,6 +60,7 @@ class SupervisorLike(Protocol):
     state: State
     started: bool
     resumed: bool
+    tare_offset_nm: float | None  # the torque cell's tared zero, once taken (None: the configured offset)
 
     def step(self, now: float, r: Reading) -> State: ...
 
@@ -91,6 +92,9 @@ class Tick:
         r.saturated = (ctl.flags & SATURATED) != 0
         state = sup.step(t_s, r)
         if sup.started:
+            off = sup.tare_offset_nm
+            if off is not None:  # the cell's zero taken at rest before the first start (Supervisor.tare)
+                ctl.t_offset = off
             ctl.reset(r.w, r.t_meas, r.dp, resume=sup.resumed)  # resumed: after a gap (the swashplate near where it was)
         flags = (0 if r.cell_new else FLAG_NO_NEW_CELL) | (FLAG_OVERRUN if r.stalled_periods else 0)
         running = state is _RUNNING

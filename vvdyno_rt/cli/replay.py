@@ -15,7 +15,7 @@ import yaml
 
 from ..config import Config, ConfigError, load
 from ..replay import LogTruncated, read_log, replay
-from ..rundb import read_meta
+from ..rundb import read_events, read_meta
 from .common import add_config_options, print_json, print_table, split_sets
 
 HELP = "replay a recorded raw CAN log through the controller; compare with the recorded DynoCommands"
@@ -44,6 +44,17 @@ def _db_ticks(path) -> int | None:
         return None
 
 
+def _tare_offset(db: str) -> float | None:
+    """The cell zero the run tared before its first start (its "tare" event), None when it took none."""
+    try:
+        for _t, _lv, ev, detail in read_events(db):
+            if ev == "tare":
+                return float(detail["offset_nm"])
+    except (sqlite3.Error, KeyError, TypeError, ValueError):
+        return None
+    return None
+
+
 def run(args) -> int:
     base = {}
     if args.from_run:
@@ -55,7 +66,9 @@ def run(args) -> int:
     if plant_sets:
         raise ConfigError(f"--set plant.{plant_sets[0]}: replay has no plant")
     cfg = load(Config, args.config, ctl_sets, base=base, check_codec=True)
-    res = replay(cfg, read_log(args.log)).as_dict()
+    tare = _tare_offset(args.from_run) if args.from_run and cfg.supervisor.tare else None
+    res = replay(cfg, read_log(args.log), tare_offset_nm=tare).as_dict()
+    res["tare_offset_nm"] = tare
     res["log"] = args.log
     if args.from_run:
         n_db = _db_ticks(args.from_run)

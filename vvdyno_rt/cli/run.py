@@ -139,6 +139,7 @@ def run(args) -> int:
                     db.set_meta("t0_monotonic_ns", str(daemon.t0_ns))
                     db.set_meta("outcome", outcome)
                     db.set_meta("daemon_summary", summary)
+                    db.set_meta("tare_json", summary.get("tare", {}))
                     if logsum is not None:
                         db.set_meta("logger_summary", logsum)
             except (sqlite3.Error, OSError) as e:  # disk full, I/O error: say so, and the exit says it too
