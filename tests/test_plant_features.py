@@ -324,3 +324,19 @@ def test_bad_feature_values_name_the_field(item, bound):
         load_plant([], [item], set_prefix="plant.")
     msg = str(ei.value)
     assert f"--set plant.{item}" in msg and item.split("=")[0] in msg and bound in msg, msg
+
+
+def test_a_limit_cycle_through_a_compliant_shaft_is_a_saturation_fault_offline():
+    """The finding behind supervisor.saturation_duty_max: the paper-literal controller on a 12 Hz shaft settles into
+    a saturated bang-bang cycle that the continuous-hold rule never sees; through the daemon's tick, offline, the
+    duty rule latches SATURATION and the command goes safe."""
+    from vvdyno_rt.config import load
+
+    cfg = load(Config, ["config/paper-literal.yaml"], [])
+    pc = PlantConfig()
+    pc.shaft.resonance_hz = 12.0
+    r = sim.run(cfg, pc, duration_s=15.0)
+    assert r.fault == "SATURATION" and r.metrics["fault_detail"]["reason"] == "duty"
+    assert r.metrics["fault_t_s"] < 12.0
+    after = r.samples["t_s"] > r.metrics["fault_t_s"] + 0.01
+    assert after.any() and (r.samples["u"][after] == cfg.controller.limits.safe_u).all()

@@ -100,6 +100,33 @@ def test_saturation_held_too_long():
     assert sv.state == State.FAULT and sv.fault == Fault.SATURATION
 
 
+def test_saturation_in_short_bursts_most_of_the_time_is_a_limit_cycle_fault():
+    """A bang-bang limit cycle (measured through a 12 Hz shaft: saturated 85-89 % of the ticks, no run over 64 ms)
+    never trips the continuous-hold rule; the duty rule (saturated share over ~saturation_hold_s) does."""
+    sv, t = running(saturation_hold_s=0.5)
+    pattern = [True] * 60 + [False] * 8  # 88 %, 60 ms bursts
+    n = 0
+    while sv.state == State.RUNNING and n < 5000:
+        t += DT
+        sv.update(t, **OK, enable=True, saturated=pattern[n % len(pattern)])
+        n += 1
+    assert sv.fault == Fault.SATURATION and sv.fault_detail["reason"] == "duty"
+    assert sv.fault_detail["duty"] >= 0.75 and sv.fault_detail["window_s"] == 0.5
+    assert 0.5 < n * DT < 1.5  # ~ -0.5 s ln(1 - 0.75 / 0.88) = 0.95 s
+    # a busy but healthy loop (20 % of the ticks, in 100 ms bursts) runs on
+    sv, t = running(saturation_hold_s=0.5)
+    for k in range(10_000):
+        t += DT
+        sv.update(t, **OK, enable=True, saturated=(k % 500) < 100)
+    assert sv.state == State.RUNNING
+    # continuous saturation is still the hold rule's (held_s), before the duty average gets there
+    sv, t = running(saturation_hold_s=0.5)
+    while sv.state == State.RUNNING:
+        t += DT
+        sv.update(t, **OK, enable=True, saturated=True)
+    assert sv.fault == Fault.SATURATION and "held_s" in sv.fault_detail
+
+
 def test_reset_needs_a_rising_edge_and_returns_to_wait_sensors():
     sv, t = running()
     t += DT

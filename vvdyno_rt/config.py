@@ -315,6 +315,7 @@ SAFE_LIMITS: dict[str, tuple[str, float | None, float | None]] = {
     "overspeed_rpm": ("rpm", None, 12_000.0),
     "torque_limit_nm": ("N m", None, 10_000.0),
     "saturation_hold_s": ("s", None, 60.0),
+    "saturation_duty_max": ("", None, 0.95),
     "max_consecutive_overruns": ("periods", None, 1000),
     "max_stall_periods": ("periods", None, 1000),
     "e2e_error_limit": ("errors", None, 1000),
@@ -334,7 +335,7 @@ SAFE_LIMITS: dict[str, tuple[str, float | None, float | None]] = {
 #: "control_auth" (can.control_auth: false, unauthenticated ControlRequests accepted)
 UNSAFE_KEYS = (*SAFE_LIMITS, "e2e", "e2e_error_rate", "control_auth")
 UnsafeKey = Literal[
-    "stale_ms", "overspeed_rpm", "torque_limit_nm", "saturation_hold_s", "max_consecutive_overruns",
+    "stale_ms", "overspeed_rpm", "torque_limit_nm", "saturation_hold_s", "saturation_duty_max", "max_consecutive_overruns",
     "max_stall_periods", "e2e_error_limit", "e2e_window_s", "safe_ramp_per_s", "cell_implausible_limit",
     "cell_implausible_window_s", "cell_torque_slew_nm_per_ms", "cell_torque_margin_nm", "cell_accel_factor",
     "cell_speed_margin_rpm", "enable_timeout_ms", "reset_max_speed_rpm", "e2e", "e2e_error_rate", "control_auth",
@@ -349,6 +350,11 @@ class SupervisorConfig(_Model):
     overspeed_rpm: Q(ge=1, le=1e6) = 6000.0
     torque_limit_nm: Q(ge=0.1, le=1e7) = 1400.0
     saturation_hold_s: Q(ge=1e-3, le=1e6) = 2.0
+    # ... or saturated on more than this share of the ticks, averaged (exponentially) over saturation_hold_s: a
+    # limit cycle saturating in short bursts (measured: 85-89 % of the ticks through a 12 Hz shaft with the
+    # paper-literal config; at most 10 % in any 2 s of a default UDDS). Continuous saturation reaches 0.75 at
+    # 1.39 x the hold, after the hold rule.
+    saturation_duty_max: Q(gt=0, le=1) = 0.75
     max_consecutive_overruns: I(ge=1, le=10**9) = 20
     # one loop stall of this many periods while RUNNING (50 ms at 1 kHz; the drive's own timeout is 10 ms): fault
     max_stall_periods: I(ge=1, le=10**9) = 50
@@ -390,6 +396,7 @@ class SupervisorConfig(_Model):
     #: Protections knowingly weakened, e.g. ``[e2e, stale_ms]``: needed for ``can.e2e: false`` (or exempting
     #: one of our own messages from E2E), for a supervisor limit beyond its protective bound (SAFE_LIMITS:
     #: stale_ms <= 1000 ms, overspeed_rpm <= 12000, torque_limit_nm <= 10000, saturation_hold_s <= 60,
+    #: saturation_duty_max <= 0.95,
     #: max_consecutive_overruns / max_stall_periods / e2e_error_limit <= 1000, 0.001 <= e2e_window_s <= 60,
     #: safe_ramp_per_s >= 0.5, cell_implausible_limit <= 1000, 0.001 <= cell_implausible_window_s <= 60,
     #: cell_torque_slew_nm_per_ms <= 1000, cell_torque_margin_nm <= 200, cell_accel_factor <= 20,

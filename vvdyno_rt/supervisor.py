@@ -145,6 +145,11 @@ class Supervisor:
         self.events: list[tuple[float, str, str, dict]] = []
         self._fresh = 0
         self._sat_s = 0.0
+        # the saturated share of the RUNNING ticks, an exponential average over saturation_hold_s: a limit cycle
+        # (bang-bang through a compliant shaft) saturates most ticks in runs far shorter than the hold
+        self._sat_duty = 0.0
+        self._duty_k = min(1.0, dt / cfg.saturation_hold_s)
+        self._duty_max = cfg.saturation_duty_max
         self._e2e_bucket = 0.0
         self._e2e_leak = cfg.e2e_error_limit / cfg.e2e_window_s * dt
         self._e2e_seen = 0
@@ -224,9 +229,16 @@ class Supervisor:
                     and r.cell_status_bad == cs[0] and r.cell_step_bad == cs[1] and r.cell_sequence_bad == cs[2]
                     and not (cb[0] or cb[1] or cb[2]) and r.sensor_age_s <= self.stale_s
                     and abs(w) <= self.overspeed and abs(t_meas) <= self.torque_limit):  # NaN fails these too
-                sat_s = self._sat_s + self.dt if r.saturated else 0.0
-                if sat_s <= self._sat_hold_s and (self._enable_fresh(now, r.enable, r.enable_seq) or self.autostart):
+                if r.saturated:
+                    sat_s = self._sat_s + self.dt
+                    duty = self._sat_duty + self._duty_k * (1.0 - self._sat_duty)
+                else:
+                    sat_s = 0.0
+                    duty = self._sat_duty - self._duty_k * self._sat_duty
+                if (sat_s <= self._sat_hold_s and duty <= self._duty_max
+                        and (self._enable_fresh(now, r.enable, r.enable_seq) or self.autostart)):
                     self._sat_s = sat_s
+                    self._sat_duty = duty
                     self._reset_prev = r.reset
                     if self.started:  # (the flags are False on every steady tick after the first)
                         rule.started = rule.resumed = self.started = self.resumed = False
@@ -332,8 +344,13 @@ class Supervisor:
             return self.state
         if st == State.RUNNING:
             self._sat_s = self._sat_s + self.dt if saturated else 0.0
+            self._sat_duty += self._duty_k * ((1.0 if saturated else 0.0) - self._sat_duty)
             if self._sat_s > self._sat_hold_s:
                 self.trip(now, Fault.SATURATION, held_s=round(self._sat_s, 3))
+                return self.state
+            if self._sat_duty > self._duty_max:
+                self.trip(now, Fault.SATURATION, reason="duty", duty=round(self._sat_duty, 3),
+                          window_s=self._sat_hold_s, duty_max=self._duty_max)
                 return self.state
             if not (enable or self.autostart):
                 if self._enable_expired:
@@ -361,6 +378,7 @@ class Supervisor:
                     return self.state
             if enable or self.autostart:
                 self._sat_s = 0.0
+                self._sat_duty = 0.0
                 self._to(now, State.RUNNING)
         return self.state
 
