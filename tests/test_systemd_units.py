@@ -334,9 +334,13 @@ def test_journal_holds_rt_setup_every_state_change_and_the_fault_with_its_code(r
     assert fault["fault"] == "STALE_SENSOR" and fault["code"] == 1 and fault["level"] == "error", fault
     assert "age_ms" in fault and "t_s" in fault and "timestamp" in fault, fault
     # the daemon's own lines are one format: JSON objects with an event and a level
-    own = [e for e in journal(RT, inv) if str(e.get("_PID")) == show(RT, "MainPID")["MainPID"]]
+    # (this invocation's main process: the PID of its rt_setup line -- not MainPID now, which a watchdog restart
+    # in a starved guest would have moved on to the next invocation)
+    lines = journal(RT, inv)
+    pid = next((str(e.get("_PID")) for e in lines if e["json"] and e["json"].get("event") == "rt_setup"), None)
+    own = [e for e in lines if pid is not None and str(e.get("_PID")) == pid]
     assert own and all(e["json"] and "event" in e["json"] and "level" in e["json"] for e in own), \
-        [e["MESSAGE"] for e in own if not e["json"]][:5]
+        ([e["MESSAGE"] for e in own if not e["json"]][:5], pid, show(RT, "MainPID", "NRestarts", "InvocationID"), diag())
     # the fault stays latched: the next test stops the daemon (a restart here would cost a ~25 s guest start)
 
 
