@@ -35,7 +35,8 @@ def test_csv_round_trips_to_the_same_numbers(db, tmp_path):
     assert side["meta"] == read_meta(db) and side["meta"]["mode"] == "sim"
     assert side["units"]["w_rad_s"] == "rad/s" and side["units"]["t_meas_nm"] == "N*m" and side["units"]["u"] == "1"
     ev = [e["event"] for e in side["events"]]
-    assert ev[0] == "start" and ev[-1] == "stop" and set(ev[1:-1]) == {"state"}  # the supervisor's start-up
+    # the supervisor's start-up (and the tare skipped: the default cycle starts rolling)
+    assert ev[0] == "start" and ev[-1] == "stop" and "state" in ev and set(ev[1:-1]) == {"state", "tare_skipped"}
 
 
 def test_mf4_reopens_with_the_same_signals_and_values(db, tmp_path):
