@@ -60,3 +60,14 @@ def test_verify_counts_its_segments_on_a_terminal():
     rc, out, term = run_on_pty(["verify", "response", "--no-db"])
     assert rc in (0, 1) and "verify response" in out  # the verdict is the procedure's; the bar is what is tested
     assert "verify response" in term and "segments" in term and "response" in term, term[:400]
+
+
+def test_report_counts_its_figures_on_a_terminal(tmp_path):
+    pytest.importorskip("matplotlib", reason="the report needs matplotlib (the report extra)")
+    db = tmp_path / "r.sqlite"
+    p = subprocess.run([sys.executable, "-m", "vvdyno_rt", "sim", "--duration", "5", "--db", str(db), "--json"],
+                       capture_output=True, text=True, timeout=120)
+    assert p.returncode == 0, p.stderr
+    rc, out, term = run_on_pty(["report", str(db), "--out", str(tmp_path / "rep")])
+    assert rc == 0 and "report:" in out
+    assert "report" in term and "figures" in term and ".png" in term, term[:400]  # the bar names each figure

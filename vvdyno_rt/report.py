@@ -285,6 +285,7 @@ def _num(m: dict, key: str) -> float:
 
 
 _MARKS: list[tuple[float, str, str]] = []  # (t on the figures' time axis, kind, label) of the run being drawn
+_ON_SAVE: list = []  # make(progress=...): called with each figure's file name as it is written
 
 
 def _event_marks(run: Run, t_zero: float) -> list[tuple[float, str, str]]:
@@ -324,6 +325,8 @@ def _save(fig, path: Path, time_axes: bool = True) -> None:
     import matplotlib.pyplot as plt
 
     plt.close(fig)
+    for cb in _ON_SAVE:
+        cb(path.name)
 
 
 def figures(run: Run, out: Path, m: dict) -> list[dict]:
@@ -544,7 +547,7 @@ def default_out(db: str | Path) -> Path:
     return p.parent / f"{p.stem}-report"
 
 
-def make(db: str | Path, out: str | Path | None = None) -> dict:
+def make(db: str | Path, out: str | Path | None = None, progress=None) -> dict:
     """Write figures, metrics.json and report.md into `out` (default <db dir>/<stem>-report/). A verify run
     database gets the procedure's own report (verify_report: each segment on its own, against its tolerance)."""
     from . import verify_report
@@ -563,7 +566,11 @@ def make(db: str | Path, out: str | Path | None = None) -> dict:
     out_dir = Path(out) if out else default_out(db)
     out_dir.mkdir(parents=True, exist_ok=True)
     m = compute_metrics(run)
-    figs = figures(run, out_dir, m)
+    _ON_SAVE[:] = [progress] if progress is not None else []
+    try:
+        figs = figures(run, out_dir, m)
+    finally:
+        _ON_SAVE.clear()
     m["notes"] = run.notes + [f"{f['title']}: {f['caption']}" for f in figs if f["file"] is None]
     (out_dir / "metrics.json").write_text(json.dumps(m, indent=2, sort_keys=True) + "\n")
     (out_dir / "report.md").write_text(_markdown(run, m, figs))

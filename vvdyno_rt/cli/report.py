@@ -8,6 +8,7 @@ import os
 import sys
 
 from .common import check_readable_file, check_writable_path, print_json
+from .progress import Progress, enabled as progress_enabled
 
 HELP = "figures, metrics.json and report.md for a run database"
 
@@ -24,7 +25,14 @@ def run(args) -> int:
     check_readable_file(args.db, "RUN.sqlite")
     check_writable_path(args.out or report.default_out(args.db), "--out" if args.out else "--out (default)", kind="dir")
     try:
-        res = report.make(args.db, args.out)
+        with Progress(None, "report", progress_enabled(args), unit="figures") as bar:
+            n = [0]
+
+            def saved(name: str) -> None:
+                n[0] += 1
+                bar.update(n[0], name)
+
+            res = report.make(args.db, args.out, progress=saved if bar.on else None)
     except report.ReportError as e:
         print(f"vvdyno-rt report: {e}", file=sys.stderr)
         return 2
