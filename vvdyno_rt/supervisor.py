@@ -389,12 +389,15 @@ class Supervisor:
         return t.offset_nm if t is not None else None
 
     def tare_summary(self) -> dict:
-        """What the tare did, for the run meta (tare_json) and the summary: status, offset used, its detail."""
+        """What the tare did, for the run meta (tare_json) and the summary: status, the offset in use (the tared
+        zero, else the configured one), the zero measured at rest (done / failed) and the detail."""
         t = self.tare
         if t is None:
             return {"status": "off"}
-        return {"status": t.status, "offset_nm": t.offset_nm if t.offset_nm is not None else t.configured,
-                **{k: v for k, v in t.detail.items() if k != "offset_nm"}}
+        out = {"status": t.status, "offset_nm": t.offset_nm if t.offset_nm is not None else t.configured}  # in use
+        if t.status in ("done", "failed"):
+            out["measured_nm"] = t.detail.get("offset_nm")  # the zero the cell showed at rest
+        return {**out, **{k: v for k, v in t.detail.items() if k != "offset_nm"}}
 
     def late(self, now: float, late_ms: float) -> None:
         """This tick's command would go out late_ms after its wake-up (stopped or starved mid-tick): READY for
