@@ -10,7 +10,7 @@ from vvdyno_rt.control.core import Controller
 from vvdyno_rt.control.design import noise_gains
 from vvdyno_rt.control.from_config import design as synthesize
 from vvdyno_rt.control.from_config import observer as observer_params
-from vvdyno_rt.control.kalman import KalmanObserver, NoiseAwareObserver, NoiseModel, ObserverParams, build_observer, design
+from vvdyno_rt.control.kalman import KalmanObserver, NoiseModel, build_observer, design
 from pathlib import Path
 
 from vvdyno_rt.units import RPM_RAD_S

@@ -70,7 +70,7 @@ def test_replay_stays_bit_exact_across_loop_gaps_and_late_ticks():
 
     from vvdyno_rt.replay import replay
 
-    log: list[can.Message] = []
+    log: list = []  # can.Message, is_rx set
 
     def keep(msg, is_rx):
         m = copy.copy(msg)

@@ -115,3 +115,21 @@ def test_udds_with_a_cell_offset_tared_does_not_drift():
     assert m["road_fidelity_rms_rpm"] < 2.0 and abs(m["torque_err_true_mean_nm"]) < 0.05
     assert m_raw["road_fidelity_rms_rpm"] > 5.0 and m_raw["torque_err_true_mean_nm"] > 0.4
     assert m["final_state"] == "RUNNING"
+
+
+def test_replay_reads_the_zero_from_the_run_and_survives_a_database_without_one(tmp_path):
+    import sqlite3
+
+    from vvdyno_rt.cli.replay import _tare_offset
+    from vvdyno_rt.rundb import RunDB
+
+    db = tmp_path / "run.sqlite"
+    with RunDB(db) as r:
+        r.event(0.5, "info", "tare", {"offset_nm": 0.42, "samples": 1000})
+    assert _tare_offset(str(db)) == 0.42
+    with RunDB(tmp_path / "none.sqlite") as r:
+        r.event(0.5, "warning", "tare_skipped", {"reason": "shaft moving"})
+    assert _tare_offset(str(tmp_path / "none.sqlite")) is None
+    bad = tmp_path / "bad.sqlite"
+    sqlite3.connect(bad).close()  # no events table
+    assert _tare_offset(str(bad)) is None

@@ -359,7 +359,6 @@ def test_sigstop_of_the_daemon_then_the_first_command_is_the_safe_one(hub_rig, t
         for pause in (0.02, 0.3):  # the hub rig's stall fault is at 200 periods (HUB_STALL)
             dmn.send_signal(signal.SIGSTOP)
             time.sleep(pause)
-            t_cont = time.monotonic()
             dmn.send_signal(signal.SIGCONT)
             time.sleep(0.3)
             # (on the probe's clock a frame sent before the stop can still arrive after SIGCONT through the relay:

@@ -43,18 +43,6 @@ class CommissionError(Exception):
     """A step could not run at all (not a failed criterion: that is a FAIL in the result)."""
 
 
-def _fit_traces(segs: list[dict], params: dict, delay: int, cfg: Config, window_s: float = 2.0) -> list[dict]:
-    """Per segment: the measured speed and the fitted model's (output error over window_s pieces, as the fit)."""
-    dt = cfg.loop.dt_s
-    window = max(1, int(round(window_s / dt)))
-    out = []
-    for sg in segs:
-        rw, _ = ident._segment_residuals(params, sg, dt, cfg.rig.dp_nominal_pa, delay, window, 1.0, 1.0)  # noqa: SLF001
-        wm = sg["w"][delay:delay + len(rw)]
-        out.append({"kind": sg["kind"], "t": np.arange(len(rw)) * dt, "w_meas": wm, "w_model": wm + rw})
-    return out
-
-
 def _fit_figure(traces: list[dict], path: Path) -> None:
     import matplotlib
 
@@ -112,7 +100,7 @@ def commission(cfg: Config, pc: PlantConfig, out_dir: str | Path, *, inertia_run
     steps.append({"step": "identify", "pass": ok_fit, "criterion": "the fit converged, every parameter identifiable",
                   "params": params, "residuals": fr.residuals, "delay_samples": fr.delay_samples, "notes": fr.notes,
                   "fragment": str(frag_path)})
-    _fit_figure(_fit_traces(segs, fr.params, fr.delay_samples, cfg), out / "identify_fit.png")
+    _fit_figure(ident.fit_traces(segs, fr.params, fr.delay_samples, cfg), out / "identify_fit.png")
     cfg_id = load(Config, [frag_path], [], base=cfg.model_dump(mode="json"))
     (out / "config-commissioned.yaml").write_text(dump_yaml(cfg_id))
 

@@ -372,6 +372,19 @@ def fit(segments: list[dict], cfg: Config, *, delay_samples: int | None = None, 
                      cost=float(r.cost), nfev=int(r.nfev), notes=notes)
 
 
+def fit_traces(segments: list[dict], params: dict, delay: int, cfg: Config, window_s: float = 2.0) -> list[dict]:
+    """Per segment: the measured speed and the fitted model's, as the fit compares them (output error over
+    window_s pieces) -- for the fit's figure (commission)."""
+    dt = cfg.loop.dt_s
+    window = max(1, int(round(window_s / dt)))
+    out = []
+    for sg in segments:
+        rw, _ = _segment_residuals(params, sg, dt, cfg.rig.dp_nominal_pa, delay, window, 1.0, 1.0)
+        wm = sg["w"][delay:delay + len(rw)]
+        out.append({"kind": sg["kind"], "t": np.arange(len(rw)) * dt, "w_meas": wm, "w_model": wm + rw})
+    return out
+
+
 def _autocorr_time(r: np.ndarray, max_lag: int = 2000) -> float:
     """1 + 2 sum of the residuals' autocorrelation up to its first sign change (>= 1): the factor by which
     correlated residuals have fewer independent samples than they have samples."""
@@ -440,7 +453,7 @@ def identify(cfg: Config, pc: PlantConfig, p: Plan | None = None, **fit_kw) -> d
             "max_speed_rpm": max(s["w_max"] for s in segs) / RPM_RAD_S}
 
 
-__all__ = ["IdentifyError", "Excitation", "Plan", "plan", "run_excitation", "fit", "controller_model", "fragment",
+__all__ = ["IdentifyError", "Excitation", "Plan", "plan", "run_excitation", "fit", "fit_traces", "controller_model", "fragment",
            "identify", "plant_truth", "model_vs_rig", "model_vs_rig_warning"]
 
 

@@ -598,7 +598,7 @@ def _markdown(run: Run, m: dict, figs: list[dict]) -> str:
                                    (m.get("torque_err_true_bands_nm") or {}).items()) or "n/a", "truth, periodogram"),
         ("  ... mean (an offset the std hides)", _fmt(m.get("torque_err_true_mean_nm"), "N m"), "truth"),
         ("dyno torque noise (std of the true dyno torque above 10 Hz)", _fmt(m.get("dyno_torque_noise_nm"), "N m"), "truth, 10-500 Hz"),
-        (f"torque error T_dyno - T_des (eq. 5, paper's method), std / max",
+        ("torque error T_dyno - T_des (eq. 5, paper's method), std / max",
          f"{_fmt(m.get('torque_err_meas_lowpass_std_nm'), 'N m')} / {_fmt(m.get('torque_err_meas_lowpass_max_nm'), 'N m')}",
          f"measured, through a {m.get('torque_err_lowpass_hz', 10):g} Hz zero-phase low-pass; paper: 2 N m std"),
         ("torque error vs the emulator's true T_dyno through the same low-pass, std", _fmt(m.get("torque_err_true_lowpass_std_nm"), "N m"),

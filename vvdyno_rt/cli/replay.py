@@ -9,6 +9,7 @@ closed by its writer, an ASC without its "End TriggerBlock" line, or with --from
 
 from __future__ import annotations
 
+import sqlite3
 import sys
 
 import yaml

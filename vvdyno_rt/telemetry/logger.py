@@ -37,7 +37,6 @@ import subprocess
 import sys
 import time
 from collections.abc import Callable, Mapping, Sequence
-from pathlib import Path
 
 from ..rundb import SAMPLE_COLUMNS, RunDB
 from .ring import EventRing, FrameRing, SampleRing
