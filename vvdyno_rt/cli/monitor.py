@@ -25,8 +25,9 @@ def add_arguments(p) -> None:
     add_bus_options(p)
     p.add_argument("--once", action="store_true", help="print one snapshot after --window seconds and exit")
     p.add_argument("--json", action="store_true", help="JSON: one object (--once) or one line per window")
-    p.add_argument("--window", type=positive_float, default=1.0, metavar="S",
-                   help="frame-rate window and --once's listening time (default 1 s)")
+    p.add_argument("--window", type=positive_float, default=None, metavar="S",
+                   help="frame-rate window and --once's listening time (default 1 s; with --once 0.5 s, so a "
+                        "script has its snapshot within ~2 s of starting the command)")
     p.add_argument("--timeout", type=positive_float, default=5.0, metavar="S",
                    help="give up when no frame at all arrived within S seconds (default 5)")
     p.add_argument("--db", metavar="RUN.sqlite", help="the daemon's run database, read-only, for its overruns "
@@ -77,6 +78,8 @@ def run(args) -> int:
         return 2
     bus = ListenOnlyBus(raw)
     del raw  # from here on the monitor holds only the receive-only view
+    if args.window is None:
+        args.window = 0.5 if args.once else 1.0
     t0 = time.monotonic()
     mon = Monitor(codec, window_s=args.window, history_s=args.history, t0=t0,
                   gap_periods=float(cfg.supervisor.gap_safe_periods))
