@@ -61,12 +61,17 @@ def unit_of(column: str) -> str:
     return ""
 
 
-def converted(column: str, units: str = "si") -> tuple[str, str, float]:
-    """(exported name, unit, SI per unit) of a samples column in a unit system."""
+def unit_system(units: str) -> dict[str, tuple[str, str, float]]:
+    """The conversion table of a unit system; ExportError naming --units when there is none."""
     try:
-        table = UNIT_SYSTEMS[units]
+        return UNIT_SYSTEMS[units]
     except KeyError:
         raise ExportError(f"--units {units!r}: expected one of {', '.join(UNIT_SYSTEMS)}") from None
+
+
+def converted(column: str, units: str = "si") -> tuple[str, str, float]:
+    """(exported name, unit, SI per unit) of a samples column in a unit system."""
+    table = unit_system(units)
     for suffix, (new, unit, factor) in table.items():
         if column.endswith(suffix):
             return column[: -len(suffix)] + new, unit, factor
@@ -105,7 +110,7 @@ def default_out(db: str | Path, fmt: str) -> Path:
 
 
 def to_csv(db: str | Path, out: str | Path | None = None, units: str = "si") -> dict:
-    converted("t_s", units)  # a bad unit system fails before anything is read or written
+    unit_system(units)  # a bad unit system fails before anything is read or written
     meta, s, events = _load(db)
     out = Path(out) if out else default_out(db, "csv")
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -135,7 +140,7 @@ def read_csv(path: str | Path) -> dict[str, np.ndarray]:
 
 
 def to_mf4(db: str | Path, out: str | Path | None = None, units: str = "si") -> dict:
-    converted("t_s", units)
+    unit_system(units)
     try:
         from asammdf import MDF, Signal
     except ImportError:
