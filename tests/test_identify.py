@@ -240,3 +240,224 @@ def test_cell_sign_is_the_configs():
     truth = ident.plant_truth(pc, cfg)
     for k in REQUIRED:
         assert res["params"][k] == pytest.approx(truth[k], rel=0.03), k
+
+
+# --------------------------------------------------------------------------------------------------
+# the plan and the vehicle torque as data (the daemon's --excitation, the emulator's --profile)
+# --------------------------------------------------------------------------------------------------
+def test_plan_json_round_trip_and_malformed_plans_name_the_field():
+    cfg = _cfg()
+    p = ident.plan(cfg, passive_s=10, vehicle_s=12, seed=7)
+    q = ident.Plan.from_json(p.to_json())
+    assert q == p
+    ident.check_plan(cfg, q)
+    d = json.loads(p.to_json())
+    for mutate, field in ((lambda d: d.pop("segments"), "segments"),
+                          (lambda d: d["segments"][0].update(kind="idle"), "kind"),
+                          (lambda d: d["segments"][1].update(set_speeds_rad_s=[100.0, "x"]), "set_speeds_rad_s"),
+                          (lambda d: d["segments"][0].update(seed=-1), "seed"),
+                          (lambda d: d["segments"][0].update(duration_s=float("nan")), "duration_s"),
+                          (lambda d: d.update(amplitude_u=True), "amplitude_u"),
+                          (lambda d: d.update(w_hi=None), "w_hi")):
+        bad = json.loads(json.dumps(d))
+        mutate(bad)
+        with pytest.raises(ident.IdentifyError) as e:
+            ident.Plan.from_json(json.dumps(bad))
+        assert field in str(e.value), (field, str(e.value))
+    with pytest.raises(ident.IdentifyError, match="is JSON"):
+        ident.Plan.from_json("{not json")
+    # a plan beyond this config's limits is refused before anything moves
+    over = ident.Plan.from_json(p.to_json())
+    over.w_hi = cfg.supervisor.overspeed_rpm * RPM_RAD_S * 1.01
+    with pytest.raises(ident.IdentifyError, match="overspeed_rpm"):
+        ident.check_plan(cfg, over)
+    loud = ident.Plan.from_json(p.to_json())
+    loud.amplitude_u = 0.9
+    with pytest.raises(ident.IdentifyError, match="amplitude_u"):
+        ident.check_plan(cfg, loud)
+
+
+def test_vehicle_torque_profile_is_the_same_steps_through_json():
+    from vvdyno_rt.verify import Profile
+
+    prof = ident.vehicle_torque(20.0, 12.0, 3)
+    back = Profile.from_json(prof.to_json())
+    assert back == prof
+    ts = np.linspace(-0.5, 14.0, 3001)
+    vals = [back(t) for t in ts]
+    assert vals == [prof(t) for t in ts]
+    assert set(vals) <= {-20.0, -10.0, 10.0, 20.0} and len(set(vals)) > 1
+    assert prof(-1.0) == prof.values[0]  # before the first step: the first level
+    for bad in ('{"kind": "table", "times": [0, 1], "values": [1]}', '{"kind": "table", "times": [1, 0], "values": [1, 2]}',
+                '{"kind": "table", "times": [0], "values": [NaN]}', '{"kind": "const", "times": [0]}',
+                '{"kind": "const", "level": "5"}', '{"kind": "step", "bogus": 1}'):
+        with pytest.raises(ValueError):
+            Profile.from_json(bad)
+
+
+def test_run_excitation_refuses_bad_plans_with_exit_2(tmp_path, capsys):
+    cfg = _cfg()
+    good = tmp_path / "plan.json"
+    good.write_text(ident.plan(cfg, passive_s=10, vehicle_s=10).to_json())
+    base = ["run", "-c", RIG, "--interface", "virtual", "--channel", "idtest", "--no-db", "--no-rt"]
+    cases = [(["--excitation", str(tmp_path / "missing.json")], "missing.json"),
+             (["--excitation", str(good), "--segment", "2"], "segments 0..1"),
+             (["--segment", "1"], "--segment is for --excitation")]
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({**json.loads(good.read_text()), "w_hi": 1e6}))
+    cases.append((["--excitation", str(bad)], "overspeed_rpm"))
+    for extra, needle in cases:
+        assert main(base + extra) == 2, extra
+        err = capsys.readouterr().err
+        assert needle in err and "Traceback" not in err, (extra, err)
+
+
+# --------------------------------------------------------------------------------------------------
+# what a bus does to the measurements: late frames (held samples) and a fractional latency
+# --------------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def short_segments():
+    """(cfg, plan, each segment's samples from its first RUNNING tick, the measured segments) offline."""
+    cfg = _cfg()
+    pc = load_plant([PLANT], [])
+    p = ident.plan(cfg, passive_s=10, vehicle_s=10)
+    raw = [ident.offline_segment(cfg, pc, p, i) for i in range(len(p.segments))]
+    return cfg, p, raw, [ident.measured(cfg, seg, s) for seg, s in zip(p.segments, raw)]
+
+
+def test_held_cell_samples_are_left_out_of_the_fit(short_segments):
+    """Over a bus a cell frame that arrives late leaves the tick on the previous sample (flagged): one sample
+    staler than the rest. 15 % of the ticks so held, in runs of 1-3 ticks: through identify.measured (left out
+    of the residuals, interpolated where the model takes them as inputs) the fit is the clean one's; taken as
+    measurements (the flag cleared), it is not."""
+    from vvdyno_rt.flags import FLAG_NO_NEW_CELL
+
+    cfg, p, raw, segs = short_segments
+    clean = ident.fit(segs, cfg, delay_samples=1)
+    rng = np.random.default_rng(5)
+    masked, naive = [], []
+    for seg, s in zip(p.segments, raw):
+        n = len(s["u"])
+        held = np.zeros(n, bool)
+        for i in range(50, n - 5):
+            if rng.random() < 0.08:
+                held[i:i + int(rng.integers(1, 4))] = True
+        idx = np.arange(n)
+        for j in np.nonzero(held)[0]:
+            idx[j] = idx[j - 1]  # the sample repeated in a held tick
+        h = dict(s, w_rad_s=s["w_rad_s"][idx], t_meas_nm=s["t_meas_nm"][idx],
+                 flags=np.where(held, s["flags"].astype(np.int64) | FLAG_NO_NEW_CELL, s["flags"]))
+        assert 0.1 < held[:int(round(seg.duration_s / cfg.loop.dt_s))].mean() < 0.25
+        masked.append(ident.measured(cfg, seg, h))
+        naive.append(ident.measured(cfg, seg, dict(h, flags=s["flags"])))
+    fm = ident.fit(masked, cfg, delay_samples=1)
+    fn = ident.fit(naive, cfg, delay_samples=1)
+    for k in REQUIRED:
+        assert fm.params[k] == pytest.approx(clean.params[k], abs=2 * clean.ci95[k]), k
+    best = max(abs(fm.params[k] / clean.params[k] - 1) for k in REQUIRED)
+    worst = max(abs(fn.params[k] / clean.params[k] - 1) for k in REQUIRED)
+    print(f"15 % held samples: worst parameter off the clean fit by {100 * best:.3f} % left out, "
+          f"{100 * worst:.3f} % taken as measurements")
+    assert worst > 3 * best
+
+
+def test_a_later_measurement_is_found_as_a_longer_delay(short_segments):
+    """The same data with the measurements one sample later: the fitted loop delay is one sample longer and the
+    parameters are where they were (whole samples; quarter samples are searched around the best one)."""
+    cfg, _, _, segs = short_segments
+    base = ident.fit(segs, cfg)
+    late = [dict(sg, w=np.concatenate((sg["w"][:1], sg["w"][:-1])), tm=np.concatenate((sg["tm"][:1], sg["tm"][:-1])))
+            for sg in segs]
+    shifted = ident.fit(late, cfg)
+    assert shifted.delay_samples == base.delay_samples + 1
+    for k in REQUIRED:
+        assert shifted.params[k] == pytest.approx(base.params[k], rel=0.002), k
+    assert not base.notes and not shifted.notes, (base.notes, shifted.notes)
+
+
+# --------------------------------------------------------------------------------------------------
+# over the bus: the daemon (run --excitation) and the emulator as processes, in real time
+# --------------------------------------------------------------------------------------------------
+BUS_SETS = ["--set", "supervisor.max_stall_periods=200"]  # a 50-100 ms stall of this VM is not what this tests
+
+
+@pytest.mark.twoproc
+def test_identify_over_the_bus_agrees_with_offline(tmp_path, capsys):
+    """`identify --interface remote`: each segment through `vvdyno-rt run --excitation` and `vvdyno-rt emulate` on
+    the loopback hub. The daemon's own supervisor ran it (no fault, every segment tick RUNNING), the fit takes what
+    the daemon measured, and it finds the plant: every required parameter within 3 % of the emulator's truth (the
+    issue's accuracy) and within 1.5 % of the offline identification of the same plan. The intervals over the bus
+    are wider (the relay's latency jitter: held cell samples, a delay that is not sharp) and the distance to the
+    offline estimate is printed in units of the two intervals combined (the closing note has a series)."""
+    frag = tmp_path / "bus.yaml"
+    rc = main(["identify", "-c", RIG, "--plant", PLANT, "--passive-s", "10", "--vehicle-s", "10", "--interface",
+               "remote", "--json", "--out", str(frag), *BUS_SETS])
+    cap = capsys.readouterr()
+    assert rc == 0, cap.err[-3000:]
+    bus = json.loads(cap.out.strip().splitlines()[-1])
+    assert bus["runner"] == "bus" and bus["bus"].startswith("remote:")
+    assert len(bus["bus_segments"]) == 2
+    for seg in bus["bus_segments"]:
+        assert seg["faults_during_segment"] == [] and seg["identify"]["ticks"] == 10000, seg
+        # a tick that woke too late sends the safe command instead (the supervisor's gap rule) and resumes: its
+        # U is what was sent, and the fit takes it as such; more than a few such ticks would be a broken loop
+        assert seg["identify"]["ticks_not_running"] < 100, seg
+    cfg = _cfg("supervisor.max_stall_periods=200")
+    pc = load_plant([PLANT], [])
+    off = ident.identify(cfg, pc, ident.plan(cfg, passive_s=10, vehicle_s=10))
+    truth = bus["emulator_truth"]
+    for k in REQUIRED:
+        b, o = bus["params"][k], off["params"][k]
+        ratio = abs(b - o) / math.hypot(bus["ci95"][k], off["ci95"][k])
+        print(f"{k}: bus {b:.6g} +- {bus['ci95'][k]:.3g}, offline {o:.6g} +- {off['ci95'][k]:.3g}, truth "
+              f"{truth[k]:.6g}; |bus - offline| = {ratio:.2f} combined intervals")
+        assert b == pytest.approx(truth[k], rel=0.03), k
+        assert b == pytest.approx(o, rel=0.015), k
+        assert bus["ci95"][k] > 0 and math.isfinite(bus["ci95"][k]), k
+    assert yaml.safe_load(frag.read_text())["rig"]
+
+
+@pytest.mark.twoproc
+def test_identify_killed_leaves_no_daemon_running(tmp_path):
+    """SIGKILL the orchestrating `identify --interface remote` mid-segment: its daemon and emulator must not
+    outlive it (PR_SET_PDEATHSIG): the daemon gets SIGTERM, its safe stop, and records why it stopped."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from vvdyno_rt.procs import child_env
+    from vvdyno_rt.rundb import read_meta
+
+    work = tmp_path / "work"
+    proc = subprocess.Popen([sys.executable, "-m", "vvdyno_rt", "identify", "-c", RIG, "--passive-s", "30",
+                             "--vehicle-s", "30", "--interface", "remote", *BUS_SETS],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, env=child_env(TMPDIR=str(work)))
+    work.mkdir()
+    try:
+        deadline = time.monotonic() + 60
+        db = None
+        while time.monotonic() < deadline and db is None:
+            time.sleep(0.2)
+            hits = list(work.glob("vvdyno-verify-*/segment-001/run.sqlite"))
+            samples = list(work.glob("vvdyno-verify-*/segment-001/daemon.log"))
+            if hits and samples and b'"RUNNING"' in samples[0].read_bytes():
+                db = hits[0]
+        assert db is not None, proc.stderr.read1(4000) if proc.poll() is not None else "no segment started"
+        children = subprocess.run(["pgrep", "-P", str(proc.pid)], capture_output=True, text=True).stdout.split()
+        assert len(children) >= 2, children  # the emulator, the daemon (and the hub)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(10)
+        t0 = time.monotonic()
+        alive = children
+        while alive and time.monotonic() - t0 < 20:
+            time.sleep(0.2)
+            alive = [c for c in alive if os.path.exists(f"/proc/{c}") and
+                     "zombie" not in open(f"/proc/{c}/status").read().lower()]
+        assert not alive, f"left running after the orchestrator was killed: {alive}"
+        outcome = read_meta(db).get("outcome", "")
+        assert outcome.startswith("stopped: SIGTERM"), outcome
+    finally:
+        if proc.poll() is None:
+            proc.kill()

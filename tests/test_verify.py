@@ -246,7 +246,7 @@ def test_profile_json_round_trip_and_bad_profile_exit_2(capsys):
     r = verify.Profile("ramp", 10.0, ramp_s=1.0)
     assert r(0.0) == 0.0 and r(0.5) == pytest.approx(5.0) and r(2.0) == 10.0
     assert main(["emulate", "--interface", "virtual", "--channel", "x", "--profile", '{"kind": "spline"}']) == 2
-    assert "kind const, ramp or step" in capsys.readouterr().err
+    assert "kind const, ramp, step or table" in capsys.readouterr().err
 
 
 @pytest.mark.twoproc

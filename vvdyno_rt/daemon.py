@@ -70,6 +70,7 @@ class Daemon:
         autostart: bool | None = None,
         trigger: str | None = None,
         max_lateness_samples: int = 2_000_000,
+        controller=None,  # commissioning (run --excitation): identify's Excitation in the tick instead of the Controller
     ):
         self.cfg = cfg
         self.bus = bus
@@ -77,7 +78,7 @@ class Daemon:
         self.dt = cfg.loop.dt_s
         self.period_ns = int(round(self.dt * 1e9))
         self.trigger = trigger or cfg.loop.trigger
-        self.ctl = Controller.from_config(cfg)
+        self.ctl = Controller.from_config(cfg) if controller is None else controller
         sup_cfg = cfg.supervisor.model_copy()
         if autostart is not None:
             sup_cfg.autostart = autostart

@@ -26,6 +26,7 @@ p2 = b / J_shaft, K = the mean of the two quadrants (the adaptive gain learns th
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import dataclass, field
 
@@ -33,7 +34,9 @@ import numpy as np
 
 from .config import Config, PlantConfig
 from .control.core import Step
+from .flags import FLAG_NO_NEW_CELL
 from .units import RPM_RAD_S
+from .verify import Profile
 
 
 class IdentifyError(ValueError):
@@ -84,6 +87,55 @@ class Plan:
     hold_min_s: float = 0.02
     hold_max_s: float = 0.6
 
+    def to_json(self) -> str:
+        """The plan exactly (SI units), for the daemon's --excitation (identify over the bus)."""
+        d = {k: v for k, v in self.__dict__.items() if k != "segments"}
+        d["segments"] = [dict(s.__dict__) for s in self.segments]
+        return json.dumps(d)
+
+    @classmethod
+    def from_json(cls, text: str) -> "Plan":
+        """The inverse of to_json; a malformed plan is an IdentifyError naming the field."""
+        try:
+            d = json.loads(text)
+        except json.JSONDecodeError as e:
+            raise IdentifyError(f"an excitation plan is JSON (vvdyno-rt identify writes it): {e}") from None
+        if not isinstance(d, dict):
+            raise IdentifyError(f"an excitation plan is a JSON object, got {type(d).__name__}")
+
+        def num(where: dict, key: str, ctx: str) -> float:
+            v = where.get(key)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise IdentifyError(f"excitation plan {ctx}{key}: expected a finite number, got {v!r}", field=key)
+            return float(v)
+
+        segs = d.get("segments")
+        if not isinstance(segs, list) or not segs:
+            raise IdentifyError("excitation plan segments: expected a non-empty list", field="segments")
+        out = []
+        for i, sd in enumerate(segs):
+            ctx = f"segments[{i}]."
+            if not isinstance(sd, dict) or sd.get("kind") not in ("passive", "vehicle"):
+                raise IdentifyError(f"excitation plan {ctx}kind: expected passive or vehicle", field="kind")
+            sp = sd.get("set_speeds_rad_s")
+            if not isinstance(sp, list) or not sp or not all(
+                    isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) and x >= 0 for x in sp):
+                raise IdentifyError(f"excitation plan {ctx}set_speeds_rad_s: expected a non-empty list of speeds >= 0",
+                                    field="set_speeds_rad_s")
+            seed = sd.get("seed")
+            if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+                raise IdentifyError(f"excitation plan {ctx}seed: expected an integer >= 0, got {seed!r}", field="seed")
+            dur = num(sd, "duration_s", ctx)
+            if not dur >= 1.0:
+                raise IdentifyError(f"excitation plan {ctx}duration_s: expected >= 1 s, got {dur!r}", field="duration_s")
+            out.append(SegmentPlan(sd["kind"], dur, [float(x) for x in sp], seed, num(sd, "vehicle_torque_nm", ctx)))
+        kw = {k: num(d, k, "") for k in ("amplitude_u", "w_lo", "w_hi", "kp_u_per_rad_s", "torque_comp",
+                                          "hold_min_s", "hold_max_s")}
+        if not (kw["amplitude_u"] > 0 and 0 <= kw["w_lo"] < kw["w_hi"] and 0 < kw["hold_min_s"] <= kw["hold_max_s"]):
+            raise IdentifyError("excitation plan: expected amplitude_u > 0, 0 <= w_lo < w_hi, "
+                                "0 < hold_min_s <= hold_max_s")
+        return cls(out, **kw)
+
     def as_dict(self) -> dict:
         return {"segments": [s.__dict__ for s in self.segments], "amplitude_u": self.amplitude_u,
                 "speed_band_rpm": [self.w_lo / RPM_RAD_S, self.w_hi / RPM_RAD_S],
@@ -119,6 +171,22 @@ def plan(cfg: Config, *, max_rpm: float = 2000.0, amplitude_u: float = 0.15, pas
     return Plan(segs, amplitude_u, w_lo=0.2 * top, w_hi=1.15 * top, kp_u_per_rad_s=2.0 * j / k, torque_comp=0.7)
 
 
+def check_plan(cfg: Config, p: Plan) -> None:
+    """A plan handed to the daemon (run --excitation) against this config's limits: an IdentifyError naming what
+    is out of them (the supervisor would stop it anyway; this refuses it before anything moves)."""
+    lim, over = cfg.controller.limits, cfg.supervisor.overspeed_rpm * RPM_RAD_S
+    if not (lim.u_min < 0 < lim.u_max and p.amplitude_u <= 0.5 * min(lim.u_max, -lim.u_min)):
+        raise IdentifyError(f"excitation plan amplitude_u = {p.amplitude_u:g}: expected at most half the command "
+                            f"range (controller.limits u_min {lim.u_min:g} / u_max {lim.u_max:g})", field="amplitude_u")
+    if not p.w_hi < over:
+        raise IdentifyError(f"excitation plan w_hi = {p.w_hi / RPM_RAD_S:.0f} rpm: expected below "
+                            f"supervisor.overspeed_rpm ({over / RPM_RAD_S:g})", field="w_hi")
+    for i, seg in enumerate(p.segments):
+        if any(not w <= p.w_hi for w in seg.set_speeds_rad_s):
+            raise IdentifyError(f"excitation plan segments[{i}].set_speeds_rad_s: expected every set speed at or "
+                                f"below w_hi ({p.w_hi / RPM_RAD_S:.0f} rpm)", field="set_speeds_rad_s")
+
+
 class Excitation:
     """Duck-typed Controller for the tick (reset/step/flags/last): the excitation's U. Deterministic."""
 
@@ -136,7 +204,7 @@ class Excitation:
         lim = cfg.controller.limits
         self.u_min, self.u_max = 0.9 * lim.u_min, 0.9 * lim.u_max
         s = cfg.controller.sensors
-        self.t_sign, self.t_off = float(s.torque_sign), s.torque_offset_nm
+        self.t_sign, self.t_offset = float(s.torque_sign), s.torque_offset_nm  # the Tick sets t_offset to a tare
         self.k = 0
         self.flags = 0
         self.last = Step(0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0)
@@ -145,13 +213,13 @@ class Excitation:
         if not resume:
             self.k = 0
         self.flags = 0
-        self.last = Step(0.0, w, self.t_sign * t_meas - self.t_off, 0.0, 0.0, 0.0, 0)
+        self.last = Step(0.0, w, self.t_sign * t_meas - self.t_offset, 0.0, 0.0, 0.0, 0)
 
     def step(self, w: float, t_meas: float, dp: float) -> Step:
         k = self.k
         self.k = k + 1
         w_set = self.sets[min(k // self.n_per_set, len(self.sets) - 1)]
-        tm = self.t_sign * t_meas - self.t_off
+        tm = self.t_sign * t_meas - self.t_offset
         u_ff = (self.b_rig * w_set - self.comp * tm) / self.k_rig
         u_fb = self.kp * (w_set - w)
         u = u_ff + u_fb + self.prbs[min(k, len(self.prbs) - 1)]
@@ -166,52 +234,80 @@ class Excitation:
         return self.last
 
 
-class VehicleTorque:
-    """T_veh(t): steps between +-level, each held a random 0.3-1.5 s (the vehicle in gear, any torque)."""
+def vehicle_torque(level: float, duration_s: float, seed: int) -> Profile:
+    """T_veh(t) of a vehicle segment: steps between +-level, +-level/2, each held a random 0.3-1.5 s (the vehicle
+    in gear, any torque). As data (verify.Profile "table"), so the emulator process over the bus applies the same."""
+    rng = np.random.default_rng(seed + 1000)
+    t, ts, vs = 0.0, [], []
+    while t < duration_s + 2.0:
+        ts.append(t)
+        vs.append(float(level * rng.choice((-1.0, -0.5, 0.5, 1.0))))
+        t += rng.uniform(0.3, 1.5)
+    return Profile("table", times=tuple(ts), values=tuple(vs))
 
-    def __init__(self, level: float, duration_s: float, seed: int):
-        rng = np.random.default_rng(seed + 1000)
-        t, ts, vs = 0.0, [], []
-        while t < duration_s + 2.0:
-            ts.append(t)
-            vs.append(level * rng.choice((-1.0, -0.5, 0.5, 1.0)))
-            t += rng.uniform(0.3, 1.5)
-        self.t, self.v = np.array(ts), np.array(vs)
 
-    def __call__(self, t: float, w: float = 0.0) -> float:
-        return float(self.v[max(0, int(np.searchsorted(self.t, t, side="right")) - 1)])
+def segment_profile(seg: SegmentPlan) -> Profile:
+    """The vehicle side during a segment: passive (T_veh = 0) or the torque steps."""
+    if seg.kind == "vehicle":
+        return vehicle_torque(seg.vehicle_torque_nm, seg.duration_s, seg.seed)
+    return Profile("const", 0.0)
+
+
+LEAD_S = 0.1  # offline: WAIT_SENSORS -> READY -> RUNNING takes a dozen ticks before the segment starts
 
 
 # --------------------------------------------------------------------------------------------------
-# Running the excitation (offline, through the supervised tick)
+# Running the excitation (offline, or through the daemon and the emulator on a bus: verify_bus.BusRunner)
 # --------------------------------------------------------------------------------------------------
-def run_excitation(cfg: Config, pc: PlantConfig, p: Plan) -> list[dict]:
-    """Each segment through sim.run with the Excitation as the tick's controller; the RUNNING ticks' measured
-    signals (and the emulator's truth, for tests only)."""
+def offline_segment(cfg: Config, pc: PlantConfig, p: Plan, i: int) -> dict[str, np.ndarray]:
+    """Segment i through sim.run with the Excitation as the tick's controller (the supervisor's limits and faults
+    apply); the samples from the first RUNNING tick on."""
     from . import sim
     from .verify import const_cycle
 
-    dt = cfg.loop.dt_s
+    seg = p.segments[i]
+    exc = Excitation(cfg, p, seg)
     ratio = cfg.vehicle.ratio_m_per_rad
+    res = sim.run(cfg, pc, duration_s=seg.duration_s + LEAD_S,
+                  cycle=const_cycle(seg.set_speeds_rad_s[0] * ratio, seg.duration_s + LEAD_S),
+                  t_veh_profile=segment_profile(seg), mode="identify", hold=True, controller=exc)
+    if res.fault != "NONE":
+        t, _, _, e = next(ev for ev in res.events if ev[2] == "fault")
+        raise IdentifyError(f"segment {seg.kind}: the supervisor faulted ({res.fault}, {e}) at t = {t:.3f} s; "
+                            "the excitation was stopped (safe command)")
+    i0 = sim.running_from(res.samples)
+    return {k: v[i0:] for k, v in res.samples.items()}
+
+
+def measured(cfg: Config, seg: SegmentPlan, s: dict[str, np.ndarray]) -> dict:
+    """What the fit takes from a segment's samples (from its first RUNNING tick): the measured U, w, T_meas (sign
+    and offset applied) and dP over the segment's duration."""
+    n = int(round(seg.duration_s / cfg.loop.dt_s))
+    if len(s["u"]) < n:
+        raise IdentifyError(f"segment {seg.kind}: {len(s['u'])} RUNNING samples, expected {n} "
+                            f"({seg.duration_s:g} s at {cfg.loop.rate_hz:g} Hz)")
+    sn = cfg.controller.sensors
+    # a tick that ran on a held torque-cell sample (its frame came late: over a bus, the cell's clock and the
+    # loop's drift in phase) measured the shaft one sample staler than the rest: the fit leaves those out
+    held = (s["flags"][:n].astype(np.int64) & FLAG_NO_NEW_CELL) != 0
+    w, tm = s["w_rad_s"][:n], sn.torque_sign * s["t_meas_nm"][:n] - sn.torque_offset_nm
+    if held.any() and not held.all():  # where the model takes them as inputs: between the samples around them
+        ok = np.nonzero(~held)[0]
+        hi = np.nonzero(held)[0]
+        w, tm = w.copy(), tm.copy()
+        w[hi] = np.interp(hi, ok, w[ok])
+        tm[hi] = np.interp(hi, ok, tm[ok])
+    return {"kind": seg.kind, "u": s["u"][:n], "w": w, "tm": tm,
+            "dp": s["dp_pa"][:n], "w_max": float(np.max(w)), "held": held}
+
+
+def run_excitation(cfg: Config, pc: PlantConfig, p: Plan, runner=None) -> list[dict]:
+    """Each segment of the plan, offline (runner None) or through runner.identify_segment(cfg, pc, p, i) (the
+    daemon and the emulator as processes on a bus: verify_bus.BusRunner); the RUNNING ticks' measured signals."""
     out = []
-    for seg in p.segments:
-        exc = Excitation(cfg, p, seg)
-        profile = VehicleTorque(seg.vehicle_torque_nm, seg.duration_s, seg.seed) if seg.kind == "vehicle" else \
-            (lambda t, w=0.0: 0.0)
-        lead = 0.1
-        res = sim.run(cfg, pc, duration_s=seg.duration_s + lead, cycle=const_cycle(seg.set_speeds_rad_s[0] * ratio,
-                      seg.duration_s + lead), t_veh_profile=profile, mode="identify", hold=True, controller=exc)
-        if res.fault != "NONE":
-            t, _, _, e = next(ev for ev in res.events if ev[2] == "fault")
-            raise IdentifyError(f"segment {seg.kind}: the supervisor faulted ({res.fault}, {e}) at t = {t:.3f} s; "
-                                "the excitation was stopped (safe command)")
-        i0 = sim.running_from(res.samples)
-        s = res.samples
-        n = int(round(seg.duration_s / dt))
-        out.append({"kind": seg.kind, "u": s["u"][i0:i0 + n], "w": s["w_rad_s"][i0:i0 + n],
-                    "tm": cfg.controller.sensors.torque_sign * s["t_meas_nm"][i0:i0 + n]
-                    - cfg.controller.sensors.torque_offset_nm,
-                    "dp": s["dp_pa"][i0:i0 + n], "w_max": float(np.max(s["w_rad_s"][i0:i0 + n]))})
+    for i, seg in enumerate(p.segments):
+        s = offline_segment(cfg, pc, p, i) if runner is None else runner.identify_segment(cfg, pc, p, i)
+        out.append(measured(cfg, seg, s))
     return out
 
 
@@ -224,7 +320,7 @@ class FitResult:
     ci95: dict[str, float]  # half-width of the 95 % interval
     fixed: list[str]
     residuals: dict[str, dict]
-    delay_samples: int
+    delay_samples: float  # command to measurement, in samples (quarter samples when fitted)
     cost: float
     nfev: int
     notes: list[str] = field(default_factory=list)
@@ -238,11 +334,20 @@ def _filter(c: np.ndarray | float, g: float, x: np.ndarray, y0: float) -> np.nda
     return np.concatenate(([y0], y))
 
 
-def _segment_residuals(th: dict, seg: dict, dt: float, dp_nom: float, delay: int, window: int,
-                       sw: float, st: float) -> tuple[np.ndarray, np.ndarray | None]:
+def _split(delay: float) -> tuple[int, float]:
+    """A delay in samples -> (whole samples, fraction)."""
+    d = int(math.floor(delay))
+    return d, float(delay) - d
+
+
+def _segment_residuals(th: dict, seg: dict, dt: float, dp_nom: float, delay: float, window: int,
+                       sw: float, st: float, drop_held: bool = True) -> tuple[np.ndarray, np.ndarray | None]:
     from scipy.signal import lfilter
 
     u, wm, tm, dp = seg["u"], seg["w"], seg["tm"], seg["dp"]
+    delay, frac = _split(delay)
+    if frac:  # a fractional delay (a bus's latency is not a whole tick): U interpolated between its ticks
+        u = np.concatenate((u[:1], (1.0 - frac) * u[1:] + frac * u[:-1]))
     n = len(u) - delay
     phi = 1.0 - math.exp(-th["a_rad_s"] * dt)
     d = np.concatenate(([0.0], lfilter([phi], [1.0, -(1.0 - phi)], u[:n - 1])))
@@ -271,14 +376,20 @@ def _segment_residuals(th: dict, seg: dict, dt: float, dp_nom: float, delay: int
     if seg["kind"] == "passive":
         tmod = -(th["j_trans_kgm2"] / j) * (thyd - b * wmod)
         rt = (tmod - tm_state) / st
+    held = seg.get("held")
+    if drop_held and held is not None and held.any():
+        keep = ~held[delay:delay + n]
+        rw = rw[keep]
+        rt = rt[keep] if rt is not None else None
     return rw, rt
 
 
-def fit(segments: list[dict], cfg: Config, *, delay_samples: int | None = None, window_s: float = 2.0,
+def fit(segments: list[dict], cfg: Config, *, delay_samples: float | None = None, window_s: float = 2.0,
         j_dyno_fixed: float | None = None) -> FitResult:
     """The physical model's parameters from the excitation's measured signals (module doc). delay_samples: the
-    cell's transport delay in samples (None: the best of 0..3 by cost). j_dyno_fixed: the scale when no segment
-    has a vehicle torque (K and J not separable otherwise)."""
+    loop's transport delay in samples, command to measurement (None: the best of 0..3 by cost, then refined in
+    quarter samples around it -- over a bus the latency is not a whole tick; offline it is). j_dyno_fixed: the scale
+    when no segment has a vehicle torque (K and J not separable otherwise)."""
     from scipy.optimize import least_squares
 
     if not segments:
@@ -308,7 +419,7 @@ def fit(segments: list[dict], cfg: Config, *, delay_samples: int | None = None, 
         th.update({k: float(v) for k, v in zip(free, x * scale)})
         return th
 
-    def solve(delay: int, weights: dict[tuple[int, str], float]):
+    def solve(delay: float, weights: dict[tuple[int, str], float], x0: np.ndarray | None = None):
         def res(x):
             th = unpack(x)
             parts = []
@@ -320,7 +431,7 @@ def fit(segments: list[dict], cfg: Config, *, delay_samples: int | None = None, 
             return np.concatenate(parts)
 
         lb = np.array([0.0 if k == "damping_nms_per_rad" else 1e-3 for k in free])
-        r = least_squares(res, np.ones(len(free)), bounds=(lb, np.full(len(free), np.inf)), x_scale="jac",
+        r = least_squares(res, np.ones(len(free)) if x0 is None else x0, bounds=(lb, np.full(len(free), np.inf)), x_scale="jac",
                           method="trf", xtol=1e-10, ftol=1e-10, gtol=1e-10, max_nfev=200)
         return r, res
 
@@ -335,11 +446,36 @@ def fit(segments: list[dict], cfg: Config, *, delay_samples: int | None = None, 
 
     delays = [delay_samples] if delay_samples is not None else [0, 1, 2, 3]
     best = None
+    tried = []  # (delay, first-pass solution) for the delay's own uncertainty below
     for dl in delays:
         r, _ = solve(dl, {})
+        tried.append((dl, r))
         if best is None or r.cost < best[1].cost:
             best = (dl, r)
+    if delay_samples is None:  # quarter samples around the best whole one, each started from its solution
+        d0, x0 = best[0], best[1].x
+        for dl in (d0 - 0.75, d0 - 0.5, d0 - 0.25, d0 + 0.25, d0 + 0.5, d0 + 0.75):
+            if dl >= 0:
+                r, _ = solve(dl, {}, x0)
+                tried.append((dl, r))
+                if r.cost < best[1].cost:
+                    best = (dl, r)
     delay = best[0]
+    # the delay is a parameter too, and a weak one: through the swashplate's lag a sample of delay looks much like a
+    # slightly slower swashplate. Every delay the data do not reject (its cost within the 95 % chi-square(1) step,
+    # 3.84 / 2 in units of the residuals' variance times their correlation time) adds its parameters' distance from
+    # the best one to the intervals (a profile over the delay). Offline the delay is sharp; over a bus (latency,
+    # jitter) it is not, and the intervals say so.
+    _, r0 = best
+    tau0 = _autocorr_time(r0.fun)
+    var0 = float(np.mean(r0.fun**2))
+    plausible = [(dl, r) for dl, r in tried if dl != delay and (r.cost - r0.cost) <= 0.5 * 3.84 * var0 * tau0]
+    spread = np.zeros(len(free))
+    for _, r in plausible:
+        spread = np.maximum(spread, np.abs(r.x - r0.x) * scale)
+    if plausible:
+        notes.append(f"the delay is not sharp: {', '.join(f'{dl:g}' for dl, _ in sorted(plausible, key=lambda t: t[0]))} "
+                     f"samples fit about as well as {delay:g}; the intervals include the parameters' spread over them")
     # second pass: each residual group weighted by its own rms (a segment's output-error residual is not the
     # sensor's noise alone: the integrated cell noise of a vehicle segment, quantization, model error)
     wts = group_rms(unpack(best[1].x), delay)
@@ -355,7 +491,7 @@ def fit(segments: list[dict], cfg: Config, *, delay_samples: int | None = None, 
     except np.linalg.LinAlgError:
         half = np.full(len(free), math.inf)
         notes.append("the Jacobian is singular: a parameter is not identifiable from this excitation")
-    ci = {k: float(h) for k, h in zip(free, half)}
+    ci = {k: float(h + sp) for k, h, sp in zip(free, half, spread)}
     for k in fixed:
         ci[k] = math.nan
     residuals = {}
@@ -372,15 +508,16 @@ def fit(segments: list[dict], cfg: Config, *, delay_samples: int | None = None, 
                      cost=float(r.cost), nfev=int(r.nfev), notes=notes)
 
 
-def fit_traces(segments: list[dict], params: dict, delay: int, cfg: Config, window_s: float = 2.0) -> list[dict]:
+def fit_traces(segments: list[dict], params: dict, delay: float, cfg: Config, window_s: float = 2.0) -> list[dict]:
     """Per segment: the measured speed and the fitted model's, as the fit compares them (output error over
     window_s pieces) -- for the fit's figure (commission)."""
     dt = cfg.loop.dt_s
     window = max(1, int(round(window_s / dt)))
     out = []
     for sg in segments:
-        rw, _ = _segment_residuals(params, sg, dt, cfg.rig.dp_nominal_pa, delay, window, 1.0, 1.0)
-        wm = sg["w"][delay:delay + len(rw)]
+        rw, _ = _segment_residuals(params, sg, dt, cfg.rig.dp_nominal_pa, delay, window, 1.0, 1.0, drop_held=False)
+        di = _split(delay)[0]
+        wm = sg["w"][di:di + len(rw)]
         out.append({"kind": sg["kind"], "t": np.arange(len(rw)) * dt, "w_meas": wm, "w_model": wm + rw})
     return out
 
@@ -442,10 +579,10 @@ def _r(x: float) -> float:
     return float(f"{x:.6g}")
 
 
-def identify(cfg: Config, pc: PlantConfig, p: Plan | None = None, **fit_kw) -> dict:
-    """Plan (default), run offline, fit; a JSON-able result."""
+def identify(cfg: Config, pc: PlantConfig, p: Plan | None = None, runner=None, **fit_kw) -> dict:
+    """Plan (default), run (offline, or through `runner` on a bus), fit; a JSON-able result."""
     p = p or plan(cfg)
-    segs = run_excitation(cfg, pc, p)
+    segs = run_excitation(cfg, pc, p, runner)
     fr = fit(segs, cfg, **fit_kw)
     return {"plan": p.as_dict(), "params": fr.params, "ci95": fr.ci95, "fixed": fr.fixed,
             "residuals": fr.residuals, "delay_samples": fr.delay_samples, "cost": fr.cost, "nfev": fr.nfev,
@@ -453,7 +590,7 @@ def identify(cfg: Config, pc: PlantConfig, p: Plan | None = None, **fit_kw) -> d
             "max_speed_rpm": max(s["w_max"] for s in segs) / RPM_RAD_S}
 
 
-__all__ = ["IdentifyError", "Excitation", "Plan", "plan", "run_excitation", "fit", "fit_traces", "controller_model", "fragment",
+__all__ = ["IdentifyError", "Excitation", "Plan", "plan", "check_plan", "segment_profile", "offline_segment", "measured", "run_excitation", "fit", "fit_traces", "controller_model", "fragment",
            "identify", "plant_truth", "model_vs_rig", "model_vs_rig_warning"]
 
 

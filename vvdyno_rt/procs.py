@@ -28,9 +28,22 @@ def child_env(**extra: str) -> dict[str, str]:
     return env
 
 
+def die_with_parent() -> None:
+    """preexec_fn: the child gets SIGTERM when the process that spawned it dies, however it dies (SIGKILL, a
+    crash): an orchestrator's daemon and emulator never outlive it (the daemon's SIGTERM is its safe stop). Linux
+    prctl(PR_SET_PDEATHSIG); elsewhere nothing."""
+    try:
+        import ctypes
+
+        ctypes.CDLL(None, use_errno=True).prctl(1, int(signal.SIGTERM), 0, 0, 0)  # PR_SET_PDEATHSIG = 1
+    except (OSError, AttributeError):
+        pass
+
+
 def spawn(argv: list[str], log_path: Path) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "vvdyno_rt", *argv], stdout=subprocess.PIPE,
-                            stderr=open(log_path, "wb"), stdin=subprocess.DEVNULL, env=child_env())  # noqa: SIM115
+                            stderr=open(log_path, "wb"), stdin=subprocess.DEVNULL, env=child_env(),  # noqa: SIM115
+                            preexec_fn=die_with_parent)  # noqa: PLW1509 - no threads run the spawning code's fork
 
 
 def stop(proc: subprocess.Popen, timeout: float = 10.0) -> tuple[int, str]:

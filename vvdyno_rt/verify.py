@@ -26,6 +26,7 @@ from __future__ import annotations
 import datetime as _dt
 import json
 import math
+from bisect import bisect_right
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from typing import Protocol
@@ -199,7 +200,8 @@ def plant_variant(pc: PlantConfig, *, seed: int | None = None, torque_limit_nm: 
 class Profile:
     """The vehicle torque of a procedure, T_veh(t) [N m] at the shaft, as data (so it can go to an emulator
     process as JSON): "const" level; "ramp" 0 -> level along a raised cosine over ramp_s; "step" level, plus
-    step for t_on <= t < t_off."""
+    step for t_on <= t < t_off; "table" values[i] from times[i] on (a staircase: identify's vehicle torque steps;
+    values[0] before times[0])."""
 
     kind: str
     level: float = 0.0
@@ -207,8 +209,12 @@ class Profile:
     step: float = 0.0
     t_on: float = 0.0
     t_off: float = 0.0
+    times: tuple[float, ...] = ()
+    values: tuple[float, ...] = ()
 
     def __call__(self, t: float, w: float = 0.0) -> float:
+        if self.kind == "table":
+            return self.values[max(0, bisect_right(self.times, t) - 1)]
         if self.kind == "ramp" and self.ramp_s > 0 and t < self.ramp_s:
             return self.level * 0.5 * (1.0 - math.cos(math.pi * t / self.ramp_s))
         if self.kind == "step" and self.t_on <= t < self.t_off:
@@ -216,13 +222,37 @@ class Profile:
         return self.level
 
     def to_json(self) -> str:
-        return json.dumps(asdict(self))
+        d = asdict(self)
+        if self.kind != "table":
+            d.pop("times"), d.pop("values")
+        return json.dumps(d)
 
     @classmethod
     def from_json(cls, text: str) -> Profile:
-        d = json.loads(text)
-        if not isinstance(d, dict) or d.get("kind") not in ("const", "ramp", "step"):
-            raise ValueError(f"a T_veh profile is a JSON object with kind const, ramp or step, got {text!r}")
+        try:
+            d = json.loads(text)
+        except json.JSONDecodeError as e:
+            raise ValueError(f"a T_veh profile is JSON: {e}") from None
+        if not isinstance(d, dict) or d.get("kind") not in ("const", "ramp", "step", "table"):
+            raise ValueError(f"a T_veh profile is a JSON object with kind const, ramp, step or table, got {text[:200]!r}")
+        known = {"kind", "level", "ramp_s", "step", "t_on", "t_off", "times", "values"}
+        extra = sorted(set(d) - known)
+        if extra:
+            raise ValueError(f"a T_veh profile has no field {', '.join(extra)} (known: {', '.join(sorted(known))})")
+        for k in known - {"kind", "times", "values"}:
+            if k in d and not (isinstance(d[k], (int, float)) and not isinstance(d[k], bool) and math.isfinite(d[k])):
+                raise ValueError(f"T_veh profile field {k}: expected a finite number, got {d[k]!r}")
+        if d["kind"] == "table":
+            ts, vs = d.get("times"), d.get("values")
+            ok = (isinstance(ts, list) and isinstance(vs, list) and 0 < len(ts) == len(vs)
+                  and all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in ts + vs)
+                  and all(b > a for a, b in zip(ts, ts[1:])))
+            if not ok:
+                raise ValueError("T_veh profile kind table: times and values are equally long non-empty lists of "
+                                 "finite numbers, times strictly increasing")
+            d["times"], d["values"] = tuple(float(x) for x in ts), tuple(float(x) for x in vs)
+        elif "times" in d or "values" in d:
+            raise ValueError(f"T_veh profile kind {d['kind']}: times / values are for kind table")
         return cls(**d)
 
 

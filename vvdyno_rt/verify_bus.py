@@ -21,8 +21,11 @@ from .config import Config, PlantConfig, dump_yaml
 from .rundb import merge_truth, read_truth
 from .procs import last_json_line, spawn, stop
 from .rundb import read_events, read_meta, read_samples
+from .flags import FLAG_NO_NEW_CELL, State
 from .verify import Profile, VerifyError
 
+IDENTIFY_DAEMON_ARGS: list[str] = []
+IDENTIFY_TAIL_S = 1.0  # the emulator runs this much past an identify segment: the daemon has all of it RUNNING
 HUB_STALE_MS = 50.0  # the loopback hub is a websocket relay: its delivery jitter reaches ms (as in demo)
 
 
@@ -38,8 +41,11 @@ class BusRunner:
         self.n = 0
         self.segments: list[dict] = []  # per segment: the daemon's and the emulator's summaries
 
-    def segment(self, cfg: Config, pc: PlantConfig, v0_mps: float, duration_s: float, profile: Profile,
-                mode: str) -> dict[str, np.ndarray]:
+    def _pair(self, cfg: Config, pc: PlantConfig, v0_mps: float, duration_s: float, profile: Profile, mode: str,
+              daemon_args: list[str] | None = None, files: dict[str, str] | None = None) -> tuple[Path, Path, int]:
+        """One segment through the two processes: (the daemon's run database with the truth merged in, the
+        emulator's truth database, the run's t0 on CLOCK_MONOTONIC [ns]). A fault while the plant ran, a process
+        that failed or a run without a closed loop is a VerifyError naming the segment and where its logs are."""
         self.n += 1
         d = self.work / f"segment-{self.n:03d}"
         d.mkdir(parents=True, exist_ok=True)
@@ -48,6 +54,9 @@ class BusRunner:
             run_cfg.supervisor.stale_ms = max(run_cfg.supervisor.stale_ms, HUB_STALE_MS)
         (d / "config.yaml").write_text(dump_yaml(run_cfg))
         (d / "plant.yaml").write_text(dump_yaml(pc))
+        for name, text in (files or {}).items():
+            (d / name).write_text(text)
+        extra = [str(d / a[1:]) if a.startswith("@") else a for a in daemon_args or []]  # "@name": a file in d
         common = ["-c", str(d / "config.yaml"), "--interface", self.interface, "--channel", self.channel]
         truth, db = d / "truth.sqlite", d / "run.sqlite"
         emu = spawn(["emulate", *common, "--plant", str(d / "plant.yaml"), "--profile", profile.to_json(),
@@ -55,7 +64,7 @@ class BusRunner:
                      "--truth", str(truth), "--json"], d / "emulator.log")
         dmn = None
         try:
-            dmn = spawn(["run", *common, "--autostart", "--db", str(db), "--json"], d / "daemon.log")
+            dmn = spawn(["run", *common, "--autostart", *extra, "--db", str(db), "--json"], d / "daemon.log")
             deadline = time.monotonic() + self.startup_timeout_s + duration_s
             while time.monotonic() < deadline and emu.poll() is None and dmn.poll() is None:
                 time.sleep(0.05)
@@ -65,10 +74,10 @@ class BusRunner:
                                   f"logs in {d}")
             e_rc, e_out = stop(emu, 10.0)
             d_rc, d_out = stop(dmn, 30.0)
-        finally:
-            for p in (emu, dmn):
+        finally:  # an exception (Ctrl-C) here: the daemon first, with its safe stop, then the emulator
+            for p in (dmn, emu):
                 if p is not None and p.poll() is None:
-                    p.kill()
+                    stop(p, 10.0)
         # the daemon is stopped after the emulator: its stale-sensor fault then is expected, and a run that ends
         # in a latched fault exits 3 (run.EXIT_FAULT); a fault while the plant ran is judged below
         if e_rc != 0 or d_rc not in (0, 3):
@@ -81,10 +90,8 @@ class BusRunner:
         t0_ns = int(read_meta(db)["t0_monotonic_ns"])
         merge_truth(db, truth, t0_ns)
         tr = read_truth(truth)
-        s = read_samples(db)
-        if len(tr["t_mono_ns"]) < 2 or not len(s["t_s"]):
+        if len(tr["t_mono_ns"]) < 2 or not len(read_samples(db)["t_s"]):
             raise VerifyError(f"over the bus, segment {self.n}: no closed loop recorded; logs in {d}")
-        t_mono = s["t_s"] + t0_ns * 1e-9
         t_start, t_end = tr["t_mono_ns"][0] * 1e-9, tr["t_mono_ns"][-1] * 1e-9
         # a fault while the plant ran spoils the segment (the one after the emulator has stopped -- stale
         # sensor -- is expected: the daemon is stopped after the emulator)
@@ -94,9 +101,53 @@ class BusRunner:
             t, e = faults[0]
             raise VerifyError(f"over the bus, segment {self.n} ({mode}): the daemon faulted ({e.get('fault')}) "
                               f"{t + t0_ns * 1e-9 - t_start:.3f} s into the segment; logs in {d}")
+        return db, truth, t0_ns
+
+    def segment(self, cfg: Config, pc: PlantConfig, v0_mps: float, duration_s: float, profile: Profile,
+                mode: str) -> dict[str, np.ndarray]:
+        db, truth, t0_ns = self._pair(cfg, pc, v0_mps, duration_s, profile, mode)
+        tr = read_truth(truth)
+        s = read_samples(db)
+        t_mono = s["t_s"] + t0_ns * 1e-9
+        t_start, t_end = tr["t_mono_ns"][0] * 1e-9, tr["t_mono_ns"][-1] * 1e-9
         keep = (t_mono >= t_start) & (t_mono <= t_end)
         out = {k: v[keep] for k, v in s.items()}
         # on the plant's own clock (its steps; the profile's time): where the emulator skipped deadlines the
         # plant stood still while the daemon's wall clock went on
         out["t_s"] = np.interp(t_mono[keep], tr["t_mono_ns"] * 1e-9, tr["t_s"] - tr["t_s"][0])
+        return out
+
+    def identify_segment(self, cfg: Config, pc: PlantConfig, plan, i: int) -> dict[str, np.ndarray]:
+        """Segment i of identify's plan: the daemon runs the Excitation (`run --excitation PLAN --segment i`) under
+        its own supervisor, the emulator applies the segment's vehicle torque. The daemon's samples (what it
+        measured and commanded) from its first RUNNING tick on, one per tick: a tick the daemon skipped (a late
+        wake-up) repeats the one before it, as the drive holds the last command. A fault is an IdentifyError."""
+        from . import identify as ident
+
+        seg = plan.segments[i]
+        try:
+            db, _, _ = self._pair(cfg, pc, seg.set_speeds_rad_s[0] * cfg.vehicle.ratio_m_per_rad,
+                                  seg.duration_s + IDENTIFY_TAIL_S, ident.segment_profile(seg), f"identify {seg.kind}",
+                                  ["--excitation", "@plan.json", "--segment", str(i), *IDENTIFY_DAEMON_ARGS], {"plan.json": plan.to_json()})
+        except VerifyError as e:
+            raise ident.IdentifyError(f"segment {seg.kind}: {e}; the excitation was stopped (safe command)") from None
+        s = read_samples(db)
+        run = np.nonzero(s["state"] == int(State.RUNNING))[0]
+        if not len(run):
+            raise ident.IdentifyError(f"segment {seg.kind} over the bus: the daemon never ran the excitation; "
+                                      f"logs in {db.parent}")
+        i0 = int(run[0])
+        k = s["tick"][i0:].astype(np.int64)
+        n = int(k[-1] - k[0]) + 1
+        idx = np.searchsorted(k, k[0] + np.arange(n), side="right") - 1  # each tick: the last sample at or before it
+        out = {c: v[i0:][idx] for c, v in s.items()}
+        # a tick the daemon skipped has no measurement of its own: the one repeated in its place is stale, flagged
+        # as a held cell sample (identify.measured leaves those out of the fit; the command is the drive's, held)
+        filled = np.concatenate(([False], idx[1:] == idx[:-1]))
+        out["flags"] = np.where(filled, out["flags"].astype(np.int64) | FLAG_NO_NEW_CELL, out["flags"])
+        m = min(n, int(round(seg.duration_s / cfg.loop.dt_s)))  # the segment's ticks (what the fit takes)
+        got = int(np.searchsorted(k, k[0] + m))
+        held = int(np.count_nonzero(out["flags"][:m].astype(np.int64) & FLAG_NO_NEW_CELL))
+        self.segments[-1]["identify"] = {"ticks": m, "ticks_skipped_filled": m - got, "ticks_held": held,
+                                         "ticks_not_running": int(np.count_nonzero(out["state"][:m] != int(State.RUNNING)))}
         return out

@@ -6,6 +6,10 @@ identifiable). A least-squares fit of the model of DESIGN §1 -- K pumping and m
 damping b, J_dyno and J_trans -- is printed with 95 % intervals (from the Jacobian, inflated by the residuals'
 autocorrelation; model error is not in them) and the fit residuals, with the controller's eq.-12-form model
 (k, p1, p2) derived from it. --out writes a YAML fragment to layer on the rig config (-c rig.yaml -c FRAGMENT).
+With --interface/--channel each segment runs through the daemon (`vvdyno-rt run --excitation PLAN --segment N`, the
+Excitation in the controller's place under the daemon's own supervisor) and the emulator as two processes on that
+bus, in real time, as `verify --interface` does (remote without --channel: a loopback hub); the fit takes what the
+daemon measured and commanded.
 Exit 0 done, 1 the supervisor faulted during the excitation (safe stop) or the fit did not converge, 2 bad input."""
 
 from __future__ import annotations
@@ -39,12 +43,21 @@ def add_arguments(p) -> None:
                         "rig.j_dyno_kgm2 (K and J are not separable with T_veh = 0)")
     p.add_argument("--delay", type=nonneg_int, metavar="N", help="the cell's delay in samples (default: fitted, 0..3)")
     p.add_argument("--seed", type=seed_int, default=1, help="excitation seed (default 1)")
+    p.add_argument("--interface", help="run each segment through the daemon (run --excitation) and the emulator as "
+                   "processes on this bus, in real time (socketcan, remote, ...), as verify does")
+    p.add_argument("--channel", help="the bus channel (vcan0, ...; remote without it: a loopback hub)")
     p.add_argument("--json", action="store_true", help="print exactly one JSON object on stdout")
 
 
 def run(args) -> int:
     me = "vvdyno-rt identify"
-    cfg, pc = load_both(args)
+    if args.channel and not args.interface:
+        print(f"{me}: --channel needs --interface (e.g. socketcan, or remote for the loopback hub)", file=sys.stderr)
+        return 2
+    if args.interface and args.interface != "remote" and not args.channel:
+        print(f"{me}: --interface {args.interface} needs --channel (e.g. vcan0)", file=sys.stderr)
+        return 2
+    cfg, pc = load_both(args, codec=bool(args.interface))
     if args.out:
         check_writable_path(args.out, "--out")
     try:
@@ -54,11 +67,33 @@ def run(args) -> int:
         opt = _OPTION.get(e.field or "", "")
         print(f"{me}: {opt + ': ' if opt else ''}{e}", file=sys.stderr)
         return 2
+    runner = hub = None
     try:
-        res = ident.identify(cfg, pc, plan, delay_samples=args.delay)
+        if args.interface:  # each segment through the daemon and the emulator as processes on this bus
+            from ..verify_bus import BusRunner
+
+            chan = args.channel
+            if args.interface == "remote" and not chan:
+                from ..bus.hub import CanHub
+
+                hub = CanHub("vvdyno-identify", rt_priority=60)
+                chan = hub.start()
+            runner = BusRunner(args.interface, chan)
+        res = ident.identify(cfg, pc, plan, runner=runner, delay_samples=args.delay)
     except ident.IdentifyError as e:
         print(f"{me}: {e}", file=sys.stderr)
         return 1
+    finally:
+        if hub is not None:
+            hub.stop()
+    res["runner"] = "offline" if runner is None else "bus"
+    if runner is not None:
+        res["bus"] = f"{runner.interface}:{runner.channel}"
+        res["bus_segments"] = runner.segments
+        import shutil
+
+        # the segments' files (configs, run databases, truth, logs) are kept only when a segment failed (above)
+        shutil.rmtree(runner.work, ignore_errors=True)
     res["emulator_truth"] = ident.plant_truth(pc, cfg)
     if args.out:
         write_fragment(args.out, res, cfg)
@@ -106,7 +141,12 @@ def print_text(res: dict) -> None:
     for name, r in res["residuals"].items():
         extra = f", torque rms {r['torque_rms_nm']:.3f} N m" if "torque_rms_nm" in r else ""
         print(f"residuals {name}: speed rms {r['speed_rms_rpm']:.3f} rpm, max {r['speed_max_rpm']:.3f} rpm{extra}")
-    print(f"cell delay {res['delay_samples']} samples; {res['nfev']} evaluations")
+    print(f"loop delay (command to measurement) {res['delay_samples']:g} samples; {res['nfev']} evaluations")
+    if res.get("bus"):
+        segs = res.get("bus_segments") or []
+        held = ", ".join(f"{(x.get('identify') or {}).get('ticks_held', 0)}" for x in segs)
+        print(f"over the bus {res['bus']} (daemon run --excitation + emulator processes, real time): "
+              f"ticks on a held cell sample per segment {held} (left out of the fit)")
     for n in res["notes"]:
         print(f"note: {n}")
     if res.get("out"):

@@ -40,6 +40,10 @@ def add_arguments(p) -> None:
     p.add_argument("--no-db", action="store_true", help="no run database (no logger process)")
     p.add_argument("--raw-log", metavar="PATH", help="raw CAN log through python-can's writers (.blf, .asc, ...)")
     p.add_argument("--no-rt", action="store_true", help="skip SCHED_FIFO / mlockall / affinity / cpu_dma_latency")
+    p.add_argument("--excitation", metavar="PLAN.json",
+                   help="commissioning: run identify's excitation (segment --segment of this plan, as `vvdyno-rt "
+                        "identify --interface` writes it) in the controller's place, under the same supervisor")
+    p.add_argument("--segment", type=int, default=0, metavar="N", help="with --excitation: which segment (default 0)")
     p.add_argument("--json", action="store_true", help="print the run summary as one JSON object at the end")
 
 
@@ -52,6 +56,14 @@ def run(args) -> int:
         print("vvdyno-rt run: can.interface is 'virtual' (the default, an in-process bus no other node can reach): "
               "give --interface/--channel (socketcan can0 on a cell, remote ws://127.0.0.1:PORT/ for the relay) or "
               "set can: in the config", file=sys.stderr)
+        return 2
+    excitation = None
+    if args.excitation:
+        excitation = _excitation(cfg, args.excitation, args.segment)
+        if excitation is None:
+            return 2
+    elif args.segment:
+        print("vvdyno-rt run: --segment is for --excitation", file=sys.stderr)
         return 2
     for s in unsafe_settings(cfg) + (["--autostart: the daemon enters RUNNING without a ControlRequest"] if args.autostart else []):
         log.warning("unsafe_setting", setting=s)
@@ -70,6 +82,9 @@ def run(args) -> int:
         meta = {"config_yaml": dump_yaml(cfg), "plant_yaml": "", "version": __version__,
                 "started_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(), "mode": "daemon",
                 "dt_s": repr(cfg.loop.dt_s), "bus": f"{cfg.can.interface}:{cfg.can.channel}"}
+        if excitation is not None:
+            meta["mode"] = "daemon-identify"
+            meta["excitation_json"] = excitation[1]
         logger = LoggerProcess(db_path, meta, args.raw_log, cpus=None)
         logger.start()
         # telemetry is part of the run: no bus, no command before the run database exists
@@ -109,6 +124,7 @@ def run(args) -> int:
             notifier=notifier,
             autostart=True if args.autostart else None,
             trigger=args.trigger,
+            controller=excitation[0] if excitation is not None else None,
         )
         signal.signal(signal.SIGTERM, lambda *_: daemon.request_stop("SIGTERM"))
         signal.signal(signal.SIGINT, lambda *_: daemon.request_stop("SIGINT"))
@@ -161,6 +177,32 @@ def run(args) -> int:
     if sys.stderr.isatty():  # a person at a terminal: the verdict in words, last (the journal has it in `stop`)
         print(f"run: {verdict}", file=sys.stderr)
     return 1 if rc == 0 and "db_error" in summary else rc
+
+
+def _excitation(cfg, path: str, segment: int):
+    """(identify's Excitation for segment N of the plan in PATH, the segment as JSON), or None after saying on stderr
+    what is wrong with the file or the segment (exit 2: nothing opened)."""
+    import json
+
+    from .. import identify as ident
+
+    try:
+        with open(path, encoding="utf-8") as f:
+            text = f.read(1 << 20)
+        p = ident.Plan.from_json(text)
+        ident.check_plan(cfg, p)
+    except OSError as e:
+        print(f"vvdyno-rt run: --excitation {path}: {e.strerror or e}", file=sys.stderr)
+        return None
+    except ident.IdentifyError as e:
+        print(f"vvdyno-rt run: --excitation {path}: {e}", file=sys.stderr)
+        return None
+    if not 0 <= segment < len(p.segments):
+        print(f"vvdyno-rt run: --segment {segment}: the plan in {path} has segments 0..{len(p.segments) - 1}",
+              file=sys.stderr)
+        return None
+    seg = p.segments[segment]
+    return ident.Excitation(cfg, p, seg), json.dumps({"segment": segment, **seg.__dict__})
 
 
 def _verdict(summary: dict, fault: str, first_fault: list, stop_reason: str, duration) -> tuple[str, int]:
