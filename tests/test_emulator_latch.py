@@ -159,3 +159,55 @@ def test_a_restarted_controller_does_not_latch_the_drive():
     finally:
         for b in (ebus, ctl_bus):
             b.shutdown()
+
+
+def test_the_physics_goes_on_while_the_emulator_is_late(monkeypatch):
+    """A realtime emulator that wakes whole periods late (starved, a GC pause) steps the plant through them with the
+    newest command: the plant's time stays the wall clock's (a real shaft does not wait for its torque cell's
+    frames), the cell is published once for the newest state; more than CATCH_UP_MAX_STEPS at once are frozen and
+    counted. The schedule is scripted: wake 100 comes 49 periods late, wake 200 5000 periods late."""
+    import vvdyno_rt.emulator as em
+
+    class Scripted:
+        def __init__(self, period_ns):
+            self.period_ns, self.wakes, self.last_skipped, self.overruns = period_ns, 0, 0, 0
+            self.now = 1_000_000_000
+
+        def start(self):
+            pass
+
+        def wait(self):
+            self.wakes += 1
+            self.last_skipped = {100: 49, 200: 5000}.get(self.wakes, 0)
+            self.overruns += bool(self.last_skipped)
+            self.now += (1 + self.last_skipped) * self.period_ns
+            return 0
+
+    sched = {}
+
+    def make(period_ns):
+        sched["s"] = s = Scripted(period_ns)
+        return s
+
+    monkeypatch.setattr(em, "PeriodicSchedule", make)
+    monkeypatch.setattr(em.time, "monotonic_ns", lambda: sched["s"].now if "s" in sched else 0)
+    ch = "emu-catch-up"
+    cfg = _cfg(ch)
+    ebus = can.Bus(interface="virtual", channel=ch)
+    obs_bus = can.Bus(interface="virtual", channel=ch)
+    try:
+        emu = Emulator(cfg, PlantConfig(), ebus, Codec(cfg.can))
+        out = emu.run(duration_s=2.0)
+        s = sched["s"]
+        assert out["steps"] == 2000
+        assert out["caught_up_steps"] == 49 + em.CATCH_UP_MAX_STEPS
+        assert out["frozen_steps"] == 5000 - em.CATCH_UP_MAX_STEPS
+        assert s.wakes == 2000 - out["caught_up_steps"]
+        assert emu.plant.t == pytest.approx(2000 * cfg.loop.dt_s)
+        cells = 0
+        while (m := obs_bus.recv(0)) is not None:
+            cells += m.arbitration_id == 0x10
+        assert cells == s.wakes  # one TorqueCell per wake-up, not per caught-up step
+    finally:
+        ebus.shutdown()
+        obs_bus.shutdown()

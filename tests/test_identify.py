@@ -406,6 +406,8 @@ def test_identify_over_the_bus_agrees_with_offline(tmp_path, capsys):
     pc = load_plant([PLANT], [])
     off = ident.identify(cfg, pc, ident.plan(cfg, passive_s=10, vehicle_s=10))
     truth = bus["emulator_truth"]
+    print("bus segments:", json.dumps(bus["bus_segments"]), "notes:", bus["notes"], "delay", bus["delay_samples"],
+          "residuals", bus["residuals"])
     for k in REQUIRED:
         b, o = bus["params"][k], off["params"][k]
         ratio = abs(b - o) / math.hypot(bus["ci95"][k], off["ci95"][k])

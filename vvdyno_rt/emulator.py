@@ -1,6 +1,8 @@
 """The plant emulator as its own process on the bus: it stands in for the dyno drive and the torque cell.
 
-It steps the truth model (vvdyno_rt.plant) once per period, publishes TorqueCell every period and
+It steps the truth model (vvdyno_rt.plant) once per period (realtime: a wake-up late by whole periods steps
+those too, with the newest command -- the physics does not wait for this process; up to CATCH_UP_MAX_STEPS at
+once, beyond that the plant stands still and the steps are counted as frozen), publishes TorqueCell every period and
 DynoStatus every 10, and applies the newest valid DynoCommand -- with the drive's own watchdog: no valid
 DynoCommand for `command_timeout_ms`, or enable off, and the swashplate command drops to U = 0.
 
@@ -33,6 +35,8 @@ from .cycles import Cycle, load_cycle
 from .plant.model import Plant
 from .rt.clock import PeriodicSchedule
 from .rundb import TruthWriter, merge_truth, read_truth  # noqa: F401 - merge/read re-exported for tools
+
+CATCH_UP_MAX_STEPS = 1000  # a stall of the emulator up to 1 s is stepped through on waking (~10 ms of CPU)
 
 DS_FAULT_COMMAND_CONFLICT = 1 << 6  # DynoStatus DS_FaultBits bit6: latched off on a second DynoCommand sender
 LATCH_CONFLICTS = 3  # counter conflicts (second sender) ...
@@ -67,6 +71,8 @@ class Emulator:
         # procedure's time 0 is where the controller takes over, as in the offline sim
         self.hold = hold
         self.held_publishes = 0
+        self.caught_up_steps = 0  # realtime: periods this process was late for, stepped on waking (the physics went on)
+        self.frozen_steps = 0  # ... beyond CATCH_UP_MAX_STEPS of them at once: the plant stood still for those
         self.bus = bus
         self.codec = codec
         self.mode = mode
@@ -227,6 +233,21 @@ class Emulator:
                         self._publish()
                         continue
                     self.hold = False
+                else:
+                    # the physics does not wait for this process: the periods it was late for (starved, a GC
+                    # pause) are stepped now with the newest command (the drive's), the cell published once for
+                    # the newest state -- a real shaft goes on turning while its torque cell's frames are late
+                    missed = sched.last_skipped
+                    if missed > CATCH_UP_MAX_STEPS:
+                        self.frozen_steps += missed - CATCH_UP_MAX_STEPS
+                        missed = CATCH_UP_MAX_STEPS
+                    period = sched.period_ns
+                    while missed > 0 and (n_max is None or self.steps < n_max - 1):
+                        self.plant.step(self.u_applied)
+                        self.steps += 1
+                        self.caught_up_steps += 1
+                        self._record(now - missed * period)
+                        missed -= 1
                 self.plant.step(self.u_applied)
                 self.steps += 1
                 self._record(now)
@@ -245,6 +266,8 @@ class Emulator:
             "overruns": self.schedule.overruns if self.schedule is not None else 0,
             "w_rad_s": self.plant.shaft.w,
             "held_publishes": self.held_publishes,
+            "caught_up_steps": self.caught_up_steps,
+            "frozen_steps": self.frozen_steps,
             "latches": self.latches,
             "latched_steps": self.latched_steps,
             "latched": self.latched,

@@ -145,6 +145,10 @@ class BusRunner:
         # as a held cell sample (identify.measured leaves those out of the fit; the command is the drive's, held)
         filled = np.concatenate(([False], idx[1:] == idx[:-1]))
         out["flags"] = np.where(filled, out["flags"].astype(np.int64) | FLAG_NO_NEW_CELL, out["flags"])
+        # ... and no command went out in it: the drive held the last one for its command timeout, then U = 0
+        since = np.arange(n) - np.maximum.accumulate(np.where(filled, 0, np.arange(n)))  # ticks since one was sent
+        timeout = pc.actuator.command_timeout_ms * 1e-3 / cfg.loop.dt_s
+        out["u"] = np.where(since > timeout, 0.0, out["u"])
         m = min(n, int(round(seg.duration_s / cfg.loop.dt_s)))  # the segment's ticks (what the fit takes)
         got = int(np.searchsorted(k, k[0] + m))
         held = int(np.count_nonzero(out["flags"][:m].astype(np.int64) & FLAG_NO_NEW_CELL))
