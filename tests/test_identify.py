@@ -378,7 +378,9 @@ def test_a_later_measurement_is_found_as_a_longer_delay(short_segments):
 # --------------------------------------------------------------------------------------------------
 # over the bus: the daemon (run --excitation) and the emulator as processes, in real time
 # --------------------------------------------------------------------------------------------------
-BUS_SETS = ["--set", "supervisor.max_stall_periods=200"]  # a 50-100 ms stall of this VM is not what this tests
+# a 50-100 ms stall of this VM (a loop stall, or the relay's: a 51 ms cell gap faulted STALE_SENSOR once, with two
+# other simulations running) is not what these test
+BUS_SETS = ["--set", "supervisor.max_stall_periods=200", "--set", "supervisor.stale_ms=200"]
 
 
 @pytest.mark.twoproc
@@ -402,7 +404,7 @@ def test_identify_over_the_bus_agrees_with_offline(tmp_path, capsys):
         # a tick that woke too late sends the safe command instead (the supervisor's gap rule) and resumes: its
         # U is what was sent, and the fit takes it as such; more than a few such ticks would be a broken loop
         assert seg["identify"]["ticks_not_running"] < 100, seg
-    cfg = _cfg("supervisor.max_stall_periods=200")
+    cfg = _cfg("supervisor.max_stall_periods=200", "supervisor.stale_ms=200")
     pc = load_plant([PLANT], [])
     off = ident.identify(cfg, pc, ident.plan(cfg, passive_s=10, vehicle_s=10))
     truth = bus["emulator_truth"]

@@ -419,16 +419,19 @@ def fit(segments: list[dict], cfg: Config, *, delay_samples: float | None = None
         th.update({k: float(v) for k, v in zip(free, x * scale)})
         return th
 
+    def residuals(delay: float, x: np.ndarray, weights: dict | None = None) -> np.ndarray:
+        th = unpack(x)
+        parts = []
+        for i, sg in enumerate(segments):
+            rw, rt = _segment_residuals(th, sg, dt, dp_nom, delay, window, sw, st)
+            parts.append(rw / (weights or {}).get((i, "w"), 1.0))
+            if rt is not None:
+                parts.append(rt / (weights or {}).get((i, "t"), 1.0))
+        return np.concatenate(parts)
+
     def solve(delay: float, weights: dict[tuple[int, str], float], x0: np.ndarray | None = None):
         def res(x):
-            th = unpack(x)
-            parts = []
-            for i, sg in enumerate(segments):
-                rw, rt = _segment_residuals(th, sg, dt, dp_nom, delay, window, sw, st)
-                parts.append(rw / weights.get((i, "w"), 1.0))
-                if rt is not None:
-                    parts.append(rt / weights.get((i, "t"), 1.0))
-            return np.concatenate(parts)
+            return residuals(delay, x, weights)
 
         lb = np.array([0.0 if k == "damping_nms_per_rad" else 1e-3 for k in free])
         r = least_squares(res, np.ones(len(free)) if x0 is None else x0, bounds=(lb, np.full(len(free), np.inf)), x_scale="jac",
@@ -452,10 +455,17 @@ def fit(segments: list[dict], cfg: Config, *, delay_samples: float | None = None
         tried.append((dl, r))
         if best is None or r.cost < best[1].cost:
             best = (dl, r)
-    if delay_samples is None:  # quarter samples around the best whole one, each started from its solution
+    if delay_samples is None:
+        # quarter samples around the best whole one: each scored at the best one's parameters (a residual
+        # evaluation, no fit), and fitted (started there) only where that already beats it -- over a bus, where the
+        # latency is not a whole tick; offline the whole delay is sharp and none is fitted
         d0, x0 = best[0], best[1].x
+        scored = []
         for dl in (d0 - 0.75, d0 - 0.5, d0 - 0.25, d0 + 0.25, d0 + 0.5, d0 + 0.75):
             if dl >= 0:
+                scored.append((0.5 * float(np.sum(residuals(dl, x0) ** 2)), dl))
+        for c, dl in sorted(scored)[:2]:
+            if c < best[1].cost:
                 r, _ = solve(dl, {}, x0)
                 tried.append((dl, r))
                 if r.cost < best[1].cost:
