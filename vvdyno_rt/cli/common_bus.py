@@ -37,3 +37,39 @@ def open_codec_and_bus(cfg, command: str):
     except BusOpenError as e:
         print(f"vvdyno-rt {command}: {e}", file=sys.stderr)
         return None, None
+
+
+# ----------------------------------------------------------------------------- procedures through the processes
+def runner_options_error(args) -> str | None:
+    """verify / identify --interface [--channel]: what is wrong with the pair, or None."""
+    if args.channel and not args.interface:
+        return "--channel needs --interface (e.g. socketcan, or remote for the loopback hub)"
+    if args.interface and args.interface != "remote" and not args.channel:
+        return f"--interface {args.interface} needs --channel (e.g. vcan0)"
+    return None
+
+
+class ProcessRunner:
+    """Context manager: a verify_bus.BusRunner for --interface/--channel (remote without --channel: a loopback
+    hub of its own, stopped on exit), or None without --interface (offline)."""
+
+    def __init__(self, args, hub_name: str) -> None:  # noqa: ANN001
+        self.args, self.hub_name, self.hub, self.runner = args, hub_name, None, None
+
+    def __enter__(self):  # noqa: ANN204
+        if not self.args.interface:
+            return None
+        from ..verify_bus import BusRunner
+
+        chan = self.args.channel
+        if self.args.interface == "remote" and not chan:
+            from ..bus.hub import CanHub
+
+            self.hub = CanHub(self.hub_name, rt_priority=60)
+            chan = self.hub.start()
+        self.runner = BusRunner(self.args.interface, chan)
+        return self.runner
+
+    def __exit__(self, *exc) -> None:  # noqa: ANN002
+        if self.hub is not None:
+            self.hub.stop()

@@ -20,6 +20,7 @@ import sys
 from .. import identify as ident
 from .common import add_config_options, check_writable_path, load_both, nonneg_float, nonneg_int, positive_float
 from .common import print_json, seed_int
+from .common_bus import ProcessRunner, runner_options_error
 
 _OPTION = {"max_rpm": "--max-rpm", "amplitude_u": "--amplitude", "passive_s": "--passive-s", "vehicle_s": "--vehicle-s",
            "vehicle_torque_nm": "--vehicle-torque"}
@@ -51,11 +52,9 @@ def add_arguments(p) -> None:
 
 def run(args) -> int:
     me = "vvdyno-rt identify"
-    if args.channel and not args.interface:
-        print(f"{me}: --channel needs --interface (e.g. socketcan, or remote for the loopback hub)", file=sys.stderr)
-        return 2
-    if args.interface and args.interface != "remote" and not args.channel:
-        print(f"{me}: --interface {args.interface} needs --channel (e.g. vcan0)", file=sys.stderr)
+    why = runner_options_error(args)
+    if why:
+        print(f"{me}: {why}", file=sys.stderr)
         return 2
     cfg, pc = load_both(args, codec=bool(args.interface))
     if args.out:
@@ -67,25 +66,13 @@ def run(args) -> int:
         opt = _OPTION.get(e.field or "", "")
         print(f"{me}: {opt + ': ' if opt else ''}{e}", file=sys.stderr)
         return 2
-    runner = hub = None
     try:
-        if args.interface:  # each segment through the daemon and the emulator as processes on this bus
-            from ..verify_bus import BusRunner
-
-            chan = args.channel
-            if args.interface == "remote" and not chan:
-                from ..bus.hub import CanHub
-
-                hub = CanHub("vvdyno-identify", rt_priority=60)
-                chan = hub.start()
-            runner = BusRunner(args.interface, chan)
-        res = ident.identify(cfg, pc, plan, runner=runner, delay_samples=args.delay)
+        # with --interface each segment through the daemon and the emulator as processes on that bus
+        with ProcessRunner(args, "vvdyno-identify") as runner:
+            res = ident.identify(cfg, pc, plan, runner=runner, delay_samples=args.delay)
     except ident.IdentifyError as e:
         print(f"{me}: {e}", file=sys.stderr)
         return 1
-    finally:
-        if hub is not None:
-            hub.stop()
     res["runner"] = "offline" if runner is None else "bus"
     if runner is not None:
         res["bus"] = f"{runner.interface}:{runner.channel}"

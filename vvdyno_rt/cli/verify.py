@@ -25,6 +25,7 @@ from .. import sim, verify
 from ..units import MPH_MPS
 from .common import add_config_options, load_both, print_json, new_db_ok
 from .common import check_writable_path, positive_float, positive_int, seed_int, unit_fraction
+from .common_bus import ProcessRunner, runner_options_error
 from .progress import Progress, enabled as progress_enabled
 
 HELP = "verification procedures after 40 CFR 1066 (inertia, coastdown, response) on the emulator"
@@ -66,11 +67,9 @@ def _rates(text: str | None, what: str) -> list[float] | None:
 
 def run(args) -> int:
     me = f"vvdyno-rt verify {args.kind}"
-    if args.channel and not args.interface:
-        print(f"{me}: --channel needs --interface (e.g. socketcan, or remote for the loopback hub)", file=sys.stderr)
-        return 2
-    if args.interface and args.interface != "remote" and not args.channel:
-        print(f"{me}: --interface {args.interface} needs --channel (e.g. vcan0)", file=sys.stderr)
+    why = runner_options_error(args)
+    if why:
+        print(f"{me}: {why}", file=sys.stderr)
         return 2
     cfg, pc = load_both(args, codec=bool(getattr(args, "interface", None)))  # ConfigError -> exit 2
     try:
@@ -98,19 +97,11 @@ def run(args) -> int:
         check_writable_path(db, "--db" if args.db else "--db (default)")
     rec = verify.Recorder(db, args.kind, cfg, pc)
     seed = args.seed
-    runner, hub = verify.OFFLINE, None
+    runner = verify.OFFLINE
     stack = contextlib.ExitStack()
     try:
-        if args.interface:  # each segment through the daemon and the emulator as processes on this bus
-            from ..verify_bus import BusRunner
-
-            chan = args.channel
-            if args.interface == "remote" and not chan:
-                from ..bus.hub import CanHub
-
-                hub = CanHub("vvdyno-verify", rt_priority=60)
-                chan = hub.start()
-            runner = BusRunner(args.interface, chan)
+        # with --interface each segment through the daemon and the emulator as processes on that bus
+        runner = stack.enter_context(ProcessRunner(args, "vvdyno-verify")) or verify.OFFLINE
         bar = stack.enter_context(Progress(None, f"verify {args.kind}", progress_enabled(args), unit="segments"))
         if bar.on:
             runner = _Counted(runner, bar)
@@ -130,8 +121,6 @@ def run(args) -> int:
         return 2 if getattr(runner, "inner", runner) is verify.OFFLINE else 1
     finally:
         stack.close()
-        if hub is not None:
-            hub.stop()
     runner = getattr(runner, "inner", runner)
     res["runner"] = runner.name
     if runner is not verify.OFFLINE:
