@@ -143,7 +143,7 @@ def test_excitation_is_a_controller_for_the_tick():
     assert all(e.step(p.w_hi * 1.01, 0.0, 1.4e7).u < 0 for _ in range(500))
 
 
-@pytest.mark.parametrize("opt,val", [("--amplitude", "0.9"), ("--passive-s", "1"), ("--max-rpm", "nan")])
+@pytest.mark.parametrize("opt,val", [("--amplitude", "0.9"), ("--passive-s", "1"), ("--vehicle-s", "1e9"), ("--max-rpm", "nan")])
 def test_bad_options_exit_2_naming_them(capsys, opt, val):
     try:
         rc = main(["identify", "-c", RIG, opt, val])
@@ -257,6 +257,8 @@ def test_plan_json_round_trip_and_malformed_plans_name_the_field():
                           (lambda d: d["segments"][1].update(set_speeds_rad_s=[100.0, "x"]), "set_speeds_rad_s"),
                           (lambda d: d["segments"][0].update(seed=-1), "seed"),
                           (lambda d: d["segments"][0].update(duration_s=float("nan")), "duration_s"),
+                          (lambda d: d["segments"][0].update(duration_s=1e9), "duration_s"),
+                          (lambda d: d["segments"][0].update(set_speeds_rad_s=[100.0] * 101), "set_speeds_rad_s"),
                           (lambda d: d.update(amplitude_u=True), "amplitude_u"),
                           (lambda d: d.update(w_hi=None), "w_hi")):
         bad = json.loads(json.dumps(d))

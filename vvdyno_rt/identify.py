@@ -67,6 +67,9 @@ def prbs(n: int, dt: float, hold_min_s: float, hold_max_s: float, rng: np.random
     return out
 
 
+MAX_SEGMENT_S = 3600.0  # an excitation segment (a plan from a file is bounded before anything is allocated)
+
+
 @dataclass
 class SegmentPlan:
     kind: str  # "passive" | "vehicle"
@@ -118,16 +121,17 @@ class Plan:
             if not isinstance(sd, dict) or sd.get("kind") not in ("passive", "vehicle"):
                 raise IdentifyError(f"excitation plan {ctx}kind: expected passive or vehicle", field="kind")
             sp = sd.get("set_speeds_rad_s")
-            if not isinstance(sp, list) or not sp or not all(
+            if not isinstance(sp, list) or not 0 < len(sp) <= 100 or not all(
                     isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) and x >= 0 for x in sp):
-                raise IdentifyError(f"excitation plan {ctx}set_speeds_rad_s: expected a non-empty list of speeds >= 0",
+                raise IdentifyError(f"excitation plan {ctx}set_speeds_rad_s: expected a list of 1 to 100 speeds >= 0",
                                     field="set_speeds_rad_s")
             seed = sd.get("seed")
             if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
                 raise IdentifyError(f"excitation plan {ctx}seed: expected an integer >= 0, got {seed!r}", field="seed")
             dur = num(sd, "duration_s", ctx)
-            if not dur >= 1.0:
-                raise IdentifyError(f"excitation plan {ctx}duration_s: expected >= 1 s, got {dur!r}", field="duration_s")
+            if not 1.0 <= dur <= MAX_SEGMENT_S:
+                raise IdentifyError(f"excitation plan {ctx}duration_s: expected 1 to {MAX_SEGMENT_S:g} s, got {dur!r}",
+                                    field="duration_s")
             out.append(SegmentPlan(sd["kind"], dur, [float(x) for x in sp], seed, num(sd, "vehicle_torque_nm", ctx)))
         kw = {k: num(d, k, "") for k in ("amplitude_u", "w_lo", "w_hi", "kp_u_per_rad_s", "torque_comp",
                                           "hold_min_s", "hold_max_s")}
@@ -152,13 +156,13 @@ def plan(cfg: Config, *, max_rpm: float = 2000.0, amplitude_u: float = 0.15, pas
     for name, v, ok in (("max_rpm", max_rpm, max_rpm > 0 and math.isfinite(max_rpm)),
                         ("amplitude_u", amplitude_u, 0 < amplitude_u <= 0.5 * min(lim.u_max, -lim.u_min)
                          if lim.u_min < 0 < lim.u_max else False),
-                        ("passive_s", passive_s, passive_s >= 5 and math.isfinite(passive_s)),
-                        ("vehicle_s", vehicle_s, vehicle_s >= 5 and math.isfinite(vehicle_s)),
+                        ("passive_s", passive_s, 5 <= passive_s <= MAX_SEGMENT_S),
+                        ("vehicle_s", vehicle_s, 5 <= vehicle_s <= MAX_SEGMENT_S),
                         ("vehicle_torque_nm", vehicle_torque_nm, 0 <= vehicle_torque_nm <= 1000)):
         if not ok:
             why = {"amplitude_u": f"in (0, half the command range]; controller.limits u_min {lim.u_min:g} / u_max "
                                   f"{lim.u_max:g} (identify needs an over-centre unit, u_min < 0 < u_max)",
-                   "passive_s": ">= 5 s", "vehicle_s": ">= 5 s", "max_rpm": "> 0",
+                   "passive_s": f"5 to {MAX_SEGMENT_S:g} s", "vehicle_s": f"5 to {MAX_SEGMENT_S:g} s", "max_rpm": "> 0",
                    "vehicle_torque_nm": "in [0, 1000] N m"}[name]
             raise IdentifyError(f"{name} = {v!r}: expected {why}", field=name)
     top = min(max_rpm, 0.75 * over) * RPM_RAD_S  # the guard band (1.15 x top) stays below 0.87 x overspeed
