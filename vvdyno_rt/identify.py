@@ -389,11 +389,11 @@ def _segment_residuals(th: dict, seg: dict, dt: float, dp_nom: float, delay: flo
 
 
 def fit(segments: list[dict], cfg: Config, *, delay_samples: float | None = None, window_s: float = 2.0,
-        j_dyno_fixed: float | None = None) -> FitResult:
+        j_dyno_fixed: float | None = None, fractional_delay: bool = True) -> FitResult:
     """The physical model's parameters from the excitation's measured signals (module doc). delay_samples: the
-    loop's transport delay in samples, command to measurement (None: the best of 0..3 by cost, then refined in
-    quarter samples around it -- over a bus the latency is not a whole tick; offline it is). j_dyno_fixed: the scale
-    when no segment has a vehicle torque (K and J not separable otherwise)."""
+    loop's transport delay in samples, command to measurement (None: the best of 0..3 by cost, then, with
+    fractional_delay, refined in quarter samples around it -- over a bus the latency is not a whole tick). j_dyno_fixed:
+    the scale when no segment has a vehicle torque (K and J not separable otherwise)."""
     from scipy.optimize import least_squares
 
     if not segments:
@@ -459,17 +459,13 @@ def fit(segments: list[dict], cfg: Config, *, delay_samples: float | None = None
         tried.append((dl, r))
         if best is None or r.cost < best[1].cost:
             best = (dl, r)
-    if delay_samples is None:
-        # quarter samples around the best whole one: each scored at the best one's parameters (a residual
-        # evaluation, no fit), and fitted (started there) only where that already beats it -- over a bus, where the
-        # latency is not a whole tick; offline the whole delay is sharp and none is fitted
+    if delay_samples is None and fractional_delay:
+        # quarter samples around the best whole one, each fitted from its solution: over a bus the latency is not a
+        # whole tick (and the loop's and the cell's clocks drift in phase); the emulator in one process has whole
+        # ticks by construction (identify passes fractional_delay=False offline)
         d0, x0 = best[0], best[1].x
-        scored = []
         for dl in (d0 - 0.75, d0 - 0.5, d0 - 0.25, d0 + 0.25, d0 + 0.5, d0 + 0.75):
             if dl >= 0:
-                scored.append((0.5 * float(np.sum(residuals(dl, x0) ** 2)), dl))
-        for c, dl in sorted(scored)[:2]:
-            if c < best[1].cost:
                 r, _ = solve(dl, {}, x0)
                 tried.append((dl, r))
                 if r.cost < best[1].cost:
@@ -597,6 +593,7 @@ def identify(cfg: Config, pc: PlantConfig, p: Plan | None = None, runner=None, *
     """Plan (default), run (offline, or through `runner` on a bus), fit; a JSON-able result."""
     p = p or plan(cfg)
     segs = run_excitation(cfg, pc, p, runner)
+    fit_kw.setdefault("fractional_delay", runner is not None)  # offline the emulator's delays are whole ticks
     fr = fit(segs, cfg, **fit_kw)
     return {"plan": p.as_dict(), "params": fr.params, "ci95": fr.ci95, "fixed": fr.fixed,
             "residuals": fr.residuals, "delay_samples": fr.delay_samples, "cost": fr.cost, "nfev": fr.nfev,
