@@ -365,12 +365,13 @@ def test_held_cell_samples_are_left_out_of_the_fit(short_segments):
 
 def test_a_later_measurement_is_found_as_a_longer_delay(short_segments):
     """The same data with the measurements one sample later: the fitted loop delay is one sample longer and the
-    parameters are where they were (whole samples; quarter samples are searched around the best one)."""
+    parameters are where they were -- with the bus's fit (quarter samples searched around the best whole one, the
+    robust loss), which must not invent a fraction where there is none."""
     cfg, _, _, segs = short_segments
-    base = ident.fit(segs, cfg)
+    base = ident.fit(segs, cfg, over_bus=True)
     late = [dict(sg, w=np.concatenate((sg["w"][:1], sg["w"][:-1])), tm=np.concatenate((sg["tm"][:1], sg["tm"][:-1])))
             for sg in segs]
-    shifted = ident.fit(late, cfg)
+    shifted = ident.fit(late, cfg, over_bus=True)
     assert shifted.delay_samples == base.delay_samples + 1
     for k in REQUIRED:
         assert shifted.params[k] == pytest.approx(base.params[k], rel=0.002), k

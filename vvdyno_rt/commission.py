@@ -87,7 +87,7 @@ def commission(cfg: Config, pc: PlantConfig, out_dir: str | Path, *, inertia_run
         segs = ident.run_excitation(cfg, pc, plan)
     except ident.IdentifyError as e:
         raise CommissionError(f"identify: {e}") from None
-    fr = ident.fit(segs, cfg, fractional_delay=False)  # offline: the emulator's delays are whole ticks
+    fr = ident.fit(segs, cfg)
     truth = ident.plant_truth(pc, cfg)
     ok_fit = not any("did not converge" in n or "singular" in n for n in fr.notes)
     frag = ident.fragment(fr.params, cfg)

@@ -67,6 +67,7 @@ def prbs(n: int, dt: float, hold_min_s: float, hold_max_s: float, rng: np.random
     return out
 
 
+BUS_LOSS_SCALE = 3.0  # over a bus: residuals beyond 3 x their group's rms count linearly (soft L1), not squared
 MAX_SEGMENT_S = 3600.0  # an excitation segment (a plan from a file is bounded before anything is allocated)
 
 
@@ -389,11 +390,13 @@ def _segment_residuals(th: dict, seg: dict, dt: float, dp_nom: float, delay: flo
 
 
 def fit(segments: list[dict], cfg: Config, *, delay_samples: float | None = None, window_s: float = 2.0,
-        j_dyno_fixed: float | None = None, fractional_delay: bool = True) -> FitResult:
+        j_dyno_fixed: float | None = None, over_bus: bool = False) -> FitResult:
     """The physical model's parameters from the excitation's measured signals (module doc). delay_samples: the
-    loop's transport delay in samples, command to measurement (None: the best of 0..3 by cost, then, with
-    fractional_delay, refined in quarter samples around it -- over a bus the latency is not a whole tick). j_dyno_fixed:
-    the scale when no segment has a vehicle torque (K and J not separable otherwise)."""
+    loop's transport delay in samples, command to measurement (None: the best of 0..3 by cost, then, over_bus, refined
+    in quarter samples around it). j_dyno_fixed: the scale when no segment has a vehicle torque (K and J not separable
+    otherwise). over_bus: the data came through a bus and two processes (identify with a runner): the latency is not
+    a whole tick, and a stall of either process leaves a burst of residuals the model cannot explain, so the loss is
+    robust (soft L1 beyond BUS_LOSS_SCALE of each group's rms) instead of squares; offline neither happens."""
     from scipy.optimize import least_squares
 
     if not segments:
@@ -438,8 +441,9 @@ def fit(segments: list[dict], cfg: Config, *, delay_samples: float | None = None
             return residuals(delay, x, weights)
 
         lb = np.array([0.0 if k == "damping_nms_per_rad" else 1e-3 for k in free])
+        robust = {"loss": "soft_l1", "f_scale": BUS_LOSS_SCALE} if over_bus else {}
         r = least_squares(res, np.ones(len(free)) if x0 is None else x0, bounds=(lb, np.full(len(free), np.inf)), x_scale="jac",
-                          method="trf", xtol=1e-10, ftol=1e-10, gtol=1e-10, max_nfev=200)
+                          method="trf", xtol=1e-10, ftol=1e-10, gtol=1e-10, max_nfev=200, **robust)
         return r, res
 
     def group_rms(th: dict, delay: int) -> dict:
@@ -459,10 +463,10 @@ def fit(segments: list[dict], cfg: Config, *, delay_samples: float | None = None
         tried.append((dl, r))
         if best is None or r.cost < best[1].cost:
             best = (dl, r)
-    if delay_samples is None and fractional_delay:
+    if delay_samples is None and over_bus:
         # quarter samples around the best whole one, each fitted from its solution: over a bus the latency is not a
         # whole tick (and the loop's and the cell's clocks drift in phase); the emulator in one process has whole
-        # ticks by construction (identify passes fractional_delay=False offline)
+        # ticks by construction
         d0, x0 = best[0], best[1].x
         for dl in (d0 - 0.75, d0 - 0.5, d0 - 0.25, d0 + 0.25, d0 + 0.5, d0 + 0.75):
             if dl >= 0:
@@ -593,7 +597,7 @@ def identify(cfg: Config, pc: PlantConfig, p: Plan | None = None, runner=None, *
     """Plan (default), run (offline, or through `runner` on a bus), fit; a JSON-able result."""
     p = p or plan(cfg)
     segs = run_excitation(cfg, pc, p, runner)
-    fit_kw.setdefault("fractional_delay", runner is not None)  # offline the emulator's delays are whole ticks
+    fit_kw.setdefault("over_bus", runner is not None)
     fr = fit(segs, cfg, **fit_kw)
     return {"plan": p.as_dict(), "params": fr.params, "ci95": fr.ci95, "fixed": fr.fixed,
             "residuals": fr.residuals, "delay_samples": fr.delay_samples, "cost": fr.cost, "nfev": fr.nfev,
