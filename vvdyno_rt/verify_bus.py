@@ -24,7 +24,6 @@ from .rundb import read_events, read_meta, read_samples
 from .flags import FLAG_NO_NEW_CELL, State
 from .verify import Profile, VerifyError
 
-IDENTIFY_DAEMON_ARGS: list[str] = []
 IDENTIFY_TAIL_S = 1.0  # the emulator runs this much past an identify segment: the daemon has all of it RUNNING
 HUB_STALE_MS = 50.0  # the loopback hub is a websocket relay: its delivery jitter reaches ms (as in demo)
 
@@ -121,14 +120,15 @@ class BusRunner:
         """Segment i of identify's plan: the daemon runs the Excitation (`run --excitation PLAN --segment i`) under
         its own supervisor, the emulator applies the segment's vehicle torque. The daemon's samples (what it
         measured and commanded) from its first RUNNING tick on, one per tick: a tick the daemon skipped (a late
-        wake-up) repeats the one before it, as the drive holds the last command. A fault is an IdentifyError."""
+        wake-up) repeats the one before it, flagged as a held cell sample, with the command the drive then applied
+        (the last one for the emulated drive's command_timeout_ms, then U = 0). A fault is an IdentifyError."""
         from . import identify as ident
 
         seg = plan.segments[i]
         try:
             db, _, _ = self._pair(cfg, pc, seg.set_speeds_rad_s[0] * cfg.vehicle.ratio_m_per_rad,
                                   seg.duration_s + IDENTIFY_TAIL_S, ident.segment_profile(seg), f"identify {seg.kind}",
-                                  ["--excitation", "@plan.json", "--segment", str(i), *IDENTIFY_DAEMON_ARGS], {"plan.json": plan.to_json()})
+                                  ["--excitation", "@plan.json", "--segment", str(i)], {"plan.json": plan.to_json()})
         except VerifyError as e:
             raise ident.IdentifyError(f"segment {seg.kind}: {e}; the excitation was stopped (safe command)") from None
         s = read_samples(db)
