@@ -386,6 +386,19 @@ def test_a_later_measurement_is_found_as_a_longer_delay(short_segments):
 BUS_SETS = ["--set", "supervisor.max_stall_periods=200", "--set", "supervisor.stale_ms=200"]
 
 
+def _bus_failure(err: str) -> str:
+    """identify's error and, from the segment it names (kept on failure), the supervisor's events, the loop's last
+    second and both processes' logs (twoproc.diagnose)."""
+    import re
+
+    from twoproc import diagnose
+
+    m = re.search(r"logs in (\S+)", err)
+    seg = Path(m.group(1).rstrip(";")) if m else None
+    more = diagnose(seg, db=seg / "run.sqlite") if seg is not None and seg.is_dir() else "(no segment directory named)"
+    return err[-3000:] + "\n" + more
+
+
 @pytest.mark.twoproc
 def test_identify_over_the_bus_agrees_with_offline(tmp_path, capsys):
     """`identify --interface remote`: each segment through `vvdyno-rt run --excitation` and `vvdyno-rt emulate` on
@@ -398,7 +411,7 @@ def test_identify_over_the_bus_agrees_with_offline(tmp_path, capsys):
     rc = main(["identify", "-c", RIG, "--plant", PLANT, "--passive-s", "10", "--vehicle-s", "10", "--interface",
                "remote", "--json", "--out", str(frag), *BUS_SETS])
     cap = capsys.readouterr()
-    assert rc == 0, cap.err[-3000:]
+    assert rc == 0, _bus_failure(cap.err)
     bus = json.loads(cap.out.strip().splitlines()[-1])
     assert bus["runner"] == "bus" and bus["bus"].startswith("remote:")
     assert len(bus["bus_segments"]) == 2
@@ -468,3 +481,31 @@ def test_identify_killed_leaves_no_daemon_running(tmp_path):
     finally:
         if proc.poll() is None:
             proc.kill()
+
+
+@pytest.mark.twoproc
+@pytest.mark.skipif(__import__("os").geteuid() != 0, reason="mounting a small tmpfs (a full disk) needs root")
+def test_identify_over_the_bus_on_a_full_disk_says_why(tmp_path):
+    """The segments' directory on a disk with no room: the daemon refuses to start (its database would not fit),
+    identify exits 1 with the daemon's own reason in its message, and nothing is left running."""
+    import subprocess
+    import sys
+
+    from vvdyno_rt.procs import child_env
+
+    mnt = tmp_path / "full"
+    mnt.mkdir()
+    m = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=300k", "tmpfs", str(mnt)], capture_output=True, text=True)
+    if m.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {m.stderr.strip()}")
+    try:
+        r = subprocess.run([sys.executable, "-m", "vvdyno_rt", "identify", "-c", RIG, "--passive-s", "5",
+                            "--vehicle-s", "5", "--interface", "remote"], capture_output=True, text=True, timeout=120,
+                           env=child_env(TMPDIR=str(mnt)))
+        assert r.returncode == 1, r.stderr[-2000:]
+        assert "the daemon exited (2:" in r.stderr and "MB free" in r.stderr, r.stderr[-2000:]
+        assert "Traceback" not in r.stderr
+        left = subprocess.run(["pgrep", "-f", str(mnt)], capture_output=True, text=True).stdout.split()
+        assert not left, left
+    finally:
+        subprocess.run(["umount", "-l", str(mnt)], check=False)

@@ -68,7 +68,10 @@ class BusRunner:
             while time.monotonic() < deadline and emu.poll() is None and dmn.poll() is None:
                 time.sleep(0.05)
             if emu.poll() is None:
-                why = "the daemon exited" if dmn.poll() is not None else "timed out"
+                why = "timed out"
+                if dmn.poll() is not None:  # its own last word (a bad database path, a full disk, the bus) says why
+                    lines = (d / "daemon.log").read_text(errors="replace").strip().splitlines()
+                    why = f"the daemon exited ({dmn.returncode}: {lines[-1][-300:] if lines else 'no log'})"
                 raise VerifyError(f"over the bus, segment {self.n} ({mode}): {why} before the emulator finished; "
                                   f"logs in {d}")
             e_rc, e_out = stop(emu, 10.0)
