@@ -29,8 +29,10 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import dataclass, field
+from typing import Annotated, Literal
 
 import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
 
 from .config import Config, PlantConfig
 from .control.core import Step
@@ -99,53 +101,62 @@ class Plan:
 
     @classmethod
     def from_json(cls, text: str) -> "Plan":
-        """The inverse of to_json; a malformed plan is an IdentifyError naming the field."""
+        """The inverse of to_json, validated (pydantic, strict: no strings for numbers, no NaN, no unknown keys);
+        a malformed plan is an IdentifyError naming the field."""
+        from pydantic import ValidationError
+
         try:
             d = json.loads(text)
         except json.JSONDecodeError as e:
             raise IdentifyError(f"an excitation plan is JSON (vvdyno-rt identify writes it): {e}") from None
-        if not isinstance(d, dict):
-            raise IdentifyError(f"an excitation plan is a JSON object, got {type(d).__name__}")
-
-        def num(where: dict, key: str, ctx: str) -> float:
-            v = where.get(key)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-                raise IdentifyError(f"excitation plan {ctx}{key}: expected a finite number, got {v!r}", field=key)
-            return float(v)
-
-        segs = d.get("segments")
-        if not isinstance(segs, list) or not segs:
-            raise IdentifyError("excitation plan segments: expected a non-empty list", field="segments")
-        out = []
-        for i, sd in enumerate(segs):
-            ctx = f"segments[{i}]."
-            if not isinstance(sd, dict) or sd.get("kind") not in ("passive", "vehicle"):
-                raise IdentifyError(f"excitation plan {ctx}kind: expected passive or vehicle", field="kind")
-            sp = sd.get("set_speeds_rad_s")
-            if not isinstance(sp, list) or not 0 < len(sp) <= 100 or not all(
-                    isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) and x >= 0 for x in sp):
-                raise IdentifyError(f"excitation plan {ctx}set_speeds_rad_s: expected a list of 1 to 100 speeds >= 0",
-                                    field="set_speeds_rad_s")
-            seed = sd.get("seed")
-            if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
-                raise IdentifyError(f"excitation plan {ctx}seed: expected an integer >= 0, got {seed!r}", field="seed")
-            dur = num(sd, "duration_s", ctx)
-            if not 1.0 <= dur <= MAX_SEGMENT_S:
-                raise IdentifyError(f"excitation plan {ctx}duration_s: expected 1 to {MAX_SEGMENT_S:g} s, got {dur!r}",
-                                    field="duration_s")
-            out.append(SegmentPlan(sd["kind"], dur, [float(x) for x in sp], seed, num(sd, "vehicle_torque_nm", ctx)))
-        kw = {k: num(d, k, "") for k in ("amplitude_u", "w_lo", "w_hi", "kp_u_per_rad_s", "torque_comp",
-                                          "hold_min_s", "hold_max_s")}
-        if not (kw["amplitude_u"] > 0 and 0 <= kw["w_lo"] < kw["w_hi"] and 0 < kw["hold_min_s"] <= kw["hold_max_s"]):
-            raise IdentifyError("excitation plan: expected amplitude_u > 0, 0 <= w_lo < w_hi, "
-                                "0 < hold_min_s <= hold_max_s")
-        return cls(out, **kw)
+        try:
+            m = _PlanIn.model_validate(d)
+        except ValidationError as e:
+            err = e.errors()[0]
+            loc = ".".join(str(x) for x in err["loc"])
+            field = next((str(x) for x in reversed(err["loc"]) if isinstance(x, str)), None)
+            got = "" if err["type"] == "missing" else f" (got {err.get('input')!r:.100})"
+            raise IdentifyError(f"excitation plan {loc or '(top level)'}: {err['msg']}{got}", field=field) from None
+        if not (m.w_lo < m.w_hi and m.hold_min_s <= m.hold_max_s):
+            raise IdentifyError("excitation plan: expected w_lo < w_hi and hold_min_s <= hold_max_s")
+        segs = [SegmentPlan(sg.kind, sg.duration_s, list(sg.set_speeds_rad_s), sg.seed, sg.vehicle_torque_nm)
+                for sg in m.segments]
+        return cls(segs, **m.model_dump(exclude={"segments"}))
 
     def as_dict(self) -> dict:
         return {"segments": [s.__dict__ for s in self.segments], "amplitude_u": self.amplitude_u,
                 "speed_band_rpm": [self.w_lo / RPM_RAD_S, self.w_hi / RPM_RAD_S],
                 "kp_u_per_rad_s": self.kp_u_per_rad_s, "torque_comp": self.torque_comp,
                 "prbs_hold_s": [self.hold_min_s, self.hold_max_s]}
+
+
+_Num = Annotated[float, Field(allow_inf_nan=False)]
+
+
+class _SegmentIn(BaseModel):
+    """A segment of a plan file (Plan.from_json)."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+    kind: Literal["passive", "vehicle"]
+    duration_s: Annotated[float, Field(ge=1.0, le=MAX_SEGMENT_S, allow_inf_nan=False)]
+    set_speeds_rad_s: Annotated[list[Annotated[float, Field(ge=0.0, allow_inf_nan=False)]],
+                                Field(min_length=1, max_length=100)]
+    seed: Annotated[int, Field(ge=0)]
+    vehicle_torque_nm: _Num
+
+
+class _PlanIn(BaseModel):
+    """A plan file (Plan.from_json); limits against a config: check_plan."""
+
+    model_config = ConfigDict(extra="forbid", strict=True)
+    segments: Annotated[list[_SegmentIn], Field(min_length=1)]
+    amplitude_u: Annotated[float, Field(gt=0.0, allow_inf_nan=False)]
+    w_lo: Annotated[float, Field(ge=0.0, allow_inf_nan=False)]
+    w_hi: _Num
+    kp_u_per_rad_s: _Num
+    torque_comp: _Num
+    hold_min_s: Annotated[float, Field(gt=0.0, allow_inf_nan=False)]
+    hold_max_s: _Num
 
 
 def plan(cfg: Config, *, max_rpm: float = 2000.0, amplitude_u: float = 0.15, passive_s: float = 30.0,
@@ -426,7 +437,8 @@ def fit(segments: list[dict], cfg: Config, *, delay_samples: float | None = None
         th.update({k: float(v) for k, v in zip(free, x * scale)})
         return th
 
-    def residuals(delay: float, x: np.ndarray, weights: dict | None = None) -> np.ndarray:
+    def stacked(delay: float, x: np.ndarray, weights: dict | None = None) -> np.ndarray:
+        """Every segment's residual groups in one vector, each over its weight."""
         th = unpack(x)
         parts = []
         for i, sg in enumerate(segments):
@@ -438,7 +450,7 @@ def fit(segments: list[dict], cfg: Config, *, delay_samples: float | None = None
 
     def solve(delay: float, weights: dict[tuple[int, str], float], x0: np.ndarray | None = None):
         def res(x):
-            return residuals(delay, x, weights)
+            return stacked(delay, x, weights)
 
         lb = np.array([0.0 if k == "damping_nms_per_rad" else 1e-3 for k in free])
         robust = {"loss": "soft_l1", "f_scale": BUS_LOSS_SCALE} if over_bus else {}
