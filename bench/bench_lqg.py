@@ -46,7 +46,7 @@ W_DEMAND_RATE = 1.9  # rad/s: the corner above which the demand's rate is smooth
 LEAK = 0.02  # rad/s: the uncontrollable states' leak (a DARE needs them stable)
 
 
-def design(p, rz: float, ru: float, q_beta: float):  # noqa: ANN001 - ControllerParams
+def design(p, rz: float, ru: float, q_beta: float, rdu: float = 0.0):  # noqa: ANN001 - ControllerParams
     dt, js, jt, jv = p.dt_s, p.j_shaft_kgm2, p.observer.j_trans, p.vehicle.j_veh_kgm2
     ff, m = p.feedforward, p.observer.model
     k, a, b, wp = ff.k_nm_per_u, ff.a_rad_s, ff.damping_nms_per_rad, m.powertrain_bandwidth_rad_s
@@ -96,8 +96,13 @@ def design(p, rz: float, ru: float, q_beta: float):  # noqa: ANN001 - Controller
     cea = np.append(ce, 0.0)
     qc = np.outer(cea, cea)
     qc[5, 5] += rz
-    P = solve_discrete_are(A, B, qc + 1e-8 * np.eye(nn), np.array([[ru]]), balanced=False)
-    F = np.linalg.solve(ru + B.T @ P @ B, B.T @ P @ A)
+    # + rdu (u - u_prev)^2: u_prev is the delay state (index n)
+    qc[n, n] += rdu
+    rr = np.array([[ru + rdu]])
+    sx = np.zeros((nn, 1))
+    sx[n, 0] = -rdu
+    P = solve_discrete_are(A, B, qc + 1e-8 * np.eye(nn), rr, s=sx, balanced=False)
+    F = np.linalg.solve(rr + B.T @ P @ B, B.T @ P @ A + sx.T)
     S = solve_discrete_are(A.T, C.T, qw + 1e-14 * np.eye(nn), R)
     M = S @ C.T @ np.linalg.inv(C @ S @ C.T + R)
     return A, B[:, 0], C, F[0], M
@@ -106,9 +111,9 @@ def design(p, rz: float, ru: float, q_beta: float):  # noqa: ANN001 - Controller
 class LqgController(Controller):
     """Controller's interface (reset/step/last/flags), the LQG inside; its virtual vehicle runs on the LQG's T_veh."""
 
-    def __init__(self, p, rz: float, ru: float, q_beta: float):  # noqa: ANN001
+    def __init__(self, p, rz: float, ru: float, q_beta: float, rdu: float = 0.0):  # noqa: ANN001
         super().__init__(p)
-        self.A, self.B, self.C, self.F, self.M = design(p, rz, ru, q_beta)
+        self.A, self.B, self.C, self.F, self.M = design(p, rz, ru, q_beta, rdu)
         self.xp = np.zeros(self.A.shape[0])
 
     def reset(self, w, t_meas_raw, dp_pa, u_now=None, resume=False):  # noqa: ANN001
@@ -154,11 +159,12 @@ def main() -> None:
     ap.add_argument("--rz", type=float, default=1e3)
     ap.add_argument("--ru", type=float, default=1e-5)
     ap.add_argument("--q-beta", type=float, default=0.01)
+    ap.add_argument("--rdu", type=float, default=0.0, help="cost on the command's change per tick")
     ap.add_argument("--plant-set", action="append", default=[])
     ap.add_argument("--only", choices=("lqg", "noise_aware"))
     a = ap.parse_args()
     cfg = load_config([ROOT / "config/paper-rig.yaml", ROOT / "config/noise-aware.yaml"], [])
-    out: dict = {"duration_s": a.duration or None, "seed": a.seed, "rz": a.rz, "ru": a.ru, "q_beta": a.q_beta,
+    out: dict = {"duration_s": a.duration or None, "seed": a.seed, "rz": a.rz, "ru": a.ru, "q_beta": a.q_beta, "rdu": a.rdu,
                  "plant_set": a.plant_set}
     for name in ("noise_aware", "lqg"):
         if a.only and a.only != name:
@@ -170,7 +176,7 @@ def main() -> None:
         if name == "lqg":
             from vvdyno_rt.control.from_config import controller
 
-            ctl = LqgController(controller(cfg), a.rz, a.ru, a.q_beta)
+            ctl = LqgController(controller(cfg), a.rz, a.ru, a.q_beta, a.rdu)
         r = sim.run(cfg, pc, duration_s=a.duration or None, cycle=load_cycle(d.cycle, d.speed_scale, d.min_speed_mps),
                     controller=ctl)
         out[name] = {k: r.metrics.get(k) for k in KEYS}
