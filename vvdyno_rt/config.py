@@ -242,6 +242,13 @@ class FeedbackConfig(_Model):
     # ... but a large speed error (a full tip-in the swashplate could not follow) is never handed back slower
     # than this time constant: the torque limit above gives way to |error| J / recovery_max_tau_s
     recovery_max_tau_s: Q(ge=1e-3, le=1e4) = 1.0
+    # A band boost of the speed loop (issue 11): the speed error goes through 1 + boost_gain BP(s), BP a band-pass
+    # centred at boost_hz of quality boost_q (gain 1 there, none at DC or far above): more loop gain in the band
+    # where a vehicle's torque transients leave the error (1-5 Hz), and not above, where the encoder's steps are.
+    # null: off. `design` includes it in the margins.
+    boost_hz: Q(ge=0.05, le=100) | None = None
+    boost_q: Q(ge=0.1, le=20) = 0.7
+    boost_gain: Q(ge=0, le=20) = 1.0
 
     @model_validator(mode="after")
     def _override_needs_youla(self) -> FeedbackConfig:

@@ -54,6 +54,10 @@ def run(args) -> int:
             print(f"               gain {des.gain:g} overrides the synthesized {des.gain_synthesized:.6g} (T0 then not met)")
         print(f"PID form       g={des.gain:.6g} ki={des.ki:.6g} kf={des.kf:.6g} filter pole {des.pole_c:g} rad/s")
         print(f"C(z) Tustin    num={['%.9g' % x for x in des.c_discrete.num]} den={['%.9g' % x for x in des.c_discrete.den]} (pre-warp {des.prewarp:g} rad/s)")
+        if out["boost"]:
+            bo = out["boost"]
+            print(f"band boost     on the speed error: {bo['text']}  (x{1 + bo['gain']:g} at {bo['hz']:g} Hz, Q {bo['q']:g};"
+                  " in the margins below)")
         print(f"C·M/(1+C·M) vs T0: max rel. error {ck['closed_loop_vs_T0_max_rel_err']:.3g}")
         print(f"C(z) vs C(s) below 100 rad/s: max rel. error {ck['c_discrete_vs_continuous_max_rel_err_below_100_rad_s']:.3g}")
         for name in ("continuous", "discrete"):

@@ -179,6 +179,9 @@ class FeedbackDesign:
     c_discrete: Tf = field(default=None)  # type: ignore[assignment]
     checks: dict = field(default_factory=dict)
     speed_filter_rad_s: float | None = None  # the first-order low-pass on the speed the feedback sees (sensors.*)
+    boost_hz: float | None = None  # the band boost on the speed error (boost_tf); None: off
+    boost_q: float = 0.7
+    boost_gain: float = 1.0
 
     def summary(self) -> dict:
         d = {
@@ -195,6 +198,9 @@ class FeedbackDesign:
             },
             "C_discrete": {**self.c_discrete.as_dict(), "method": "tustin", "prewarp_rad_s": self.prewarp},
             "kp_inner": self.kp_inner,
+            "boost": None if not self.boost_hz else {
+                "hz": self.boost_hz, "q": self.boost_q, "gain": self.boost_gain,
+                "text": tf_str(boost_tf(self, None)), "method": "tustin", "prewarp_rad_s": 2.0 * math.pi * self.boost_hz},
             "checks": self.checks,
         }
         return d
@@ -258,15 +264,31 @@ def synthesize(fb: FeedbackParams, dt: float, *, delay_samples: int = 1) -> Feed
     des = FeedbackDesign(
         structure=fb.structure, model=model, plant_ol=plant_ol, target=target, c=c_tf, gain=g,
         gain_synthesized=g_syn, ki=ki, kf=kf, pole_c=c_pole, kp_inner=kp_inner, dt=dt, prewarp=prewarp, k_tustin=k_t,
-        speed_filter_rad_s=fb.speed_filter_rad_s,
+        speed_filter_rad_s=fb.speed_filter_rad_s, boost_hz=fb.boost_hz, boost_q=fb.boost_q, boost_gain=fb.boost_gain,
     )
+    if fb.boost_hz and not 2.0 * math.pi * fb.boost_hz < nyquist:
+        raise DesignError(f"controller.feedback.boost_hz={fb.boost_hz:g} must be below the Nyquist frequency "
+                          f"{0.5 / dt:g} Hz of loop.rate_hz={1 / dt:g}")
     des.c_discrete = tustin_tf(c_tf, dt, prewarp)
     des.checks = closed_loop_checks(des, delay_samples=delay_samples)
     return des
 
 
+def boost_tf(des: FeedbackDesign, dt: float | None) -> Tf:
+    """The band boost on the speed error, 1 + k BP(s) = (s^2 + (1 + k) bw s + w0^2) / (s^2 + bw s + w0^2),
+    w0 = 2 pi boost_hz, bw = w0 / boost_q: gain 1 + k at w0, 1 at DC and far above. dt: Tustin pre-warped at w0 (what
+    Feedback runs); None: continuous. 1 when off."""
+    if not des.boost_hz:
+        return Tf([1.0], [1.0], dt)
+    w0 = 2.0 * math.pi * des.boost_hz
+    bw = w0 / des.boost_q
+    t = Tf([1.0, (1.0 + des.boost_gain) * bw, w0 * w0], [1.0, bw, w0 * w0])
+    return t if dt is None else tustin_tf(t, dt, w0)
+
+
 def effective_controller(des: FeedbackDesign, c: Tf) -> Tf:
-    """The controller as seen by the open-loop plant (from -w to U)."""
+    """The controller as seen by the open-loop plant (from -w to U), the band boost (if any) included."""
+    c = c * boost_tf(des, c.dt)
     if des.structure == "series":
         return c
     one = Tf([1.0], [1.0], c.dt)

@@ -10,11 +10,12 @@ clamp let it wind up the other way whenever the feedforward held U at a limit: a
 
 from __future__ import annotations
 
-from .design import FeedbackDesign
+from .design import FeedbackDesign, boost_tf
 
 
 class Feedback:
-    __slots__ = ("g", "gki", "gkf", "kt", "fa", "fb", "paper", "kp", "anti_windup", "xi", "xf", "e1", "xi_prev", "r", "e")
+    __slots__ = ("g", "gki", "gkf", "kt", "fa", "fb", "paper", "kp", "anti_windup", "xi", "xf", "e1", "xi_prev", "r", "e",
+                 "bb0", "bb2", "ba1", "ba2", "bx1", "bx2", "by1", "by2", "boost")
 
     def __init__(self, des: FeedbackDesign, anti_windup: bool = True):
         self.g = des.gain
@@ -34,6 +35,14 @@ class Feedback:
         self.xi_prev = 0.0
         self.r = 0.0
         self.e = 0.0
+        # the band boost (design.boost_tf): e + k BP(e), BP by Tustin pre-warped at its centre (b1 = 0)
+        self.boost = bool(des.boost_hz)
+        bt = boost_tf(des, des.dt)
+        self.bb0, _b1, self.bb2 = bt.num if self.boost else (1.0, 0.0, 0.0)
+        self.ba1, self.ba2 = bt.den[1:] if self.boost else (0.0, 0.0)
+        if self.boost:  # 1 + k BP as a biquad: keep BP's part, y = e + (b0 - 1) e + ... (b1 = a1 for Tustin at w0)
+            self.bb0, self.bb2 = self.bb0 - 1.0, self.bb2 - self.ba2
+        self.bx1 = self.bx2 = self.by1 = self.by2 = 0.0
 
     def reset(self, w: float) -> None:
         self.xf = 0.0
@@ -43,8 +52,14 @@ class Feedback:
         self.xi = (w / self.gki) if (self.paper and self.gki) else 0.0
         self.xi_prev = self.xi
         self.r = w if self.paper else 0.0
+        self.bx1 = self.bx2 = self.by1 = self.by2 = 0.0
 
     def step(self, e: float, w: float) -> float:
+        if self.boost:  # e + k BP(e): the band-pass part by its own biquad (no DC: it cannot wind up)
+            y = self.bb0 * e + self.bb2 * self.bx2 - self.ba1 * self.by1 - self.ba2 * self.by2
+            self.bx2, self.bx1 = self.bx1, e
+            self.by2, self.by1 = self.by1, y
+            e = e + y
         s = e + self.e1
         self.xi_prev = self.xi
         self.xi = self.xi + s / self.kt

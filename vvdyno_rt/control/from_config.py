@@ -68,6 +68,7 @@ def feedback(cfg: Config) -> FeedbackParams:
         gain_override=f.gain_override, slow_pole_rad_s=f.slow_pole_rad_s, anti_windup=f.anti_windup,
         recovery_tau_s=f.recovery_tau_s, recovery_torque_nm=f.recovery_torque_nm,
         recovery_max_tau_s=f.recovery_max_tau_s, speed_filter_rad_s=cfg.controller.sensors.speed_filter_rad_s,
+        boost_hz=f.boost_hz, boost_q=f.boost_q, boost_gain=f.boost_gain,
     )
 
 

@@ -98,6 +98,9 @@ class FeedbackParams:
     recovery_torque_nm: float | None = 1.0
     recovery_max_tau_s: float = 1.0
     speed_filter_rad_s: float | None = None  # the low-pass on the speed the feedback sees (controller.sensors)
+    boost_hz: float | None = None  # the band boost on the speed error (design.py boost_tf; None: off)
+    boost_q: float = 0.7
+    boost_gain: float = 1.0
 
 
 @dataclass(frozen=True, slots=True)
