@@ -15,7 +15,9 @@ problem on the rig's linear model:
     measure T_meas (cell noise + resolution), w (encoder resolution), D
     cost    e^2 + rz z^2 + ru u^2 per tick
 LQR (DARE) + current-form Kalman (DARE), computed at start-up with scipy; per tick a 9-state matrix update.
-Not in the product: no adaptive gain, no saturation recovery, no design margins, no tests. The CLI never builds it.
+Not in the product: no adaptive gain, no saturation recovery, no tests. The CLI never builds it. Its loop broken at the
+command has a phase margin of ~31 deg at ~75 rad/s (printed under "loop"), where our designs are held to >= 45 deg
+(commission.MIN_PHASE_MARGIN_DEG): part of what it gains is margin given away.
 Prints one JSON object with both controllers' metrics.
 """
 
@@ -108,6 +110,33 @@ def design(p, rz: float, ru: float, q_beta: float, rdu: float = 0.0):  # noqa: A
     return A, B[:, 0], C, F[0], M
 
 
+def loop_margins(A, B, C, F, M, dt: float) -> dict:  # noqa: ANN001
+    """The loop broken at the command (plant input): L(z) = -K(z) G(z), G: u -> (T_meas, w, D), K: the LQG (current-form
+    Kalman + LQR) from y to u. Its crossover and phase margin, and every phase crossover's gain margin."""
+    n = A.shape[0]
+    eye = np.eye(n)
+    bf = A - np.outer(B, F)
+    ak, bk = bf @ (eye - M @ C), bf @ M
+    ck, dk = -F @ (eye - M @ C), -F @ M
+    w = np.logspace(-2, math.log10(math.pi / dt * 0.999), 6000)
+    lz = np.empty(len(w), complex)
+    for i, wi in enumerate(w):
+        z = np.exp(1j * wi * dt)
+        lz[i] = -(ck @ np.linalg.solve(z * eye - ak, bk) + dk) @ (C @ np.linalg.solve(z * eye - A, B))
+    mag, ph = np.abs(lz), np.unwrap(np.angle(lz))
+    out: dict = {"crossover_rad_s": None, "phase_margin_deg": None}
+    idx = np.where((mag[:-1] >= 1.0) & (mag[1:] < 1.0))[0]
+    if idx.size:
+        i = idx[0]
+        out["crossover_rad_s"] = round(float(w[i]), 1)
+        out["phase_margin_deg"] = round((180.0 + math.degrees(ph[i]) + 180.0) % 360.0 - 180.0, 1)
+    sh = np.floor((ph + math.pi) / (2 * math.pi))
+    cr = np.where(sh[:-1] != sh[1:])[0]
+    out["gain_margins_db_at_rad_s"] = [[round(-20 * math.log10(mag[i]), 1), round(float(w[i]), 1)] for i in cr]
+    out["loop_gain_at_hz"] = {f"{f:g}": round(float(np.interp(2 * math.pi * f, w, mag)), 3) for f in (0.3, 1, 3, 10, 30)}
+    return out
+
+
 class LqgController(Controller):
     """Controller's interface (reset/step/last/flags), the LQG inside; its virtual vehicle runs on the LQG's T_veh."""
 
@@ -180,6 +209,12 @@ def main() -> None:
         r = sim.run(cfg, pc, duration_s=a.duration or None, cycle=load_cycle(d.cycle, d.speed_scale, d.min_speed_mps),
                     controller=ctl)
         out[name] = {k: r.metrics.get(k) for k in KEYS}
+        if name == "lqg":
+            out[name]["loop"] = loop_margins(ctl.A, ctl.B, ctl.C, ctl.F, ctl.M, cfg.loop.dt_s)
+        else:
+            d = Controller.from_config(cfg).design.checks["discrete"]
+            out[name]["loop"] = {"crossover_rad_s": d["crossover_rad_s"], "phase_margin_deg": d["phase_margin_deg"],
+                                 "gain_margin_db": d["gain_margin_db"]}
         out[name]["faults"] = [ev for ev in r.events if ev[1] in ("error", "critical")][:3] if hasattr(r, "events") else None
     print(json.dumps(out, indent=1, default=str))
 
