@@ -1,14 +1,13 @@
 # Issue 11: the controller designed against the sensors' noise. Layer it on the rig:
 #   vvdyno-rt sim -c config/paper-rig.yaml -c config/noise-aware.yaml
-# Full UDDS x 0.65, seed 1 (bench/bench_fidelity.py): full-band error 1.44 N*m (paper-rig alone 4.63, paper-literal
-# 4.08), 0-10 Hz 1.03 (paper-rig 0.80), 10-500 Hz 0.997 (paper-literal 1.020), speed RMS 0.131 rpm, dyno torque noise
-# 0.0295 N*m (paper-literal 0.0312, paper-rig 0.133). Cell noise doubled (0.6 N*m, plant and sensors): 2.62
-# (paper-literal 4.87). PM 49.2 deg, GM 15.2 dB (vvdyno-rt design). Not the default yet: its 0-10 Hz error is 1.3x the
-# default's; verify response at 0.5 mph/s settles in 80 / 71 ms instead of 39 / 29 ms (the fast filter's 134 rad/s
-# instead of eq. 14's 500, and 16-19 % overshoot: inside the regulation's 100 ms, not our 50 ms goal); and a 12 Hz
-# compliant shaft rings up into a fault (as with the earlier tuning and paper-literal): the slow feedforward filter
-# no longer passes the shaft's torque on at once, which is what damps that mode with the default controller
-# (30 Hz: stable).
+# Full UDDS x 0.65, seed 1 (bench/bench_fidelity.py): full-band error 1.39 N*m (paper-rig alone 4.63, paper-literal
+# 4.08), 0-10 Hz 0.98 (paper-rig 0.80), 10-500 Hz 0.982 (paper-literal 1.020), speed RMS 0.123 rpm, dyno torque noise
+# 0.0291 N*m (paper-literal 0.0312, paper-rig 0.133). Cell noise doubled in the plant: 1.78 (paper-literal 4.87); in the
+# plant and in sensors.*: 2.53. PM 47.6 deg, GM 16.3 dB (vvdyno-rt design). Not the default yet: its 0-10 Hz error is
+# 1.2x the default's (below 0.8 N*m only at phase margins ~37 deg: README); verify response at 0.5 mph/s settles in
+# 80 / 72 ms instead of 39 / 29 ms (inside the regulation's 100 ms, not our 50 ms goal); and a 12 Hz compliant shaft
+# rings up into a fault (as with paper-literal): the slow feedforward filter no longer passes the shaft's torque on at
+# once, which is what damps that mode with the default controller (30 Hz: stable).
 controller:
   observer:
     kind: kalman                  # steady-state Kalman filters designed on the noise model below (kalman.py)
@@ -24,8 +23,11 @@ controller:
     speed_filter_rad_s: 400       # the feedback's speed low-pass (the encoder's 0.1 rpm steps stay off the swashplate;
                                   # 300 cost 4 deg of phase margin, PM 44 < 45)
   feedback:
-    omega_n_rad_s: 100            # 150 passed the encoder's steps into the dyno torque at 10-100 Hz
-    zeta: 1.4                     # the D term's filter pole 2 zeta wn = 280 rad/s: less encoder noise, more phase ...
-    slow_pole_rad_s: 40.0         # ... spent on the low-frequency gain 100 rad/s lacks (PM 49.2 deg, GM 15.2 dB: vvdyno-rt design)
+    omega_n_rad_s: 130            # with the band boost below, PM 47.6 deg, GM 16.3 dB (vvdyno-rt design)
+    zeta: 1.55                    # the D term's filter pole 2 zeta wn = 400 rad/s
+    slow_pole_rad_s: 25.0
+    boost_hz: 1.2                 # x1.8 loop gain at 1.2 Hz, where the tip-ins' error is, falling off above: ...
+    boost_q: 0.7
+    boost_gain: 0.8               # ... each of the three bought ~0.04 N*m below 10 Hz and cost phase (45 deg is the floor)
   feedforward:
-    lambda_rad_s: 150             # the inversion's HF gain lambda/a 54 -> 27: the cell's noise the swashplate cannot follow
+    lambda_rad_s: 120             # the inversion's HF gain lambda/a 54 -> 22: the cell's noise the swashplate cannot follow

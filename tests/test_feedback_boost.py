@@ -16,19 +16,43 @@ from vvdyno_rt.control.core import Controller
 from vvdyno_rt.control.design import Tf, boost_tf, discrete_loop, margins
 from vvdyno_rt.control.feedback import Feedback
 from vvdyno_rt.errors import DesignError
+from vvdyno_rt.flags import SATURATED
 
 LAYER = ["config/paper-rig.yaml", "config/noise-aware.yaml"]
+OFF = ["controller.feedback.boost_hz=null"]
 BOOST = ["controller.feedback.boost_hz=2.5", "controller.feedback.boost_q=1.2", "controller.feedback.boost_gain=0.8"]
 
 
 def test_off_unless_set():
-    for layers in ([], ["config/paper-rig.yaml"], LAYER):
-        cfg = load_config(layers)
+    for layers in ([], ["config/paper-rig.yaml"], LAYER + ["config/paper-literal.yaml"]):
+        cfg = load_config(layers, ["controller.feedback.boost_hz=null"] if len(layers) > 1 else [])
         assert cfg.controller.feedback.boost_hz is None
         des = Controller.from_config(cfg).design
         assert des.summary()["boost"] is None
         t = boost_tf(des, des.dt)
         assert t.num == [1.0] and t.den == [1.0]
+    assert load_config(["config/paper-rig.yaml"]).controller.feedback.boost_hz is None  # the default rig: off
+    assert load_config(LAYER).controller.feedback.boost_hz == 1.2  # the noise-aware layer uses it
+
+
+def test_off_while_clamped_or_recovering():
+    """A saturated step's error belongs to the saturation recovery: the boost would amplify the handback (verify
+    response 1 mph/s: 129 ms instead of 87). While U is clamped its state is cleared, and it starts again from rest."""
+    c = Controller.from_config(load_config(LAYER))
+    c.reset(100.0, 0.0, 2100 * 6894.757)
+    for _ in range(200):
+        c.step(100.0, 0.0, 2100 * 6894.757)
+    for _ in range(300):  # a torque far beyond what the dyno can hold: U clamps
+        st = c.step(100.0, 400.0, 2100 * 6894.757)
+    assert st.flags & SATURATED
+    assert (c.fb.bx1, c.fb.bx2, c.fb.by1, c.fb.by2) == (0.0, 0.0, 0.0, 0.0)
+    # and off means exactly C(e): the same step as the unboosted design's from the same state
+    des0 = Controller.from_config(load_config(LAYER, OFF)).design
+    f1, f0 = Feedback(c.design), Feedback(des0)
+    f1.reset(0.0)
+    f0.reset(0.0)
+    for x in (0.01, -0.02, 0.005):
+        assert f1.step(x, 0.0, False) == f0.step(x, 0.0)
 
 
 @pytest.mark.parametrize("bad, field", [
@@ -74,14 +98,14 @@ def test_the_tick_runs_the_designed_transfer():
     want = signal.lfilter(cb.num, cb.den, e)
     assert np.max(np.abs(got - want)) < 1e-9 * np.max(np.abs(want))
     # and without the boost the same error gives something else (the test can tell)
-    fb0 = Feedback(Controller.from_config(load_config(LAYER)).design, anti_windup=False)
+    fb0 = Feedback(Controller.from_config(load_config(LAYER, OFF)).design, anti_windup=False)
     fb0.reset(0.0)
     plain = np.array([fb0.step(float(x), 0.0) for x in e])
     assert np.max(np.abs(plain - want)) > 1e-3 * np.max(np.abs(want))
 
 
 def test_margins_include_it():
-    c0 = Controller.from_config(load_config(LAYER))
+    c0 = Controller.from_config(load_config(LAYER, OFF))
     c1 = Controller.from_config(load_config(LAYER, BOOST))
     pm0 = c0.design.checks["discrete"]["phase_margin_deg"]
     pm1 = c1.design.checks["discrete"]["phase_margin_deg"]

@@ -126,7 +126,8 @@ class Controller:
             e = rec.error(e, self.flags)  # (otherwise it would return e unchanged)
         flags = FLAG_RECOVERING if rec.delta != 0.0 else 0
         fb = self.fb
-        u_fb = fb.step(e, w)
+        # the band boost (if any) is for tracking in the linear range: not while U was clamped or the recovery runs
+        u_fb = fb.step(e, w, not (flags & FLAG_RECOVERING or self.flags & SATURATED))
         u_ff = self.adaptive.scale(u_ff, u_fb, w)
         u = u_ff + u_fb
         if u > self.u_max:

@@ -54,12 +54,15 @@ class Feedback:
         self.r = w if self.paper else 0.0
         self.bx1 = self.bx2 = self.by1 = self.by2 = 0.0
 
-    def step(self, e: float, w: float) -> float:
+    def step(self, e: float, w: float, boost: bool = True) -> float:
         if self.boost:  # e + k BP(e): the band-pass part by its own biquad (no DC: it cannot wind up)
-            y = self.bb0 * e + self.bb2 * self.bx2 - self.ba1 * self.by1 - self.ba2 * self.by2
-            self.bx2, self.bx1 = self.bx1, e
-            self.by2, self.by1 = self.by1, y
-            e = e + y
+            if boost:
+                y = self.bb0 * e + self.bb2 * self.bx2 - self.ba1 * self.by1 - self.ba2 * self.by2
+                self.bx2, self.bx1 = self.bx1, e
+                self.by2, self.by1 = self.by1, y
+                e = e + y
+            else:  # off while U is clamped or the recovery hands an error back; it starts again from rest
+                self.bx1 = self.bx2 = self.by1 = self.by2 = 0.0
         s = e + self.e1
         self.xi_prev = self.xi
         self.xi = self.xi + s / self.kt
