@@ -35,13 +35,14 @@ class Feedback:
         self.xi_prev = 0.0
         self.r = 0.0
         self.e = 0.0
-        # the band boost (design.boost_tf): e + k BP(e), BP by Tustin pre-warped at its centre (b1 = 0)
+        # the band boost (design.boost_tf) H = 1 + G: the tick runs e + G(e), G = (num - den) / den. Tustin pre-warped
+        # at the centre leaves num and den the same z^-1 term, so G has none
         self.boost = bool(des.boost_hz)
-        bt = boost_tf(des, des.dt)
-        self.bb0, _b1, self.bb2 = bt.num if self.boost else (1.0, 0.0, 0.0)
-        self.ba1, self.ba2 = bt.den[1:] if self.boost else (0.0, 0.0)
-        if self.boost:  # 1 + k BP as a biquad: keep BP's part, y = e + (b0 - 1) e + ... (b1 = a1 for Tustin at w0)
-            self.bb0, self.bb2 = self.bb0 - 1.0, self.bb2 - self.ba2
+        self.bb0 = self.bb2 = self.ba1 = self.ba2 = 0.0
+        if self.boost:
+            bt = boost_tf(des, des.dt)
+            (n0, _n1, n2), (_one, a1, a2) = bt.num, bt.den
+            self.bb0, self.bb2, self.ba1, self.ba2 = n0 - 1.0, n2 - a2, a1, a2
         self.bx1 = self.bx2 = self.by1 = self.by2 = 0.0
 
     def reset(self, w: float) -> None:
