@@ -18,6 +18,8 @@ LQR (DARE) + current-form Kalman (DARE), computed at start-up with scipy; per ti
 Not in the product: no adaptive gain, no saturation recovery, no tests. The CLI never builds it. Its loop broken at the
 command has a phase margin of ~31 deg at ~75 rad/s (printed under "loop"), where our designs are held to >= 45 deg
 (commission.MIN_PHASE_MARGIN_DEG): part of what it gains is margin given away.
+--q-ltr (loop transfer recovery: fictitious noise on the command) buys the margin back, and with it the error:
+full cycle at --q-ltr 2e-4, PM 47.7 deg: 0-10 Hz 0.77, 10-500 Hz 1.12 N m (noise-aware at PM 47.6: 0.98 / 0.98).
 Prints one JSON object with both controllers' metrics.
 """
 
@@ -48,7 +50,7 @@ W_DEMAND_RATE = 1.9  # rad/s: the corner above which the demand's rate is smooth
 LEAK = 0.02  # rad/s: the uncontrollable states' leak (a DARE needs them stable)
 
 
-def design(p, rz: float, ru: float, q_beta: float, rdu: float = 0.0):  # noqa: ANN001 - ControllerParams
+def design(p, rz: float, ru: float, q_beta: float, rdu: float = 0.0, q_ltr: float = 0.0):  # noqa: ANN001
     dt, js, jt, jv = p.dt_s, p.j_shaft_kgm2, p.observer.j_trans, p.vehicle.j_veh_kgm2
     ff, m = p.feedforward, p.observer.model
     k, a, b, wp = ff.k_nm_per_u, ff.a_rad_s, ff.damping_nms_per_rad, m.powertrain_bandwidth_rad_s
@@ -89,6 +91,7 @@ def design(p, rz: float, ru: float, q_beta: float, rdu: float = 0.0):  # noqa: A
     B[n, 0] = 1.0
     qw = np.zeros((nn, nn))
     qw[:n, :n] = 0.5 * (qd + qd.T)
+    qw[n, n] += q_ltr  # loop transfer recovery: a fictitious noise on the command the filter must not trust its model of
     C = np.zeros((3, nn))
     C[0, :3] = [(jt / js) * b, -(jt / js) * k, 1.0 - jt / js]  # T_meas = T - J_trans dw/dt
     C[0, 6] = -(jt / js)
@@ -140,9 +143,9 @@ def loop_margins(A, B, C, F, M, dt: float) -> dict:  # noqa: ANN001
 class LqgController(Controller):
     """Controller's interface (reset/step/last/flags), the LQG inside; its virtual vehicle runs on the LQG's T_veh."""
 
-    def __init__(self, p, rz: float, ru: float, q_beta: float, rdu: float = 0.0):  # noqa: ANN001
+    def __init__(self, p, rz: float, ru: float, q_beta: float, rdu: float = 0.0, q_ltr: float = 0.0):  # noqa: ANN001
         super().__init__(p)
-        self.A, self.B, self.C, self.F, self.M = design(p, rz, ru, q_beta, rdu)
+        self.A, self.B, self.C, self.F, self.M = design(p, rz, ru, q_beta, rdu, q_ltr)
         self.xp = np.zeros(self.A.shape[0])
 
     def reset(self, w, t_meas_raw, dp_pa, u_now=None, resume=False):  # noqa: ANN001
@@ -189,11 +192,12 @@ def main() -> None:
     ap.add_argument("--ru", type=float, default=1e-5)
     ap.add_argument("--q-beta", type=float, default=0.01)
     ap.add_argument("--rdu", type=float, default=0.0, help="cost on the command's change per tick")
+    ap.add_argument("--q-ltr", type=float, default=0.0, help="loop transfer recovery: fictitious command noise (U^2 per tick)")
     ap.add_argument("--plant-set", action="append", default=[])
     ap.add_argument("--only", choices=("lqg", "noise_aware"))
     a = ap.parse_args()
     cfg = load_config([ROOT / "config/paper-rig.yaml", ROOT / "config/noise-aware.yaml"], [])
-    out: dict = {"duration_s": a.duration or None, "seed": a.seed, "rz": a.rz, "ru": a.ru, "q_beta": a.q_beta, "rdu": a.rdu,
+    out: dict = {"duration_s": a.duration or None, "seed": a.seed, "rz": a.rz, "ru": a.ru, "q_beta": a.q_beta, "rdu": a.rdu, "q_ltr": a.q_ltr,
                  "plant_set": a.plant_set}
     for name in ("noise_aware", "lqg"):
         if a.only and a.only != name:
@@ -205,7 +209,7 @@ def main() -> None:
         if name == "lqg":
             from vvdyno_rt.control.from_config import controller
 
-            ctl = LqgController(controller(cfg), a.rz, a.ru, a.q_beta, a.rdu)
+            ctl = LqgController(controller(cfg), a.rz, a.ru, a.q_beta, a.rdu, a.q_ltr)
         r = sim.run(cfg, pc, duration_s=a.duration or None, cycle=load_cycle(d.cycle, d.speed_scale, d.min_speed_mps),
                     controller=ctl)
         out[name] = {k: r.metrics.get(k) for k in KEYS}
