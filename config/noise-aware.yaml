@@ -28,6 +28,6 @@ controller:
     slow_pole_rad_s: 25.0
     boost_hz: 1.2                 # x1.8 loop gain at 1.2 Hz, where the tip-ins' error is, falling off above: ...
     boost_q: 0.7
-    boost_gain: 0.8               # ... each of the three bought ~0.04 N*m below 10 Hz and cost phase (45 deg is the floor)
+    boost_gain: 0.8               # ... found with the loop by Nelder-Mead at PM >= 46 deg (README; lower margins buy more)
   feedforward:
     lambda_rad_s: 120             # the inversion's HF gain lambda/a 54 -> 22: the cell's noise the swashplate cannot follow

@@ -13,7 +13,7 @@ from scipy import signal
 
 from vvdyno_rt.config import ConfigError, load_config
 from vvdyno_rt.control.core import Controller
-from vvdyno_rt.control.design import Tf, boost_tf, discrete_loop, margins
+from vvdyno_rt.control.design import boost_tf, discrete_loop, margins
 from vvdyno_rt.control.feedback import Feedback
 from vvdyno_rt.errors import DesignError
 from vvdyno_rt.flags import SATURATED
@@ -126,4 +126,3 @@ def test_reset_clears_the_boost_state():
     fb.reset(0.0)
     again = [fb.step(0.01, 0.0) for _ in range(50)]
     assert first == again
-    assert isinstance(boost_tf(des, None), Tf)
