@@ -11,6 +11,7 @@ import math
 import shutil
 import signal
 import subprocess
+import threading
 import time
 
 import can
@@ -55,6 +56,33 @@ def rig(vcan_channel, tmp_path):
                extra=["can.kernel_filters=false", f"supervisor.e2e_window_s={e2e_window_s}",
                       f"supervisor.enable_timeout_ms={2000.0 if IN_GUEST else 500.0}",
                       "supervisor.reset_max_speed_rpm=12000", "supervisor.unsafe_acknowledge=[reset_max_speed_rpm]"])
+
+
+class LastFrame:
+    """The newest frame on one ID, read by a thread (the Probe filters out the cell's frames)."""
+
+    def __init__(self, rig: Rig, frame_id: int) -> None:
+        self.bus = rig.open_bus([frame_id])
+        self.frame_id = frame_id
+        self.last: can.Message | None = None
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                m = self.bus.recv(0.05)
+            except Exception:  # noqa: BLE001 - bus gone (link down in step 4, teardown)
+                time.sleep(0.01)
+                continue
+            if m is not None and m.arbitration_id == self.frame_id and not m.is_error_frame:
+                self.last = m
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(2.0)
+        self.bus.shutdown()
 
 
 def need(tool: str) -> str:
@@ -111,6 +139,7 @@ def test_interop_and_faults_on_vcan(rig, tmp_path, capsys):
     dump = tmp_path / "candump.log"
     dumper = subprocess.Popen([need("candump"), "-L", ch], stdout=open(dump, "w"), stderr=subprocess.DEVNULL)  # noqa: SIM115
     probe = Probe(rig)
+    cell_watch = LastFrame(rig, Codec(CanConfig()).messages["TorqueCell"].frame_id)
     times: dict[str, float | None] = {}
     try:
         truth = tmp_path / "truth.sqlite"
@@ -153,9 +182,18 @@ def test_interop_and_faults_on_vcan(rig, tmp_path, capsys):
         emu.send_signal(signal.SIGUSR1)
         assert probe.wait_state(FAULT, ev), f"the silent torque cell did not fault the daemon\n{diagnose(tmp_path, probe)}"
         times["sensor_stop_to_safe_s"] = safe_after(probe, t_mute, ev)
-        # ... and, with the cell silent, cansend one valid frame several times: a repeated counter
-        for _ in range(4):
-            cansend(ch, good)
+        # ... and, with the cell silent, cansend the cell's own last frame again, several times: a repeated
+        # counter, each one. (Not a frame of our own codec: its counter equals the emulator's last one 1 time in
+        # 16, and the same counter with other contents is -- rightly -- a second sender, not a repetition: the CI
+        # run of 2026-12-16 saw repeated_counter 0.) Step 2's frames ended seconds before the mute, so the last
+        # TorqueCell frame cell_watch saw is the emulator's, which the daemon accepted. Had cell_watch missed the
+        # emulator's newest frames, the first replay would continue the sequence and the rest repeat it.
+        last_cell = cell_watch.last
+        assert last_cell is not None, f"no TorqueCell frame seen\n{diagnose(tmp_path, probe)}"
+        replay = can.Message(arbitration_id=last_cell.arbitration_id, data=bytes(last_cell.data), is_extended_id=False)
+        n_replay = 4
+        for _ in range(n_replay):
+            cansend(ch, replay)
         time.sleep(0.3 * slow)
         emu.send_signal(signal.SIGUSR1)
         time.sleep(0.3 * slow)
@@ -194,13 +232,14 @@ def test_interop_and_faults_on_vcan(rig, tmp_path, capsys):
         assert last["DC_U"] == 0.0 and last["DC_Enable"] == 0
         finish(emu, signal.SIGTERM, timeout=2 * ev)
     finally:
+        cell_watch.close()
         probe.close()
         dumper.send_signal(signal.SIGINT)
         dumper.wait(10)
     rx = summary["rx"]
     print(f"daemon rx counters: {rx}")
     assert rx["bad_crc"] >= 1, rx
-    assert rx["repeated_counter"] >= 1, rx
+    assert rx["repeated_counter"] >= n_replay - 1, rx
     assert rx["second_sender"] + rx["repeated_counter"] + rx["counter_jump"] >= 3, rx
     assert rx["unknown_id"] >= 0.9 * n_flood, rx
     # a pathology bound (timing is measured by demo and bench/): natively 1 % of the ticks; in the TCG guest,
