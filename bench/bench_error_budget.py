@@ -53,7 +53,7 @@ def main() -> None:
     r = sim.run(cfg, pc, duration_s=a.duration or None, cycle=load_cycle(d.cycle, d.speed_scale, d.min_speed_mps))
     s, dt = r.samples, cfg.loop.dt_s
     i0 = int(1.0 / dt)
-    e = metrics.torque_error_true(cfg, s, dt)[i0:]
+    e = metrics.torque_error_true(cfg, s, dt, pc.shaft.j_shaft_kgm2)[i0:]
     est = (s["t_veh_hat_nm"][1:] - s["t_veh_true_nm"][1:])[i0:]
     out: dict = {"layers": [str(x) for x in layers], "set": a.set, "plant_set": a.plant_set, "duration_s": a.duration,
                  "error_nm": bands(e, dt), "estimate_part_nm": bands(est, dt), "tracking_part_nm": bands(e - est, dt)}

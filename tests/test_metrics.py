@@ -61,3 +61,67 @@ def test_cell_offset_shows_in_the_mean_and_noise_in_the_dyno_torque():
     m_loud = sim.run(Config(), loud, duration_s=20.0).metrics
     assert m_loud["dyno_torque_noise_nm"] > 1.5 * base["dyno_torque_noise_nm"]
     assert m_loud["torque_err_true_fullband_std_nm"] > base["torque_err_true_fullband_std_nm"]
+
+
+def _road_twin(resonance_hz: float, n: int = 20_000, dt: float = 1e-3):
+    """A compliant driveline whose far end IS the road: the 'dyno' side's inertia is the rest of the vehicle
+    (J_veh - J_trans) and its torque the drag at the start of each step; the vehicle makes a torque with steps
+    (tip-ins) that ring the twist mode. A perfect emulation, by construction."""
+    from vvdyno_rt.plant.shaft import CompliantShaft
+
+    cfg = Config()
+    j_veh, j_trans = cfg.vehicle.j_veh_kgm2, cfg.rig.j_trans_kgm2
+    road = RoadLoad.from_config(cfg.vehicle)
+    sh = CompliantShaft(j_veh - j_trans, j_trans, resonance_hz, 0.02, dt, w0=50.0)
+    cols: dict[str, list[float]] = {c: [] for c in ("w_true_rad_s", "w_dyno_true_rad_s", "t_veh_true_nm", "t_dyno_true_nm")}
+    t_veh, t_far = 0.0, -road.torque(sh.w_dyno)
+    for k in range(n):
+        cols["w_true_rad_s"].append(sh.w)
+        cols["w_dyno_true_rad_s"].append(sh.w_dyno)
+        cols["t_veh_true_nm"].append(t_veh)
+        cols["t_dyno_true_nm"].append(t_far)
+        t_veh = 40.0 if (k // 3000) % 2 else 5.0  # the samples' order: T_veh[k+1] and T_dyno[k] move w[k] -> w[k+1]
+        sh.step(t_veh, t_far, dt)
+        t_far = -road.torque(sh.w_dyno)
+    return cfg, {c: np.array(v) for c, v in cols.items()}, sh.j_dyno + sh.j_trans
+
+
+@pytest.mark.parametrize("f_hz", [12.0, 30.0])
+def test_compliant_shaft_error_is_taken_at_the_dyno_flange(f_hz):
+    """On a compliant shaft the error is the dyno flange's: a driveline whose far end is the road itself has none
+    (every sample, while its twist rings after each tip-in), where the vehicle side's formula charges J_veh times
+    the twist's acceleration -- the driveline's own mode, which rings on the road too."""
+    cfg, s, j_shaft = _road_twin(f_hz)
+    dt = 1e-3
+    assert metrics.compliant(s) and metrics.torque_error_at(s) == "dyno flange (compliant shaft)"
+    e = metrics.torque_error_true(cfg, s, dt, j_shaft)
+    assert np.max(np.abs(e)) < 1e-6
+    # the mode did ring: the two ends' speeds differ, and the vehicle side's formula sees it as a large error
+    ring = s["w_true_rad_s"] - s["w_dyno_true_rad_s"]
+    assert np.max(np.abs(ring)) > 1e-3
+    rigid_formula = metrics.torque_error_true(cfg, {k: v for k, v in s.items() if k != "w_dyno_true_rad_s"}, dt)
+    assert np.std(rigid_formula) > 1.0
+
+
+def test_rigid_shaft_error_unchanged_by_the_dyno_side_column():
+    """The rigid plant's truth has w_dyno_true = w_true: the vehicle side's formula, bit for bit as without it."""
+    cfg = Config()
+    r = sim.run(cfg, PlantConfig(), duration_s=3.0)
+    s = r.samples
+    assert np.array_equal(s["w_dyno_true_rad_s"], s["w_true_rad_s"]) and not metrics.compliant(s)
+    e = metrics.torque_error_true(cfg, s, cfg.loop.dt_s)
+    e0 = metrics.torque_error_true(cfg, {k: v for k, v in s.items() if k != "w_dyno_true_rad_s"}, cfg.loop.dt_s)
+    assert np.array_equal(e, e0)
+    assert r.metrics["torque_err_true_at"] == "vehicle side (rigid shaft)"
+
+
+def test_compliant_plant_metrics_say_flange_and_stay_near_the_rigid_error():
+    """The sim on a 30 Hz shaft (default controller, stable there): the flange error is of the rigid run's size,
+    not the mode's ringing times J_veh / J_eff."""
+    plant = PlantConfig()
+    plant.shaft.resonance_hz = 30.0
+    r = sim.run(Config(), plant, duration_s=20.0)
+    rig = sim.run(Config(), PlantConfig(), duration_s=20.0).metrics
+    m = r.metrics
+    assert m["fault"] == "NONE" and m["torque_err_true_at"] == "dyno flange (compliant shaft)"
+    assert m["torque_err_true_fullband_std_nm"] < 1.5 * rig["torque_err_true_fullband_std_nm"]

@@ -112,3 +112,29 @@ def test_matplotlib_is_optional(monkeypatch, sim_db, tmp_path):
     monkeypatch.setitem(sys.modules, "matplotlib", None)  # as if not installed
     with pytest.raises(report.ReportError, match="pip install 'vvdyno-rt\\[report\\]'"):
         report.make(sim_db, tmp_path / "x")
+
+
+def test_a_database_from_before_the_dyno_side_truth_column_still_reports(sim_db, tmp_path):
+    """Run databases written before w_dyno_true_rad_s existed: read as NULL there (rigid-shaft metrics, the same
+    numbers); a samples table missing any other column is an error that names it."""
+    import shutil
+    import sqlite3
+
+    old = tmp_path / "old.sqlite"
+    shutil.copy(sim_db, old)
+    con = sqlite3.connect(old)
+    con.execute("ALTER TABLE samples DROP COLUMN w_dyno_true_rad_s")
+    con.commit()
+    con.close()
+    s = read_samples(old)
+    assert np.all(np.isnan(s["w_dyno_true_rad_s"])) and len(s["t_s"]) == len(read_samples(sim_db)["t_s"])
+    new_m, old_m = report.compute_metrics(report.load_run(sim_db)), report.compute_metrics(report.load_run(old))
+    assert old_m["torque_err_true_fullband_std_nm"] == new_m["torque_err_true_fullband_std_nm"]
+    assert old_m["torque_err_true_at"] == "vehicle side (rigid shaft)"
+    con = sqlite3.connect(old)
+    con.execute("ALTER TABLE samples DROP COLUMN u_fb")
+    con.commit()
+    con.close()
+    with pytest.raises(ValueError, match="u_fb"):
+        read_samples(old)
+    assert main(["report", str(old), "--out", str(tmp_path / "r")]) == 2

@@ -537,6 +537,10 @@ class PlantShaft(_Model):
     resonance_hz: Q(ge=5, le=50) | None = None
     resonance_damping_ratio: Q(ge=0, le=0.7) = 0.02  # of that mode (only with resonance_hz)
 
+    @property
+    def j_shaft_kgm2(self) -> float:
+        return self.j_dyno_kgm2 + self.j_trans_kgm2
+
 
 class PlantActuator(_Model):
     swash_time_constant_s: Q(ge=1e-4, le=10) = 0.18

@@ -150,7 +150,8 @@ class Emulator:
 
     def _record(self, now_ns: int) -> None:
         p = self.plant
-        self._truth.append((p.k, now_ns, p.t, p.shaft.w, p.t_veh, p.t_dyno, p.driver.v_ref, self.u_applied, p.actuator.dp))
+        self._truth.append((p.k, now_ns, p.t, p.shaft.w, p.t_veh, p.t_dyno, p.driver.v_ref, self.u_applied, p.actuator.dp,
+                            p.shaft.w_dyno))
         if len(self._truth) >= self.flush_every:
             self.flush()
 

@@ -33,9 +33,10 @@ _COMMENTS = {
     "t_ff_nm": "feedforward torque (eq. 15)", "u_ff": "feedforward displacement command", "u_fb": "feedback command",
     "u": "displacement command sent", "dp_pa": "supply pressure (measured)", "state": _STATES,
     "flags": describe_flags(), "period_us": "loop period",
-    "compute_us": "compute time of the tick", "w_true_rad_s": "emulator truth: shaft speed",
+    "compute_us": "compute time of the tick", "w_true_rad_s": "emulator truth: shaft speed (vehicle side)",
     "t_veh_true_nm": "emulator truth: vehicle torque", "t_dyno_true_nm": "emulator truth: dyno torque",
     "v_cycle_mps": "cycle speed (scaled trace)",
+    "w_dyno_true_rad_s": "emulator truth: shaft speed at the dyno's flange (= vehicle side on a rigid shaft)",
 }
 
 

@@ -9,7 +9,14 @@ torque fidelity     T_dyno - T_des, T_des = -(J_veh - J_shaft) dw/dt - T_drag(w)
                     the torque the road would have needed for the motion the vehicle's side of the shaft made, minus
                     the torque the vehicle made (rigid shaft: = T_dyno_true + (J_veh - J_shaft) dw_true/dt + T_drag);
                     split into bands by a one-segment periodogram (Parseval: the bands add up in quadrature to the
-                    full-band std); its mean is the offset the std hides (it makes the road speed drift)
+                    full-band std); its mean is the offset the std hides (it makes the road speed drift).
+                    A compliant shaft (the truth's dyno-side speed w_dyno_true differs from w_true): the error at the
+                    dyno's flange, e = T_dyno_true + (J_veh - J_shaft) dw_dyno_true/dt + T_drag(w_dyno_true) -- what
+                    the dyno stands in for on the road lies beyond its flange (the rest of the vehicle, J_veh - J_trans,
+                    and the drag); the twist mode is the driveline's own and rings on the road too. The vehicle side's
+                    formula would charge it: J_veh times the twist's acceleration is ~J_veh / J_eff (1350 at 12 Hz on the
+                    paper rig) times the shaft torque's ringing, tens of N*m for a ringing the cell barely sees.
+                    ``torque_err_true_at`` says which: "vehicle side (rigid shaft)" or "dyno flange (compliant shaft)".
 dyno torque noise   std of the true dyno torque above 10 Hz (what the dyno injects into the driveline)
 road fidelity       w against the speed the same (true) T_veh history gives on the road (eq. 4)
 driver error        w against the cycle speed (paper: 17 rpm std)
@@ -72,14 +79,33 @@ def error_psd(x: np.ndarray, dt: float, nperseg: int = 4096) -> tuple[np.ndarray
     return signal.welch(np.asarray(x, float), fs=1.0 / dt, nperseg=n)
 
 
-def torque_error_true(cfg: Config, s: dict[str, np.ndarray], dt: float) -> np.ndarray:
+def compliant(s: dict[str, np.ndarray]) -> bool:
+    """True when the truth has a dyno-side speed apart from the vehicle side's (a compliant shaft)."""
+    wd, w = s.get("w_dyno_true_rad_s"), s.get("w_true_rad_s")
+    return (wd is not None and w is not None and len(wd) == len(w) and bool(np.all(np.isfinite(wd)))
+            and not np.array_equal(wd, w))
+
+
+def torque_error_at(s: dict[str, np.ndarray]) -> str:
+    return "dyno flange (compliant shaft)" if compliant(s) else "vehicle side (rigid shaft)"
+
+
+def torque_error_true(cfg: Config, s: dict[str, np.ndarray], dt: float, j_shaft_true: float | None = None) -> np.ndarray:
     """The full-band eq. 5 error from the emulator's truth (no filter), one value per tick but the last:
     e[k] = J_veh (w[k+1] - w[k]) / dt + T_drag(w[k]) - T_veh[k+1]. The plant advances w[k] -> w[k+1] with
     T_veh[k+1] and T_dyno[k] (the samples' order), so for a rigid shaft this is exactly
-    T_dyno[k] + (J_veh - J_shaft) dw/dt + T_drag(w[k])."""
+    T_dyno[k] + (J_veh - J_shaft) dw/dt + T_drag(w[k]).
+
+    A compliant shaft (:func:`compliant`): at the dyno's flange (module doc),
+    e[k] = T_dyno[k] + (J_veh - J_shaft) (w_d[k+1] - w_d[k]) / dt + T_drag(w_d[k]), J_shaft the plant's
+    J_trans + J_dyno (``j_shaft_true``; without it the controller's rig.j_*). On a rigid shaft the two are one."""
+    road = RoadLoad.from_config(cfg.vehicle)
+    if compliant(s):
+        wd = s["w_dyno_true_rad_s"]
+        j_shaft = cfg.rig.j_shaft_kgm2 if j_shaft_true is None else j_shaft_true
+        return s["t_dyno_true_nm"][:-1] + (cfg.vehicle.j_veh_kgm2 - j_shaft) * np.diff(wd) / dt + _drag_vec(road, wd[:-1])
     w = s["w_true_rad_s"]
     tv = s["t_veh_true_nm"]
-    road = RoadLoad.from_config(cfg.vehicle)
     dw = np.diff(w) / dt
     return cfg.vehicle.j_veh_kgm2 * dw + _drag_vec(road, w[:-1]) - tv[1:]
 
@@ -138,8 +164,10 @@ def excursions(t: np.ndarray, v: np.ndarray, t_cyc: np.ndarray, v_cyc: np.ndarra
     return out
 
 
-def compute(cfg: Config, s: dict[str, np.ndarray], dt: float, skip_s: float = 1.0) -> dict:
-    """Metrics from a samples dict (columns of the run DB). The first skip_s seconds (start-up) are left out."""
+def compute(cfg: Config, s: dict[str, np.ndarray], dt: float, skip_s: float = 1.0,
+            j_shaft_true: float | None = None) -> dict:
+    """Metrics from a samples dict (columns of the run DB). The first skip_s seconds (start-up) are left out.
+    j_shaft_true: the plant's J_trans + J_dyno, for the flange error on a compliant shaft (torque_error_true)."""
     n = len(s["t_s"])
     out: dict = {"steps": int(n)}
     if n < 50:
@@ -164,7 +192,8 @@ def compute(cfg: Config, s: dict[str, np.ndarray], dt: float, skip_s: float = 1.
         e_lp = (_lowpass(s["t_dyno_true_nm"], fc, fs) - t_des)[i0:i1]
         out["torque_err_true_lowpass_std_nm"] = float(np.std(e_lp))
         out["torque_err_true_lowpass_max_nm"] = float(np.max(np.abs(e_lp)))
-        e_true = torque_error_true(cfg, s, dt)[i0:]
+        e_true = torque_error_true(cfg, s, dt, j_shaft_true)[i0:]
+        out["torque_err_true_at"] = torque_error_at(s)
         out["torque_err_true_fullband_std_nm"] = float(np.std(e_true))
         out["torque_err_true_fullband_max_nm"] = float(np.max(np.abs(e_true)))
         out["torque_err_true_mean_nm"] = float(np.mean(e_true))
@@ -182,7 +211,7 @@ def compute(cfg: Config, s: dict[str, np.ndarray], dt: float, skip_s: float = 1.
         out["observer_err_std_nm"] = float(np.std(t_veh_err))
     else:
         for k in ("torque_err_true_lowpass_std_nm", "torque_err_true_fullband_std_nm", "torque_err_true_mean_nm",
-                  "torque_err_true_bands_nm", "dyno_torque_noise_nm", "road_fidelity_rms_rpm"):
+                  "torque_err_true_bands_nm", "dyno_torque_noise_nm", "road_fidelity_rms_rpm", "torque_err_true_at"):
             out[k] = None
     if "v_cycle_mps" in s and np.all(np.isfinite(s["v_cycle_mps"])):
         ratio = cfg.vehicle.ratio_m_per_rad

@@ -61,6 +61,18 @@ class Run:
         return v is not None and len(v) > 0 and bool(np.all(np.isfinite(v)))
 
     @property
+    def j_shaft_true(self) -> float | None:
+        """The plant's J_trans + J_dyno from meta plant_yaml (sim, verify), else None (metrics then use the rig's)."""
+        py = self.meta.get("plant_yaml")
+        if not py:
+            return None
+        try:
+            sh = (yaml.safe_load(py) or {}).get("shaft") or {}
+            return float(sh["j_dyno_kgm2"]) + float(sh["j_trans_kgm2"])
+        except Exception:  # noqa: BLE001 - a foreign or damaged meta: the rig's values
+            return None
+
+    @property
     def realtime(self) -> bool:
         c = self.s.get("compute_us")
         return c is not None and bool(np.any(np.isfinite(c)))
@@ -198,7 +210,7 @@ def first_fault(run: Run) -> tuple[str, int, float] | None:
 
 
 def compute_metrics(run: Run) -> dict:
-    m = M.compute(run.cfg, run.s, run.dt)
+    m = M.compute(run.cfg, run.s, run.dt, j_shaft_true=run.j_shaft_true)
     m.update(M.timing(run.s) if run.realtime else {})
     if run.realtime:
         per = run.s["period_us"]
@@ -404,7 +416,7 @@ def figures(run: Run, out: Path, m: dict) -> list[dict]:
 
     # the error's spectrum (emulator truth, no filter): where the full-band error lives
     if run.emulated:
-        e_true = M.torque_error_true(cfg, s, run.dt)[min(int(1.0 / run.dt), len(t) // 2):]
+        e_true = M.torque_error_true(cfg, s, run.dt, run.j_shaft_true)[min(int(1.0 / run.dt), len(t) // 2):]
         f, pxx = M.error_psd(e_true, run.dt)
         fig, ax = plt.subplots(figsize=(11, 5))
         ax.loglog(f[1:], pxx[1:], color="C3", lw=1.0, label="eq. 5 error from the truth (Welch, Hann, 4096 samples)")
@@ -425,7 +437,8 @@ def figures(run: Run, out: Path, m: dict) -> list[dict]:
         _save(fig, out / "error_spectrum.png")
         figs.append({"file": "error_spectrum.png", "title": "Torque error spectrum",
                      "caption": "PSD of the eq. 5 error from the emulator's truth, J_veh dw/dt + T_drag(w) - T_veh, with no "
-                                "filter; each shaded band is labelled with its std (one-segment periodogram: the bands add up "
+                                f"filter, at the {m.get('torque_err_true_at') or 'vehicle side (rigid shaft)'} (a compliant "
+                                "shaft: T_dyno + (J_veh - J_shaft) dw_dyno/dt + T_drag(w_dyno), metrics.py); each shaded band is labelled with its std (one-segment periodogram: the bands add up "
                                 "in quadrature to the full band). The paper's method sees only what lies left of the dashed line."})
 
     # fig. 11: effort and pressure
@@ -593,7 +606,7 @@ def _markdown(run: Run, m: dict, figs: list[dict]) -> str:
         ("speed tracking w - w_v, RMS / max", f"{_fmt(m.get('speed_track_rms_rpm'), 'rpm')} / {_fmt(m.get('speed_track_max_rpm'), 'rpm')}", ""),
         ("torque error vs eq. 5 from the emulator's truth, full band (no filter), std / max",
          f"{_fmt(m.get('torque_err_true_fullband_std_nm'), 'N m')} / {_fmt(m.get('torque_err_true_fullband_max_nm'), 'N m')}",
-         "truth, 0-500 Hz"),
+         f"truth, 0-500 Hz, at the {m.get('torque_err_true_at') or 'vehicle side (rigid shaft)'}"),
         ("  ... by band (std)", ", ".join(f"{k.replace('_hz', ' Hz')}: {_fmt(v, 'N m')}" for k, v in
                                    (m.get("torque_err_true_bands_nm") or {}).items()) or "n/a", "truth, periodogram"),
         ("  ... mean (an offset the std hides)", _fmt(m.get("torque_err_true_mean_nm"), "N m"), "truth"),

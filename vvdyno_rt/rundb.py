@@ -7,9 +7,11 @@ Schema (fixed; later tools read it by these names):
   events(t_s, level, event, detail_json)         state changes, faults, RT grants, ...
   plant_truth(k, t_mono_ns, w_true_rad_s, t_veh_true_nm)   a real-time emulated run's plant steps (demo)
 
-Truth columns (w_true_rad_s, t_veh_true_nm, t_dyno_true_nm, v_cycle_mps) are NULL on a real rig; for a run
-against the emulator process they are merged from its truth file (TruthWriter / merge_truth) on the shared
-CLOCK_MONOTONIC.
+Truth columns (w_true_rad_s, t_veh_true_nm, t_dyno_true_nm, v_cycle_mps, w_dyno_true_rad_s) are NULL on a real
+rig; for a run against the emulator process they are merged from its truth file (TruthWriter / merge_truth) on the
+shared CLOCK_MONOTONIC. w_true_rad_s is the vehicle (transmission) side's speed, w_dyno_true_rad_s the dyno side's:
+the same on a rigid shaft, apart by the twist on a compliant one (plant.shaft.resonance_hz). A database written
+before w_dyno_true_rad_s existed reads it as NULL (read_samples).
 """
 
 from __future__ import annotations
@@ -45,11 +47,13 @@ class Sample(NamedTuple):
     t_veh_true_nm: float = math.nan
     t_dyno_true_nm: float = math.nan
     v_cycle_mps: float = math.nan
+    w_dyno_true_rad_s: float = math.nan  # the dyno side of the shaft (= w_true_rad_s on a rigid shaft)
 
 
 SAMPLE_COLUMNS: tuple[str, ...] = Sample._fields
-SAMPLE_TRUTH_COLUMNS: tuple[str, ...] = SAMPLE_COLUMNS[-4:]  # the emulator's, NULL on a real rig
+SAMPLE_TRUTH_COLUMNS: tuple[str, ...] = SAMPLE_COLUMNS[-5:]  # the emulator's, NULL on a real rig
 _INT_COLUMNS = {"tick", "state", "flags"}
+_LATER_TRUTH_COLUMNS = {"w_dyno_true_rad_s"}  # added after databases were written: read as NULL where absent
 
 _SCHEMA = (
     "CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT)",
@@ -134,12 +138,19 @@ def read_meta(path: str | os.PathLike[str]) -> dict[str, str]:
 
 
 def read_samples(path: str | os.PathLike[str], columns: Sequence[str] = SAMPLE_COLUMNS):
-    """All samples as a dict of numpy arrays (NULL -> nan), ordered by tick."""
+    """All samples as a dict of numpy arrays (NULL -> nan), ordered by tick. A truth column the database predates
+    (w_dyno_true_rad_s) reads as NULL; any other missing column is an error naming it."""
     import numpy as np
 
     con = sqlite3.connect(f"file:{path}?mode=ro", uri=True)
     try:
-        rows = con.execute(f"SELECT {', '.join(columns)} FROM samples ORDER BY tick").fetchall()
+        have = {r[1] for r in con.execute("PRAGMA table_info(samples)")}
+        missing = [c for c in columns if c not in have]
+        if [c for c in missing if c not in _LATER_TRUTH_COLUMNS]:
+            raise ValueError(f"{path}: the samples table has no column(s) {', '.join(missing)}: not a vvdyno-rt run "
+                             "database, or one from a version before them")
+        sel = ", ".join("NULL" if c in missing else c for c in columns)
+        rows = con.execute(f"SELECT {sel} FROM samples ORDER BY tick").fetchall()
     finally:
         con.close()
     if not rows:
@@ -185,7 +196,7 @@ def settle(path: str | os.PathLike[str]) -> str | None:
 # --------------------------------------------------------------------------------------------------
 #: one row per plant step of the emulator process
 TRUTH_FILE_COLUMNS = ("k", "t_mono_ns", "t_s", "w_true_rad_s", "t_veh_true_nm", "t_dyno_true_nm", "v_cycle_mps",
-                      "u_applied", "dp_pa")
+                      "u_applied", "dp_pa", "w_dyno_true_rad_s")
 PLANT_TABLE = "plant_truth"
 
 

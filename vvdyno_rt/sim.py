@@ -90,9 +90,9 @@ class PlantIO:
             self.hold = False
         self.plant.step(u if enable else 0.0)  # the drive drops to U = 0 when not enabled
 
-    def truth(self) -> tuple[float, float, float, float]:
+    def truth(self) -> tuple[float, float, float, float, float]:
         p = self.plant
-        return p.shaft.w, p.t_veh, p.t_dyno, p.driver.v_ref
+        return p.shaft.w, p.t_veh, p.t_dyno, p.driver.v_ref, p.shaft.w_dyno
 
 
 def run(
@@ -156,7 +156,8 @@ def run(
     # the metrics cover the RUNNING ticks (as report's and the daemon's): not the supervisor's start-up, nor a
     # latched fault's safe command
     keep = samples["state"] == int(State.RUNNING)
-    m = metrics.compute(cfg, samples if keep.all() else {c: v[keep] for c, v in samples.items()}, dt)
+    m = metrics.compute(cfg, samples if keep.all() else {c: v[keep] for c, v in samples.items()}, dt,
+                        j_shaft_true=plant_cfg.shaft.j_shaft_kgm2)
     m["steps"] = n  # every tick of the run; the metrics cover running_ticks of them
     m["running_ticks"] = int(keep.sum())
     m["realtime_factor"] = (n * dt / wall) if wall > 0 else None

@@ -21,7 +21,7 @@ from .rundb import Sample
 
 _NAN = math.nan
 _new = tuple.__new__  # Sample(...) without the generated __new__'s frame: the sim builds one per tick
-_NO_TRUTH = (_NAN, _NAN, _NAN, _NAN)
+_NO_TRUTH = (_NAN, _NAN, _NAN, _NAN, _NAN)
 _RUNNING = State.RUNNING
 
 
@@ -117,7 +117,7 @@ class Tick:
         return u
 
     def sample(self, k: int, t_s: float, period_us: float, compute_us: float = _NAN, extra_flags: int = 0,
-               truth: tuple[float, float, float, float] = _NO_TRUTH) -> Sample:
+               truth: tuple[float, float, float, float, float] = _NO_TRUTH) -> Sample:
         """This tick's record (rundb.Sample): the controller's signals while RUNNING, the measurement otherwise."""
         r, s = self._r, self.step
         if s is not None:
@@ -126,4 +126,4 @@ class Tick:
             w_v, t_ff, u_ff, u_fb = r.w, 0.0, 0.0, 0.0
         return _new(Sample, (k, t_s, r.w, w_v, r.t_meas, self.ctl.last.t_veh_hat, t_ff, u_ff, u_fb, self.u, r.dp,
                              int(self.state), self.flags | extra_flags, period_us, compute_us,
-                             truth[0], truth[1], truth[2], truth[3]))
+                             truth[0], truth[1], truth[2], truth[3], truth[4]))

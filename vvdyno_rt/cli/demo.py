@@ -159,7 +159,8 @@ def run(args) -> int:
     if not all(np.all(np.isfinite(v)) for v in truth_ok.values()):
         for k in truth_ok:
             sr[k] = np.where(np.isfinite(sr[k]), sr[k], np.nan)
-    m = M.compute(run_cfg, sr, dt) if running.sum() > 100 else {"steps": int(running.sum())}
+    m = (M.compute(run_cfg, sr, dt, j_shaft_true=pc.shaft.j_shaft_kgm2) if running.sum() > 100
+         else {"steps": int(running.sum())})
     ticks = int(summary.get("ticks", 0))
     wall = time.time() - t_start
     t_run_s = sr["t_s"]
