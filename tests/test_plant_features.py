@@ -329,14 +329,20 @@ def test_bad_feature_values_name_the_field(item, bound):
 def test_a_limit_cycle_through_a_compliant_shaft_is_a_saturation_fault_offline():
     """The finding behind supervisor.saturation_duty_max: the paper-literal controller on a 12 Hz shaft settles into
     a saturated bang-bang cycle that the continuous-hold rule never sees; through the daemon's tick, offline, the
-    duty rule latches SATURATION and the command goes safe."""
+    duty rule latches SATURATION and the command goes safe -- with the shaft-oscillation fault off. With it on (the
+    default) the ring-up is OSCILLATION, earlier: the cell rings beyond 4 N m RMS before U saturates."""
     from vvdyno_rt.config import load
 
-    cfg = load(Config, ["config/paper-literal.yaml"], [])
     pc = PlantConfig()
     pc.shaft.resonance_hz = 12.0
+    on = sim.run(load(Config, ["config/paper-literal.yaml"], []), pc, duration_s=15.0)
+    assert on.fault == "OSCILLATION" and on.metrics["fault_detail"]["rms_nm"] > 4.0
+    cfg = load(Config, ["config/paper-literal.yaml"], ["supervisor.oscillation_limit_nm=null",
+                                                       "supervisor.unsafe_acknowledge=[oscillation_limit_nm]"])
     r = sim.run(cfg, pc, duration_s=15.0)
     assert r.fault == "SATURATION" and r.metrics["fault_detail"]["reason"] == "duty"
     assert r.metrics["fault_t_s"] < 12.0
-    after = r.samples["t_s"] > r.metrics["fault_t_s"] + 0.01
-    assert after.any() and (r.samples["u"][after] == cfg.controller.limits.safe_u).all()
+    assert on.metrics["fault_t_s"] < r.metrics["fault_t_s"]
+    for x in (on, r):
+        after = x.samples["t_s"] > x.metrics["fault_t_s"] + 0.01
+        assert after.any() and (x.samples["u"][after] == cfg.controller.limits.safe_u).all()

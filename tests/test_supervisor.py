@@ -310,3 +310,105 @@ def test_a_long_stall_faults_only_while_running():
     assert ev[-1][3] == {"fault": "OVERRUN", "code": 8, "stalled_ms": 50.0}
     sv2 = Supervisor(SupervisorConfig(), DT)
     assert sv2.update(0.0, **OK, stalled_periods=500) != State.FAULT
+
+
+def _drive(sv: Supervisor, t: float, torque, seconds: float, **extra) -> tuple[float, float | None]:
+    """Feed the cell torque torque(t) for `seconds`; (time, when it faulted or None)."""
+    t_fault = None
+    for _ in range(int(round(seconds / DT))):
+        t += DT
+        sv.update(t, sensor_age_s=0.001, w=100.0, t_meas=torque(t), enable=True, **extra)
+        if t_fault is None and sv.state == State.FAULT:
+            t_fault = t
+    return t, t_fault
+
+
+def test_a_ringing_shaft_is_the_oscillation_fault_and_a_torque_step_is_not():
+    """A sustained 12 Hz ring of 6 N m RMS on the cell trips OSCILLATION after the hold (0.5 s) plus the RMS's
+    rise; 3 N m RMS does not (limit 4); nor does a 100 N m step in 10 ms (an e-motor's tip-in), nor a series of
+    them every 0.3 s, each ringing the high-pass for ~0.1 s."""
+    import random
+
+    rnd = random.Random(1)
+    noise = lambda: rnd.gauss(0.0, 0.3)  # noqa: E731 - the cell's noise
+    sv, t = running()
+    t0 = t
+    t, tf = _drive(sv, t, lambda x: 20.0 + 6.0 * math.sqrt(2) * math.sin(2 * math.pi * 12 * (x - t0)) + noise(), 3.0)
+    assert sv.fault == Fault.OSCILLATION and tf is not None and 0.5 < tf - t0 < 0.9, (tf and tf - t0)
+    d = sv.fault_detail
+    assert d["rms_nm"] > 4.0 and d["limit_nm"] == 4.0 and d["above_hz"] == 5.0 and d["hold_s"] == 0.5
+    assert sv.command(0.6) == 0.0  # the safe command
+    # 3 N m RMS rings on
+    sv, t = running()
+    t0 = t
+    t, tf = _drive(sv, t, lambda x: 20.0 + 3.0 * math.sqrt(2) * math.sin(2 * math.pi * 12 * (x - t0)) + noise(), 5.0)
+    assert tf is None and sv.state == State.RUNNING
+    # steps: 100 N m within 10 ms, up and down every 0.3 s for 6 s
+    sv, t = running()
+    t0 = t
+
+    def steps(x: float) -> float:
+        ph = (x - t0) % 0.6
+        up = min(1.0, ph / 0.01) if ph < 0.3 else max(0.0, 1.0 - (ph - 0.3) / 0.01)
+        return 20.0 + 100.0 * up + noise()
+
+    t, tf = _drive(sv, t, steps, 6.0)
+    assert tf is None and sv.state == State.RUNNING
+    assert sv.osc.ms > 0.0  # the statistic did see the steps
+
+
+def test_oscillation_reset_refused_while_it_rings_and_the_limit_can_only_be_switched_off_knowingly():
+    from vvdyno_rt.config import ConfigError, load_config
+
+    sv, t = running()
+    t0 = t
+    ring = lambda x: 8.0 * math.sin(2 * math.pi * 16 * (x - t0))  # noqa: E731
+    t, tf = _drive(sv, t, ring, 2.0)
+    assert sv.fault == Fault.OSCILLATION
+    assert "still rings" in (sv.cause_cleared(t, fresh=True, w=1.0, t_meas=ring(t)) or "")
+    for _ in range(300):  # the ring decays at the safe command: the reset is accepted
+        t += DT
+        sv.update(t, **SLOW)
+    assert sv.cause_cleared(t, fresh=True, w=1.0, t_meas=2.0) is None
+    with pytest.raises(ConfigError, match="oscillation_limit_nm"):
+        load_config(sets=["supervisor.oscillation_limit_nm=null"])
+    with pytest.raises(ConfigError, match="oscillation_limit_nm"):
+        load_config(sets=["supervisor.oscillation_limit_nm=500"])
+    cfg = load_config(sets=["supervisor.oscillation_limit_nm=null", "supervisor.unsafe_acknowledge=[oscillation_limit_nm]"])
+    sv = Supervisor(cfg.supervisor, DT)
+    assert sv.osc is None
+
+
+def test_offline_oscillation_metric_is_the_supervisors_statistic():
+    """metrics.cell_oscillation (offline, scipy) equals what the supervisor computes tick by tick, and
+    cell_oscillation_max_nm crosses the limit exactly where the fault trips."""
+    import numpy as np
+
+    from vvdyno_rt import metrics
+    from vvdyno_rt.config import Config
+
+    rng = np.random.default_rng(2)
+    tt = np.arange(3000) * DT
+    x = 20.0 + np.where(tt > 1.0, 7.0 * np.sin(2 * np.pi * 14 * tt), 0.0) * np.clip((tt - 1.0) / 1.5, 0, 1) \
+        + rng.normal(0, 0.3, len(tt))
+    cfg = Config()
+    sv = Supervisor(cfg.supervisor, DT)
+    ms = []
+    for v in x:
+        sv.osc.step(float(v))
+        ms.append(sv.osc.ms)
+    assert np.allclose(metrics.cell_oscillation(cfg, x, DT), np.sqrt(ms), rtol=1e-9, atol=1e-9)
+    lim = cfg.supervisor.oscillation_limit_nm
+    rms = np.sqrt(np.array(ms))
+    over = rms > lim
+    # the first sample where it has been over the limit for more than the hold
+    run_ = 0
+    k_trip = None
+    for k, o in enumerate(over):
+        run_ = run_ + 1 if o else 0
+        if run_ * DT > cfg.supervisor.oscillation_hold_s:
+            k_trip = k
+            break
+    assert k_trip is not None
+    assert metrics.cell_oscillation_max(cfg, x[:k_trip + 1], DT) > lim
+    assert metrics.cell_oscillation_max(cfg, x[:k_trip - 5], DT) <= lim

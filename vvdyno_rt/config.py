@@ -336,6 +336,9 @@ SAFE_LIMITS: dict[str, tuple[str, float | None, float | None]] = {
     "cell_speed_margin_rpm": ("rpm", None, 1000.0),
     "enable_timeout_ms": ("ms", None, 5000.0),
     "reset_max_speed_rpm": ("rpm", None, 500.0),
+    "oscillation_limit_nm": ("N m", None, 200.0),
+    "oscillation_window_s": ("s", None, 1.0),
+    "oscillation_hold_s": ("s", None, 5.0),
 }
 #: what supervisor.unsafe_acknowledge may name: the limits above, plus "e2e" (can.e2e: false, or one of our
 #: own messages in can.e2e_exempt), "e2e_error_rate" (e2e_error_limit / e2e_window_s above the loop rate) and
@@ -345,7 +348,8 @@ UnsafeKey = Literal[
     "stale_ms", "overspeed_rpm", "torque_limit_nm", "saturation_hold_s", "saturation_duty_max", "max_consecutive_overruns",
     "max_stall_periods", "e2e_error_limit", "e2e_window_s", "safe_ramp_per_s", "cell_implausible_limit",
     "cell_implausible_window_s", "cell_torque_slew_nm_per_ms", "cell_torque_margin_nm", "cell_accel_factor",
-    "cell_speed_margin_rpm", "enable_timeout_ms", "reset_max_speed_rpm", "e2e", "e2e_error_rate", "control_auth",
+    "cell_speed_margin_rpm", "enable_timeout_ms", "reset_max_speed_rpm", "oscillation_limit_nm", "oscillation_window_s",
+    "oscillation_hold_s", "e2e", "e2e_error_rate", "control_auth",
 ]
 
 
@@ -400,6 +404,19 @@ class SupervisorConfig(_Model):
     tare_window_s: Q(ge=0.01, le=60) = 1.0
     tare_rest_rpm: Q(ge=0.01, le=1000) = 2.0
     tare_max_offset_nm: Q(ge=0, le=1e4) = 5.0
+    # Shaft oscillation (fault OSCILLATION): while RUNNING, the cell's torque through a 2nd-order high-pass at
+    # oscillation_above_hz (clipped at 3x the limit), its RMS over oscillation_window_s (an exponential average),
+    # above oscillation_limit_nm for longer than oscillation_hold_s without a break. A driveline mode our loop rings
+    # up (a compliant shaft the controller does not damp: config/noise-aware.yaml on a 16 Hz shaft rings at 8 N*m
+    # RMS without saturating, so no other fault catches it) drives the dyno to the safe command; a torque step (a
+    # tip-in, an e-motor's 100 N*m in 10 ms) rings the high-pass for ~0.1 s and is not a fault. Normal driving
+    # (paper rig, four cycles, three controllers) holds at most ~1 N*m for 0.5 s (the cell's noise alone 0.3): set
+    # the limit above your powertrain's own sustained torque ripple (engine firing pulses pass a transmission),
+    # which `sim`/`demo` report as cell_oscillation_max_nm. null: off (acknowledge oscillation_limit_nm).
+    oscillation_limit_nm: Q(gt=0, le=1e6) | None = 4.0
+    oscillation_above_hz: Q(ge=0.5, le=200) = 5.0
+    oscillation_window_s: Q(ge=0.005, le=1e3) = 0.05
+    oscillation_hold_s: Q(ge=0.0, le=1e3) = 0.5
     #: Protections knowingly weakened, e.g. ``[e2e, stale_ms]``: needed for ``can.e2e: false`` (or exempting
     #: one of our own messages from E2E), for a supervisor limit beyond its protective bound (SAFE_LIMITS:
     #: stale_ms <= 1000 ms, overspeed_rpm <= 12000, torque_limit_nm <= 10000, saturation_hold_s <= 60,
@@ -407,7 +424,9 @@ class SupervisorConfig(_Model):
     #: max_consecutive_overruns / max_stall_periods / e2e_error_limit <= 1000, 0.001 <= e2e_window_s <= 60,
     #: safe_ramp_per_s >= 0.5, cell_implausible_limit <= 1000, 0.001 <= cell_implausible_window_s <= 60,
     #: cell_torque_slew_nm_per_ms <= 1000, cell_torque_margin_nm <= 200, cell_accel_factor <= 20,
-    #: cell_speed_margin_rpm <= 1000, enable_timeout_ms <= 5000, reset_max_speed_rpm <= 500), ``e2e_error_rate``
+    #: cell_speed_margin_rpm <= 1000, enable_timeout_ms <= 5000, reset_max_speed_rpm <= 500,
+    #: oscillation_limit_nm <= 200 and not null, oscillation_window_s <= 1, oscillation_hold_s <= 5),
+    #: ``e2e_error_rate``
     #: for e2e_error_limit / e2e_window_s above the loop rate and ``control_auth`` for can.control_auth: false.
     #: `vvdyno-rt check` prints a WARNING for each acknowledged setting (see unsafe_settings()).
     unsafe_acknowledge: Annotated[list[UnsafeKey], Field(max_length=len(UNSAFE_KEYS))] = Field(default_factory=list)
@@ -441,6 +460,10 @@ def _supervisor_violations(s: SupervisorConfig, prefix: str, ack: Iterable[str] 
     out = []
     for name, (unit, lo, hi) in SAFE_LIMITS.items():
         v = getattr(s, name)
+        if name == "oscillation_limit_nm" and v is None and name not in ack:
+            out.append((prefix + name, "null switches the shaft-oscillation fault off; to run without it add "
+                                       f"{name!r} to supervisor.unsafe_acknowledge"))
+            continue
         if v is None or name in ack:
             continue
         if (lo is not None and v < lo) or (hi is not None and v > hi):

@@ -64,3 +64,4 @@ class Fault(IntEnum):
     TELEMETRY = 11  # the logger process died, or the run database could not be written (disk full, I/O error)
     CELL_IMPLAUSIBLE = 12  # torque-cell status bits, a step no shaft can make, repeated or back-in-time frames
     TARE = 13  # the torque cell's zero at rest is further than tare_max_offset_nm from the configured offset
+    OSCILLATION = 14  # the cell's torque above oscillation_above_hz rings beyond oscillation_limit_nm RMS (a shaft mode)

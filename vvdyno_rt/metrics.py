@@ -18,6 +18,9 @@ torque fidelity     T_dyno - T_des, T_des = -(J_veh - J_shaft) dw/dt - T_drag(w)
                     paper rig) times the shaft torque's ringing, tens of N*m for a ringing the cell barely sees.
                     ``torque_err_true_at`` says which: "vehicle side (rigid shaft)" or "dyno flange (compliant shaft)".
 dyno torque noise   std of the true dyno torque above 10 Hz (what the dyno injects into the driveline)
+cell oscillation    the supervisor's OSCILLATION statistic over the run (measured): the cell torque above
+                    supervisor.oscillation_above_hz, RMS over oscillation_window_s, the highest level it held for
+                    oscillation_hold_s without a break -- the fault trips where this exceeds the limit
 road fidelity       w against the speed the same (true) T_veh history gives on the road (eq. 4)
 driver error        w against the cycle speed (paper: 17 rpm std)
 """
@@ -77,6 +80,43 @@ def error_psd(x: np.ndarray, dt: float, nperseg: int = 4096) -> tuple[np.ndarray
 
     n = min(nperseg, len(x))
     return signal.welch(np.asarray(x, float), fs=1.0 / dt, nperseg=n)
+
+
+def cell_oscillation(cfg: Config, t_meas: np.ndarray, dt: float) -> np.ndarray:
+    """The supervisor's OSCILLATION statistic (supervisor.Oscillation) over a cell torque trace: RMS [N*m]."""
+    from scipy import signal  # offline only
+
+    from .supervisor import OSCILLATION_CLIP, highpass2
+
+    sv = cfg.supervisor
+    x = np.asarray(t_meas, float)
+    x = x[np.isfinite(x)]
+    if len(x) == 0:
+        return x
+    b0, b1, b2, a1, a2 = highpass2(sv.oscillation_above_hz, dt)
+    zi = np.array([(b1 + b2) * x[0], b2 * x[0]])  # at rest on the first sample, as the supervisor starts
+    y, _ = signal.lfilter([b0, b1, b2], [1.0, a1, a2], x, zi=zi)
+    if sv.oscillation_limit_nm is not None:
+        c = OSCILLATION_CLIP * sv.oscillation_limit_nm
+        y = np.clip(y, -c, c)
+    k = min(1.0, dt / sv.oscillation_window_s)
+    ms, _ = signal.lfilter([k], [1.0, -(1.0 - k)], y * y, zi=[0.0])
+    return np.sqrt(ms)
+
+
+def cell_oscillation_max(cfg: Config, t_meas: np.ndarray, dt: float) -> float | None:
+    """The highest RMS (cell_oscillation) held for supervisor.oscillation_hold_s without a break: the
+    OSCILLATION fault trips where this exceeds oscillation_limit_nm."""
+    r = cell_oscillation(cfg, t_meas, dt)
+    if not len(r):
+        return None
+    n = max(1, int(round(cfg.supervisor.oscillation_hold_s / dt)))
+    if n >= len(r):
+        return float(r.min())
+    from scipy.ndimage import minimum_filter1d
+
+    held = minimum_filter1d(r, n, origin=(n - 1) // 2)  # min over the trailing n samples [k - n + 1, k]
+    return float(held[n - 1:].max())
 
 
 def compliant(s: dict[str, np.ndarray]) -> bool:
@@ -219,6 +259,7 @@ def compute(cfg: Config, s: dict[str, np.ndarray], dt: float, skip_s: float = 1.
         out["driver_err_std_rpm"] = float(np.std(e_drv))
     else:
         out["driver_err_std_rpm"] = None
+    out["cell_oscillation_max_nm"] = cell_oscillation_max(cfg, s["t_meas_nm"], dt)
     flags = s["flags"].astype(np.int64)
     out["u_saturated_fraction"] = float(np.mean((flags & SATURATED) != 0))
     u_ff, u_fb = s["u_ff"][i0:], s["u_fb"][i0:]

@@ -124,6 +124,50 @@ def cell_step_limits(cfg: SupervisorConfig, j_shaft_kgm2: float, k_nm_per_u: flo
             cfg.cell_torque_margin_nm, dt)
 
 
+class Oscillation:
+    """The cell torque's ringing: a 2nd-order Butterworth high-pass at ``above_hz`` (bilinear, pre-warped; DF2T),
+    clipped to +-``clip`` (OSCILLATION_CLIP x the limit: a torque step's one large transient must not hold the
+    average up for long), squared, averaged exponentially over ``window_s``: ``ms`` is the mean square [N^2 m^2].
+    The first sample sets the filter at rest on it (no start-up step). Pure arithmetic, ~10 multiply-adds a tick;
+    metrics.py runs the same filter offline (cell_oscillation_max_nm)."""
+
+    __slots__ = ("b0", "b1", "b2", "a1", "a2", "z1", "z2", "k", "ms", "primed", "clip")
+
+    def __init__(self, above_hz: float, window_s: float, dt: float, clip: float = math.inf):
+        self.b0, self.b1, self.b2, self.a1, self.a2 = highpass2(above_hz, dt)
+        self.clip = clip
+        self.k = min(1.0, dt / window_s)
+        self.z1 = self.z2 = self.ms = 0.0
+        self.primed = False
+
+    def step(self, x: float) -> float:
+        if not self.primed:
+            self.z2 = self.b2 * x
+            self.z1 = self.b1 * x + self.z2
+            self.primed = True
+        y = self.b0 * x + self.z1
+        self.z1 = self.b1 * x - self.a1 * y + self.z2
+        self.z2 = self.b2 * x - self.a2 * y
+        c = self.clip
+        if y > c:
+            y = c
+        elif y < -c:
+            y = -c
+        self.ms += self.k * (y * y - self.ms)
+        return self.ms
+
+
+OSCILLATION_CLIP = 3.0  # the high-passed torque is clipped at this many times the limit (Oscillation)
+
+
+def highpass2(f_hz: float, dt: float) -> tuple[float, float, float, float, float]:
+    """(b0, b1, b2, a1, a2) of a 2nd-order Butterworth high-pass at f_hz, bilinear with pre-warping."""
+    c = math.tan(math.pi * f_hz * dt)
+    r2 = math.sqrt(2.0)
+    n = 1.0 / (1.0 + r2 * c + c * c)
+    return n, -2.0 * n, n, 2.0 * (c * c - 1.0) * n, (1.0 - r2 * c + c * c) * n
+
+
 class Supervisor:
     def __init__(self, cfg: SupervisorConfig, dt: float, safe_u: float = 0.0, fresh_ticks: int = 10,
                  torque_sign: float = 1.0, torque_offset_nm: float = 0.0):
@@ -150,6 +194,13 @@ class Supervisor:
         self._sat_duty = 0.0
         self._duty_k = min(1.0, dt / cfg.saturation_hold_s)
         self._duty_max = cfg.saturation_duty_max
+        # shaft oscillation (OSCILLATION): the cell torque's RMS above oscillation_above_hz, squared limit
+        self.osc = (Oscillation(cfg.oscillation_above_hz, cfg.oscillation_window_s, dt,
+                                OSCILLATION_CLIP * cfg.oscillation_limit_nm)
+                    if cfg.oscillation_limit_nm is not None else None)
+        self._osc_lim2 = cfg.oscillation_limit_nm ** 2 if cfg.oscillation_limit_nm is not None else math.inf
+        self._osc_hold = cfg.oscillation_hold_s
+        self._osc_over = 0.0  # how long the RMS has been above the limit without a break [s]
         self._e2e_bucket = 0.0
         self._e2e_leak = cfg.e2e_error_limit / cfg.e2e_window_s * dt
         self._e2e_seen = 0
@@ -216,6 +267,13 @@ class Supervisor:
         rule = self._rule
         before = self.state
         rule.h2, rule.h1 = rule.h1, before  # rule.begin(before), inlined: this runs every tick of every mode
+        osc = self.osc
+        if osc is not None:
+            if r.cell_new:
+                x = r.t_meas
+                if x - x == 0.0:  # finite (NaN and inf are NONFINITE's business)
+                    osc.step(x)
+            self._osc_over = self._osc_over + self.dt if osc.ms > self._osc_lim2 else 0.0
         if before is _RUNNING:
             # The common tick, decided cheaply (inlined here: it runs every tick of every mode): RUNNING, nothing
             # new on any error count, every bucket empty, the cell fresh and in range, the enable on, not saturated
@@ -228,7 +286,8 @@ class Supervisor:
                     and r.foreign_commands == self._foreign_seen and r.control_refused[0] == self._refused_seen
                     and r.cell_status_bad == cs[0] and r.cell_step_bad == cs[1] and r.cell_sequence_bad == cs[2]
                     and not (cb[0] or cb[1] or cb[2]) and r.sensor_age_s <= self.stale_s
-                    and abs(w) <= self.overspeed and abs(t_meas) <= self.torque_limit):  # NaN fails these too
+                    and abs(w) <= self.overspeed and abs(t_meas) <= self.torque_limit  # NaN fails these too
+                    and self._osc_over <= self._osc_hold):
                 if r.saturated:
                     sat_s = self._sat_s + self.dt
                     duty = self._sat_duty + self._duty_k * (1.0 - self._sat_duty)
@@ -351,6 +410,12 @@ class Supervisor:
             if self._sat_duty > self._duty_max:
                 self.trip(now, Fault.SATURATION, reason="duty", duty=round(self._sat_duty, 3),
                           window_s=self._sat_hold_s, duty_max=self._duty_max)
+                return self.state
+            if self._osc_over > self._osc_hold:
+                c = self.cfg
+                self.trip(now, Fault.OSCILLATION, rms_nm=round(math.sqrt(self.osc.ms), 2), held_s=round(self._osc_over, 3),
+                          limit_nm=c.oscillation_limit_nm, above_hz=c.oscillation_above_hz,
+                          window_s=c.oscillation_window_s, hold_s=c.oscillation_hold_s)
                 return self.state
             if not (enable or self.autostart):
                 if self._enable_expired:
@@ -475,6 +540,9 @@ class Supervisor:
             return f"a foreign DynoCommand within the last {self.cfg.reset_quiet_ms:g} ms"
         if f == Fault.OVERRUN and now - self._t_overrun < self.reset_quiet_s:
             return f"an overrun or stall within the last {self.cfg.reset_quiet_ms:g} ms"
+        if f == Fault.OSCILLATION and self.osc is not None and self.osc.ms > self._osc_lim2:
+            return (f"the cell still rings at {math.sqrt(self.osc.ms):.1f} N m RMS above "
+                    f"{self.cfg.oscillation_above_hz:g} Hz (limit {self.cfg.oscillation_limit_nm:g})")
         if f == Fault.TELEMETRY and not telemetry_ok:
             return "telemetry still lost (restart the daemon: the run database is its record)"
         return None
