@@ -374,6 +374,8 @@ def test_oscillation_reset_refused_while_it_rings_and_the_limit_can_only_be_swit
         load_config(sets=["supervisor.oscillation_limit_nm=null"])
     with pytest.raises(ConfigError, match="oscillation_limit_nm"):
         load_config(sets=["supervisor.oscillation_limit_nm=500"])
+    with pytest.raises(ConfigError, match=r"oscillation_above_hz 50 Hz: expected below 0.4 x loop.rate_hz = 40 Hz"):
+        load_config(sets=["loop.rate_hz=100", "supervisor.oscillation_above_hz=50"])  # the guests' 100 Hz loop
     cfg = load_config(sets=["supervisor.oscillation_limit_nm=null", "supervisor.unsafe_acknowledge=[oscillation_limit_nm]"])
     sv = Supervisor(cfg.supervisor, DT)
     assert sv.osc is None

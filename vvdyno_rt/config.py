@@ -547,6 +547,14 @@ class Config(_Model):
                            for p, k, m in _cross_violations(self) if k not in ack])
         return self
 
+    @model_validator(mode="after")
+    def _oscillation_band(self) -> Config:
+        f, rate = self.supervisor.oscillation_above_hz, self.loop.rate_hz
+        if f >= 0.4 * rate:
+            raise ValueError(f"supervisor.oscillation_above_hz {f:g} Hz: expected below 0.4 x loop.rate_hz = "
+                             f"{0.4 * rate:g} Hz (the high-pass must lie well below the loop's Nyquist frequency)")
+        return self
+
 
 # --------------------------------------------------------------------------------------------------
 # Plant (emulator truth)
