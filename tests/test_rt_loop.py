@@ -109,6 +109,28 @@ def test_a_gap_shorter_than_gap_safe_periods_carries_on(bench):
     assert bench.command()["DC_Enable"] == 1
 
 
+@pytest.mark.parametrize("periods, state", [(20, State.READY), (60, State.FAULT)])
+def test_a_stop_after_the_wake_up_is_a_gap_by_the_clock(bench, periods, state):
+    """CI run of 2026-12-16: a SIGSTOP that lands after the schedule's wake-up and before the tick reads the clock
+    leaves skipped = 0 although 20 ms passed, and that tick sent a RUNNING command (U -0.13, enable 1). In timer
+    mode (run() sets the late-send limit) the gap is what the clock says since the last tick: the safe command,
+    and a stop past max_stall_periods is the OVERRUN fault, as a stop inside the sleep is."""
+    bench.d._gap_by_clock = True  # as run() sets it in timer mode
+    for _ in range(300):
+        st = bench.tick()
+    assert st == State.RUNNING
+    bench.now += periods * PERIOD  # stopped for that long after the wake-up: the schedule saw nothing
+    assert bench.tick(gap_periods=0) == state
+    cmd = bench.command()
+    assert cmd["DC_U"] == 0.0 and cmd["DC_Enable"] == 0, cmd
+    if state == State.READY:
+        ev = [e for e in bench.events + bench.d.sup.drain_events() if e[2] == "state"]
+        assert ev[-1][3]["reason"] == "gap" and ev[-1][3]["gap_ms"] == float(periods), ev
+        assert bench.tick() == State.RUNNING  # then the bumpless restart, as after any gap
+    else:
+        assert bench.d.sup.fault == Fault.OVERRUN
+
+
 def test_a_late_wake_up_is_a_gap_not_only_lateness():
     """The repro of the review: SIGSTOP while asleep -> the schedule woke 200 periods late; it must say so."""
     clock = [0]

@@ -194,7 +194,14 @@ class Daemon:
         r.e2e_errors_total = e2e_total
         r.bus_ok = bus_ok and not self._bus_error_this_tick
         r.consecutive_overruns = consecutive_overruns
-        r.stalled_periods = skipped
+        if self._gap_by_clock:
+            # timer mode: the gap is what the clock says since the last tick, also when the loop stopped between
+            # the schedule's wake-up and this tick's clock read (a SIGSTOP there left skipped = 0 while 20 ms
+            # passed: CI run of 2026-12-16 sent a RUNNING command after the gap)
+            gap = (now - self._prev_wake) // self.period_ns - 1
+            r.stalled_periods = gap if gap > skipped else skipped
+        else:
+            r.stalled_periods = skipped
         r.dyno_fault_bits = ds.fault_bits if ds is not None else 0
         r.foreign_commands = rx.dyno_command_seq  # we never receive our own: any is a second controller
         r.enable = bool(cr.enable) if cr is not None else False
@@ -261,6 +268,7 @@ class Daemon:
     _measure_compute = True
     _wake_ns = 0
     _late_send_ns = 0  # run() sets it: a tick this late after its wake-up before the step sends the safe command
+    _gap_by_clock = False  # run() sets it in timer mode: a loop gap is also measured from tick to tick (tick())
 
     # ------------------------------------------------------------------ the loop
     def run(self, duration_s: float | None = None) -> dict:
@@ -276,6 +284,7 @@ class Daemon:
         recv_timeout_ns = int(cfg.supervisor.stale_ms * 1e6)
         if not frame_trigger:  # the torque cell is the clock in frame mode: its gaps are staleness
             self._late_send_ns = cfg.supervisor.gap_safe_periods * self.period_ns
+            self._gap_by_clock = True
         handler = self.handler
         tick = self.tick
         while True:
