@@ -17,13 +17,14 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import dataclass, field
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
 import yaml
 
 from . import metrics as M
-from .config import Config
+from .config import Config, PlantConfig
 from .flags import State
 from .rundb import read_events, read_meta, read_samples
 from .units import MPH_MPS, PSI_PA, RPM_RAD_S
@@ -60,15 +61,14 @@ class Run:
         v = self.s.get("v_cycle_mps")
         return v is not None and len(v) > 0 and bool(np.all(np.isfinite(v)))
 
-    @property
+    @cached_property
     def j_shaft_true(self) -> float | None:
         """The plant's J_trans + J_dyno from meta plant_yaml (sim, verify), else None (metrics then use the rig's)."""
         py = self.meta.get("plant_yaml")
         if not py:
             return None
         try:
-            sh = (yaml.safe_load(py) or {}).get("shaft") or {}
-            return float(sh["j_dyno_kgm2"]) + float(sh["j_trans_kgm2"])
+            return PlantConfig.model_validate(yaml.safe_load(py) or {}).shaft.j_shaft_kgm2
         except Exception:  # noqa: BLE001 - a foreign or damaged meta: the rig's values
             return None
 
@@ -438,8 +438,9 @@ def figures(run: Run, out: Path, m: dict) -> list[dict]:
         figs.append({"file": "error_spectrum.png", "title": "Torque error spectrum",
                      "caption": "PSD of the eq. 5 error from the emulator's truth, J_veh dw/dt + T_drag(w) - T_veh, with no "
                                 f"filter, at the {m.get('torque_err_true_at') or 'vehicle side (rigid shaft)'} (a compliant "
-                                "shaft: T_dyno + (J_veh - J_shaft) dw_dyno/dt + T_drag(w_dyno), metrics.py); each shaded band is labelled with its std (one-segment periodogram: the bands add up "
-                                "in quadrature to the full band). The paper's method sees only what lies left of the dashed line."})
+                                "shaft: T_dyno + (J_veh - J_shaft) dw_dyno/dt + T_drag(w_dyno), metrics.py); each shaded "
+                                "band is labelled with its std (one-segment periodogram: the bands add up in quadrature "
+                                "to the full band). The paper's method sees only what lies left of the dashed line."})
 
     # fig. 11: effort and pressure
     fig, (a, b) = plt.subplots(2, 1, figsize=(11, 6.5), sharex=True, gridspec_kw={"height_ratios": [2, 1]})
