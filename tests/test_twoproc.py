@@ -76,10 +76,9 @@ def start_pair(rig: Rig, tmp_path, *, daemon_args=(), emu_args=(), cycle="us06",
     return probe, emu, dmn, db, truth
 
 
-def test_closed_loop_and_sigterm_last_command_safe(rig, tmp_path):
-    """Closed loop on a US06 segment; tracking close to the offline sim; SIGTERM -> the last DynoCommand is safe.
-    In the QEMU guest (Python ~20x slower, host-level stalls) the pair runs in lockstep, as the issue asks."""
-    lockstep = IN_GUEST
+def _closed_loop_then_sigterm(rig, tmp_path, lockstep):
+    """Closed loop on a US06 segment, then SIGTERM: the last DynoCommand is the safe one, a samples row per tick.
+    Returns (the run's metrics over RUNNING, the offline sim's on the same cycle segment)."""
     probe, emu, dmn, db, truth = start_pair(rig, tmp_path, daemon_args=["--autostart"], lockstep=lockstep)
     try:
         assert probe.wait_state(RUNNING, 60 * SLOW), diagnose(tmp_path, probe)
@@ -129,14 +128,46 @@ def test_closed_loop_and_sigterm_last_command_safe(rig, tmp_path):
 
     seg = Cycle("us06-seg", tuple(x - t_cyc0 for x in cyc.t if x >= t_cyc0), tuple(v for x, v in zip(cyc.t, cyc.v) if x >= t_cyc0))
     ref = sim_run(cfg, pc, duration_s=float(run_.sum()) * rig.dt, cycle=seg).metrics
-    # tracking in the sim's regime (the paper's controller: 3.7 rpm, 3.9 N m): the real-time pair adds a floor
-    # the sim has not -- over the hub (a websocket relay) ~2 % of the ticks run without a new cell frame and
-    # frames come in bursts. Measured on a quiet machine: speed 0.09 vs 0.063 rpm, torque 1.2 vs 0.66 N m (it
-    # was 2-3x before the emulator stopped stalling ~20 ms on its 10 s truth flushes); under the full suite more
-    assert m["speed_track_rms_rpm"] <= 2.0 * ref["speed_track_rms_rpm"] + 0.1, (m["speed_track_rms_rpm"], ref["speed_track_rms_rpm"])
-    assert m["torque_err_true_lowpass_std_nm"] <= 2.5 * ref["torque_err_true_lowpass_std_nm"] + 0.5, (m["torque_err_true_lowpass_std_nm"], ref["torque_err_true_lowpass_std_nm"])
+    return m, ref
+
+
+# the two-process runs against the offline sim of the same cycle segment (the paper's controller: 3.7 rpm, 3.9 N m)
+def _tracks_the_sim(m, ref, k=1.25, speed_rpm=0.02, torque_nm=0.1):
+    """In lockstep the pair is the sim's arithmetic over a real transport and two processes: the same figures
+    within a small margin (over the hub, measured: speed 0.085-0.089 vs 0.082-0.085 rpm, torque equal to 0.1 %)."""
+    assert m["speed_track_rms_rpm"] <= k * ref["speed_track_rms_rpm"] + speed_rpm, (m["speed_track_rms_rpm"], ref["speed_track_rms_rpm"])
+    assert m["torque_err_true_lowpass_std_nm"] <= k * ref["torque_err_true_lowpass_std_nm"] + torque_nm, (m["torque_err_true_lowpass_std_nm"], ref["torque_err_true_lowpass_std_nm"])
+
+
+def test_closed_loop_and_sigterm_last_command_safe(rig, tmp_path):
+    """Closed loop on a US06 segment in real time; SIGTERM -> the last DynoCommand is safe. In the QEMU guest
+    (Python ~20x slower, host-level stalls) the pair runs in lockstep, as the issue asks, and must track the sim."""
+    lockstep = IN_GUEST
+    m, ref = _closed_loop_then_sigterm(rig, tmp_path, lockstep)
     print(f"two-process vs sim ({rig.interface}, lockstep={lockstep}): speed {m['speed_track_rms_rpm']:.3f} vs "
           f"{ref['speed_track_rms_rpm']:.3f} rpm, torque {m['torque_err_true_lowpass_std_nm']:.3f} vs {ref['torque_err_true_lowpass_std_nm']:.3f} N m")
+    if lockstep:  # the guest's 100 Hz pair: its margin of CI runs 17-39 (its own figures are not recorded yet)
+        _tracks_the_sim(m, ref, k=2.0, speed_rpm=0.1, torque_nm=0.5)
+        return
+    # In real time the pair adds a floor the sim has not, and it is the machine's: over the hub (a websocket
+    # relay) ~2 % of the ticks run without a new cell frame and frames come in bursts. Quiet machine: speed
+    # 0.09 vs 0.07 rpm, torque 1.05 vs 0.67 N m (also with two CPU hogs: the pair runs SCHED_FIFO); the official
+    # CI of 2026-12-16 saw speed 0.355 vs 0.075 rpm under the full suite. That is the transport's timing on a
+    # shared machine (measured by the demo and bench/), so here a pathology bound only -- a broken loop (a sign,
+    # a lost feedforward, a ringing observer) is off by rpm and tens of N m; the fidelity itself is asserted in
+    # lockstep below, where timing cannot move it.
+    assert m["speed_track_rms_rpm"] <= 5.0 * ref["speed_track_rms_rpm"] + 1.0, (m["speed_track_rms_rpm"], ref["speed_track_rms_rpm"])
+    assert m["torque_err_true_lowpass_std_nm"] <= 5.0 * ref["torque_err_true_lowpass_std_nm"] + 2.0, (m["torque_err_true_lowpass_std_nm"], ref["torque_err_true_lowpass_std_nm"])
+
+
+def test_closed_loop_in_lockstep_over_the_hub_tracks_the_sim(hub_rig, tmp_path):
+    """The same closed loop with the plant stepping once per DynoCommand and the daemon once per cell frame: the
+    two processes, the codec, the transport, the logger and the truth merge, without the machine's timing --
+    tracking and torque fidelity must be the offline sim's."""
+    m, ref = _closed_loop_then_sigterm(hub_rig, tmp_path, lockstep=True)
+    print(f"two-process lockstep vs sim (hub): speed {m['speed_track_rms_rpm']:.4f} vs {ref['speed_track_rms_rpm']:.4f} rpm, "
+          f"torque {m['torque_err_true_lowpass_std_nm']:.4f} vs {ref['torque_err_true_lowpass_std_nm']:.4f} N m")
+    _tracks_the_sim(m, ref)
 
 
 def test_sensor_stop_faults_within_5_periods_and_reset_recovers(hub_rig, tmp_path):
