@@ -139,14 +139,17 @@ def _tracks_the_sim(m, ref, k=1.25, speed_rpm=0.02, torque_nm=0.1):
     assert m["torque_err_true_lowpass_std_nm"] <= k * ref["torque_err_true_lowpass_std_nm"] + torque_nm, (m["torque_err_true_lowpass_std_nm"], ref["torque_err_true_lowpass_std_nm"])
 
 
-def test_closed_loop_and_sigterm_last_command_safe(rig, tmp_path):
+def test_closed_loop_and_sigterm_last_command_safe(rig, tmp_path, record_property):
     """Closed loop on a US06 segment in real time; SIGTERM -> the last DynoCommand is safe. In the QEMU guest
     (Python ~20x slower, host-level stalls) the pair runs in lockstep, as the issue asks, and must track the sim."""
     lockstep = IN_GUEST
     m, ref = _closed_loop_then_sigterm(rig, tmp_path, lockstep)
     print(f"two-process vs sim ({rig.interface}, lockstep={lockstep}): speed {m['speed_track_rms_rpm']:.3f} vs "
           f"{ref['speed_track_rms_rpm']:.3f} rpm, torque {m['torque_err_true_lowpass_std_nm']:.3f} vs {ref['torque_err_true_lowpass_std_nm']:.3f} N m")
-    if lockstep:  # the guest's 100 Hz pair: its margin of CI runs 17-39 (its own figures are not recorded yet)
+    for k in ("speed_track_rms_rpm", "torque_err_true_lowpass_std_nm"):  # the guest's figures reach the CI log
+        record_property(k, round(m[k], 4))
+        record_property("sim_" + k, round(ref[k], 4))
+    if lockstep:  # the guest's 100 Hz pair: the margin it passed CI runs 17-39 with
         _tracks_the_sim(m, ref, k=2.0, speed_rpm=0.1, torque_nm=0.5)
         return
     # In real time the pair adds a floor the sim has not, and it is the machine's: over the hub (a websocket
