@@ -33,3 +33,8 @@ controller:
     boost_gain: 0.8               # ... found with the loop by Nelder-Mead at PM >= 46 deg (README; lower margins buy more)
   feedforward:
     lambda_rad_s: 120             # the inversion's HF gain lambda/a 54 -> 22: the cell's noise the swashplate cannot follow
+  resonance_guard:                # a driveline mode below ~18 Hz, which the slow feedforward filter rings up into the
+    enabled: true                 # OSCILLATION fault: at 0.5 N m RMS in 8-25 Hz held 50 ms (normal driving: 0.20 at
+    band_hz: [8, 25]              # most, US06) the feedforward falls back to the default's fast path (eq. 14 at
+    limit_nm: 0.5                 # 500 rad/s, lambda 300) for the controller's life: a wall at the mode again
+    hold_s: 0.05

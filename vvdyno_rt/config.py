@@ -292,12 +292,46 @@ class SensorsConfig(_Model):
         return self
 
 
+class ResonanceGuardConfig(_Model):
+    # Resonance guard (control/ringing.py, issue 11): for a controller whose feedforward filter is slow (the
+    # noise-aware observer), which rings up a driveline mode below ~18 Hz. The cell torque's RMS in band_hz
+    # (4th-order Butterworth high- and low-pass; over window_s, exponentially) staying above limit_nm for hold_s
+    # latches the fallback: the feedforward takes its torque from an eq. 14 observer at pole_rad_s (run alongside
+    # all along) and the inversion moves to lambda_rad_s (null: unchanged), blended in over blend_s. The fault's
+    # limit (supervisor.oscillation_limit_nm) stays the hard one, above this one.
+    enabled: StrictBool = False
+    band_hz: tuple[Q(ge=0.5, le=200), Q(ge=1, le=400)] = (8.0, 25.0)
+    window_s: Q(ge=0.005, le=1) = 0.05
+    limit_nm: Q(gt=0, le=100) = 0.5
+    hold_s: Q(ge=0, le=5) = 0.05
+    pole_rad_s: Q(ge=1, le=1e5) = 500.0
+    lambda_rad_s: Q(ge=0.1, le=1e5) | None = 300.0
+    blend_s: Q(ge=0, le=5) = 0.1
+
+    @model_validator(mode="after")
+    def _band(self) -> ResonanceGuardConfig:
+        lo, hi = self.band_hz
+        if not lo < hi:
+            raise ValueError(f"band_hz [{lo:g}, {hi:g}]: expected [low, high] with low below high")
+        return self
+
+
 class ControllerConfig(_Model):
     observer: ObserverConfig = Field(default_factory=ObserverConfig)
     feedforward: FeedforwardConfig = Field(default_factory=FeedforwardConfig)
     feedback: FeedbackConfig = Field(default_factory=FeedbackConfig)
     limits: LimitsConfig = Field(default_factory=LimitsConfig)
     sensors: SensorsConfig = Field(default_factory=SensorsConfig)
+    resonance_guard: ResonanceGuardConfig = Field(default_factory=ResonanceGuardConfig)
+
+    @model_validator(mode="after")
+    def _guard_inversion(self) -> ControllerConfig:
+        g = self.resonance_guard
+        if g.enabled and g.lambda_rad_s is not None and self.feedforward.inversion != "model":
+            raise ValueError(f"resonance_guard.lambda_rad_s {g.lambda_rad_s:g}: the fallback moves the inversion's "
+                             "bandwidth only with feedforward.inversion: model (a Tustin filter would jump); set "
+                             "lambda_rad_s: null or inversion: model")
+        return self
 
 
 class LoopConfig(_Model):
@@ -553,6 +587,15 @@ class Config(_Model):
         if f >= 0.4 * rate:
             raise ValueError(f"supervisor.oscillation_above_hz {f:g} Hz: expected below 0.4 x loop.rate_hz = "
                              f"{0.4 * rate:g} Hz (the high-pass must lie well below the loop's Nyquist frequency)")
+        g = self.controller.resonance_guard
+        if g.enabled:
+            if g.band_hz[1] >= 0.4 * rate:
+                raise ValueError(f"controller.resonance_guard.band_hz upper edge {g.band_hz[1]:g} Hz: expected below "
+                                 f"0.4 x loop.rate_hz = {0.4 * rate:g} Hz")
+            lim = self.supervisor.oscillation_limit_nm
+            if lim is not None and g.limit_nm >= lim:
+                raise ValueError(f"controller.resonance_guard.limit_nm {g.limit_nm:g} N m: expected below "
+                                 f"supervisor.oscillation_limit_nm {lim:g} N m (the guard must act before the fault)")
         return self
 
 

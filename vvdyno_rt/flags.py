@@ -1,7 +1,7 @@
 """The per-tick sample flags and the supervisor's states and faults: defined once, dependency-free, for the
 controller, the tick, the run database readers (metrics, report, export) and the tests.
 
-Flags of a sample (rundb ``samples.flags``): bits 0-4 are the controller's, bits 8-10 the loop's.
+Flags of a sample (rundb ``samples.flags``): bits 0-5 are the controller's, bits 8-10 the loop's.
 """
 
 from __future__ import annotations
@@ -14,6 +14,7 @@ FLAG_SAT_LOW = 2  # U clamped at u_min
 FLAG_RATE_LIMITED = 4  # U rate-limited (limits.u_rate_per_s)
 FLAG_NONFINITE = 8  # a non-finite input or result: the safe U went out
 FLAG_RECOVERING = 16  # the feedback is handed back a speed error built up during saturation (recovery)
+FLAG_RESONANCE_FALLBACK = 32  # the resonance guard has tripped: the feedforward runs on its fast path (control/ringing.py)
 SATURATED = FLAG_SAT_HIGH | FLAG_SAT_LOW  # "U at a limit" (metrics' saturation fraction, the supervisor's hold)
 # the loop's (tick.py)
 FLAG_NO_NEW_CELL = 1 << 8  # this tick ran on a held (not new) torque-cell sample
@@ -26,6 +27,7 @@ FLAG_NAMES: dict[int, str] = {
     FLAG_RATE_LIMITED: "rate limited",
     FLAG_NONFINITE: "non-finite input",
     FLAG_RECOVERING: "saturation recovery",
+    FLAG_RESONANCE_FALLBACK: "resonance fallback",
     FLAG_NO_NEW_CELL: "no new torque-cell sample",
     FLAG_OVERRUN: "overrun / late",
     FLAG_BUS_ERROR: "bus error",

@@ -34,7 +34,7 @@ import numpy as np
 from .config import Config
 from .control.vehicle import RoadLoad
 from .control.vehicle import road_speed as _road_speed
-from .flags import SATURATED
+from .flags import FLAG_RESONANCE_FALLBACK, SATURATED
 from .units import MPH_MPS, RPM_RAD_S
 
 
@@ -83,10 +83,11 @@ def error_psd(x: np.ndarray, dt: float, nperseg: int = 4096) -> tuple[np.ndarray
 
 
 def cell_oscillation(cfg: Config, t_meas: np.ndarray, dt: float) -> np.ndarray:
-    """The supervisor's OSCILLATION statistic (supervisor.Oscillation) over a cell torque trace: RMS [N*m]."""
+    """The supervisor's OSCILLATION statistic (control/ringing.py RingMeter) over a cell torque trace: RMS [N*m]."""
     from scipy import signal  # offline only
 
-    from .supervisor import OSCILLATION_CLIP, highpass2
+    from .control.ringing import highpass2
+    from .supervisor import OSCILLATION_CLIP
 
     sv = cfg.supervisor
     x = np.asarray(t_meas, float)
@@ -262,6 +263,9 @@ def compute(cfg: Config, s: dict[str, np.ndarray], dt: float, skip_s: float = 1.
     out["cell_oscillation_max_nm"] = cell_oscillation_max(cfg, s["t_meas_nm"], dt)
     flags = s["flags"].astype(np.int64)
     out["u_saturated_fraction"] = float(np.mean((flags & SATURATED) != 0))
+    # the resonance guard (controller.resonance_guard): when it latched its fallback [s into the samples], or None
+    fb = np.nonzero(flags & FLAG_RESONANCE_FALLBACK)[0]
+    out["resonance_fallback_at_s"] = float(s["t_s"][fb[0]] - s["t_s"][0]) if len(fb) else None
     u_ff, u_fb = s["u_ff"][i0:], s["u_fb"][i0:]
     out["u_ff_rms"] = float(np.sqrt(np.mean(u_ff**2)))
     out["u_fb_rms"] = float(np.sqrt(np.mean(u_fb**2)))

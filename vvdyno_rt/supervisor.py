@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import math
 from .config import SupervisorConfig
+from .control.ringing import RingMeter
 from .flags import Fault, State
 
 _RUNNING = State.RUNNING
@@ -124,48 +125,7 @@ def cell_step_limits(cfg: SupervisorConfig, j_shaft_kgm2: float, k_nm_per_u: flo
             cfg.cell_torque_margin_nm, dt)
 
 
-class Oscillation:
-    """The cell torque's ringing: a 2nd-order Butterworth high-pass at ``above_hz`` (bilinear, pre-warped; DF2T),
-    clipped to +-``clip`` (OSCILLATION_CLIP x the limit: a torque step's one large transient must not hold the
-    average up for long), squared, averaged exponentially over ``window_s``: ``ms`` is the mean square [N^2 m^2].
-    The first sample sets the filter at rest on it (no start-up step). Pure arithmetic, ~10 multiply-adds a tick;
-    metrics.py runs the same filter offline (cell_oscillation_max_nm)."""
-
-    __slots__ = ("b0", "b1", "b2", "a1", "a2", "z1", "z2", "k", "ms", "primed", "clip")
-
-    def __init__(self, above_hz: float, window_s: float, dt: float, clip: float = math.inf):
-        self.b0, self.b1, self.b2, self.a1, self.a2 = highpass2(above_hz, dt)
-        self.clip = clip
-        self.k = min(1.0, dt / window_s)
-        self.z1 = self.z2 = self.ms = 0.0
-        self.primed = False
-
-    def step(self, x: float) -> float:
-        if not self.primed:
-            self.z2 = self.b2 * x
-            self.z1 = self.b1 * x + self.z2
-            self.primed = True
-        y = self.b0 * x + self.z1
-        self.z1 = self.b1 * x - self.a1 * y + self.z2
-        self.z2 = self.b2 * x - self.a2 * y
-        c = self.clip
-        if y > c:
-            y = c
-        elif y < -c:
-            y = -c
-        self.ms += self.k * (y * y - self.ms)
-        return self.ms
-
-
-OSCILLATION_CLIP = 3.0  # the high-passed torque is clipped at this many times the limit (Oscillation)
-
-
-def highpass2(f_hz: float, dt: float) -> tuple[float, float, float, float, float]:
-    """(b0, b1, b2, a1, a2) of a 2nd-order Butterworth high-pass at f_hz, bilinear with pre-warping."""
-    c = math.tan(math.pi * f_hz * dt)
-    r2 = math.sqrt(2.0)
-    n = 1.0 / (1.0 + r2 * c + c * c)
-    return n, -2.0 * n, n, 2.0 * (c * c - 1.0) * n, (1.0 - r2 * c + c * c) * n
+OSCILLATION_CLIP = 3.0  # the high-passed torque is clipped at this many times the limit (control/ringing.py RingMeter)
 
 
 class Supervisor:
@@ -195,7 +155,7 @@ class Supervisor:
         self._duty_k = min(1.0, dt / cfg.saturation_hold_s)
         self._duty_max = cfg.saturation_duty_max
         # shaft oscillation (OSCILLATION): the cell torque's RMS above oscillation_above_hz, squared limit
-        self.osc = (Oscillation(cfg.oscillation_above_hz, cfg.oscillation_window_s, dt,
+        self.osc = (RingMeter(cfg.oscillation_above_hz, cfg.oscillation_window_s, dt,
                                 OSCILLATION_CLIP * cfg.oscillation_limit_nm)
                     if cfg.oscillation_limit_nm is not None else None)
         self._osc_lim2 = cfg.oscillation_limit_nm ** 2 if cfg.oscillation_limit_nm is not None else math.inf

@@ -109,6 +109,13 @@ class Tick:
         if running:
             s = ctl.step(r.w, r.t_meas, r.dp)
             flags |= s.flags
+            if ctl.guard_tripped_now:  # once per controller: the resonance guard latched its fallback
+                ev = getattr(sup, "events", None)  # the live supervisor's event list (the replay has none)
+                if ev is not None:
+                    g = ctl.params.resonance_guard
+                    ev.append((t_s, "warning", "resonance_fallback",
+                               {"rms_nm": round(ctl.guard.trip_rms_nm, 3), "limit_nm": g.limit_nm,
+                                "band_hz": list(g.band_hz), "pole_rad_s": g.pole_rad_s, "lambda_rad_s": g.lambda_rad_s}))
             u = sup.command(s.u)
         else:
             s = None

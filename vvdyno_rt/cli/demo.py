@@ -231,7 +231,7 @@ def run(args) -> int:
                         "torque_err_true_bands_nm", "torque_err_true_mean_nm", "dyno_torque_noise_nm",
                         "torque_err_meas_lowpass_std_nm", "torque_err_true_lowpass_std_nm", "torque_err_true_at",
                         "road_fidelity_rms_rpm", "road_fidelity_max_rpm", "driver_err_std_rpm", "u_saturated_fraction",
-                        "cell_oscillation_max_nm",
+                        "cell_oscillation_max_nm", "resonance_fallback_at_s",
                         "period_jitter_p50_us", "period_jitter_p99_us", "period_jitter_p999_us",
                         "overruns", "overrun_fraction", "missing_ticks_in_window", "compute_p99_us", "frames_missed", "fault"])
     print(f"demo: {verdict}", file=sys.stderr if args.json else sys.stdout)

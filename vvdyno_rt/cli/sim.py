@@ -17,7 +17,7 @@ KEYS = ["speed_track_rms_rpm", "speed_track_max_rpm", "torque_err_true_fullband_
         "torque_err_true_above_10hz_std_nm", "torque_err_true_bands_nm", "torque_err_true_mean_nm", "dyno_torque_noise_nm",
         "torque_err_meas_lowpass_std_nm", "torque_err_true_lowpass_std_nm",
         "torque_err_true_at", "road_fidelity_rms_rpm", "driver_err_std_rpm", "u_saturated_fraction",
-        "cell_oscillation_max_nm", "realtime_factor", "steps", "db"]
+        "cell_oscillation_max_nm", "resonance_fallback_at_s", "realtime_factor", "steps", "db"]
 
 
 def add_arguments(p) -> None:

@@ -4,7 +4,8 @@ Pure and deterministic: no I/O, no clock, no globals; the same inputs give the s
 parameters (control/params.py; ``Controller.from_config`` adapts a Config), importable with numpy alone.
     step(w [rad/s], T_meas [N*m, raw from the cell], dP [Pa]) -> Step(u, w_v, t_veh_hat, t_ff, u_ff, u_fb, flags)
 One step reads: observer -> virtual vehicle -> feedforward -> saturation recovery -> feedback -> adaptive
-gain -> limits.
+gain -> limits. With a resonance guard (ringing.py), a fast eq. 14 observer runs alongside and, once the cell's
+ringing has tripped the guard, the feedforward takes its torque and a faster inversion (blended in).
 """
 
 from __future__ import annotations
@@ -12,15 +13,18 @@ from __future__ import annotations
 import math
 from typing import NamedTuple
 
-from ..flags import (FLAG_NONFINITE, FLAG_RATE_LIMITED, FLAG_RECOVERING, FLAG_SAT_HIGH, FLAG_SAT_LOW,  # noqa: F401
-                     SATURATED)
+from ..flags import (FLAG_NONFINITE, FLAG_RATE_LIMITED, FLAG_RECOVERING, FLAG_RESONANCE_FALLBACK,  # noqa: F401
+                     FLAG_SAT_HIGH, FLAG_SAT_LOW, SATURATED)
 from .adaptive import AdaptiveGain
 from .design import DesignError, FeedbackDesign, synthesize
 from .feedback import Feedback
 from .feedforward import Feedforward
+from .feedforward import ModelInversion
 from .kalman import build_observer
+from .observer import TorqueObserver
 from .params import ControllerParams
 from .recovery import SaturationRecovery
+from .ringing import ResonanceGuard
 from .vehicle import VirtualVehicle
 
 
@@ -70,6 +74,17 @@ class Controller:
         self.u = self.safe_u
         self.flags = 0  # the last step's (the recovery reads it: was U clamped?)
         self.last = Step(self.safe_u, 0.0, 0.0, 0.0, 0.0, 0.0, 0)
+        g = p.resonance_guard
+        self.guard: ResonanceGuard | None = None
+        self.fast_obs: TorqueObserver | None = None
+        self.guard_tripped_now = False  # this step tripped the guard (the tick reports it as an event)
+        if g is not None:
+            self.guard = ResonanceGuard(g.band_hz, g.window_s, g.limit_nm, g.hold_s, g.blend_s, dt)
+            self.fast_obs = TorqueObserver(o.j_trans, g.pole_rad_s, dt, 3)
+            inv = self.ff.inv
+            self._gl0 = self._gl1 = getattr(inv, "gl", 0.0)
+            if g.lambda_rad_s is not None and isinstance(inv, ModelInversion):
+                self._gl1 = (1.0 - math.exp(-g.lambda_rad_s * dt)) / inv.ea
 
     @classmethod
     def from_config(cls, cfg, design: FeedbackDesign | None = None) -> Controller:  # noqa: ANN001 - a Config
@@ -105,6 +120,10 @@ class Controller:
             self.adaptive.reset()
         self.flags = 0
         self.last = Step(self.u, w, t_meas, self.ff.t_ff, 0.0, 0.0, 0)
+        if self.guard is not None:
+            self.fast_obs.reset(w, t_meas)
+            self.guard.reset()
+            self.guard_tripped_now = False
 
     def step(self, w: float, t_meas_raw: float, dp_pa: float) -> Step:
         if not (math.isfinite(w) and math.isfinite(t_meas_raw) and math.isfinite(dp_pa)):
@@ -119,12 +138,24 @@ class Controller:
         t_hat = obs.step(t_meas, w)
         w_v = self.vehicle.step(t_hat)
         t_use = obs.t_ff + self.prediction_s * obs.t_rate if self.prediction_s else obs.t_ff  # i11: the feedforward's estimate
+        flags = 0
+        g = self.guard
+        if g is not None:
+            t_fast = self.fast_obs.step(t_meas, w)
+            self.guard_tripped_now = g.step(t_meas)
+            if g.tripped:
+                beta = g.beta
+                t_use += beta * (t_fast - t_use)
+                if self._gl1 != self._gl0:
+                    self.ff.inv.gl = self._gl0 + beta * (self._gl1 - self._gl0)
+                flags = FLAG_RESONANCE_FALLBACK
         u_ff = self.ff.step(t_use, self.vehicle.road.torque(w_v), w_v, dp_pa)
         rec = self.recovery
         e = w_v - obs.w_fb  # the speed the feedback sees (the observer's low-pass on w, if any)
         if rec.on and (self.flags & SATURATED or rec.delta != 0.0 or rec.hold is not None):
             e = rec.error(e, self.flags)  # (otherwise it would return e unchanged)
-        flags = FLAG_RECOVERING if rec.delta != 0.0 else 0
+        if rec.delta != 0.0:
+            flags |= FLAG_RECOVERING
         fb = self.fb
         # the band boost (if any) is for tracking in the linear range: not while U was clamped or the recovery runs
         u_fb = fb.step(e, w, not (flags & FLAG_RECOVERING or self.flags & SATURATED))

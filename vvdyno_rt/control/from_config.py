@@ -11,7 +11,7 @@ import math
 from ..config import CoastdownRoadLoad, Config, VehicleConfig
 from ..units import G
 from .params import (ControllerParams, FeedbackParams, FeedforwardParams, LimitsParams, NoiseModel, ObserverParams,
-                     RoadLoadParams, VehicleParams)
+                     ResonanceGuardParams, RoadLoadParams, VehicleParams)
 
 
 def road_load(veh: VehicleConfig) -> RoadLoadParams:
@@ -94,7 +94,16 @@ def controller(cfg: Config) -> ControllerParams:
         limits=LimitsParams(lim.u_min, lim.u_max, lim.u_rate_per_s, lim.safe_u),
         torque_sign=float(c.sensors.torque_sign),
         torque_offset_nm=c.sensors.torque_offset_nm,
+        resonance_guard=resonance_guard(cfg),
     )
+
+
+def resonance_guard(cfg: Config) -> ResonanceGuardParams | None:
+    g = cfg.controller.resonance_guard
+    if not g.enabled:
+        return None
+    return ResonanceGuardParams(band_hz=(float(g.band_hz[0]), float(g.band_hz[1])), window_s=g.window_s, limit_nm=g.limit_nm, hold_s=g.hold_s,
+                                pole_rad_s=g.pole_rad_s, lambda_rad_s=g.lambda_rad_s, blend_s=g.blend_s)
 
 
 def design(cfg: Config, *, delay_samples: int = 1):  # noqa: ANN201 - a control.design.FeedbackDesign

@@ -112,6 +112,19 @@ class LimitsParams:
 
 
 @dataclass(frozen=True, slots=True)
+class ResonanceGuardParams:
+    """The resonance guard (control/ringing.py): trip on the cell's ringing, then the fast feedforward path."""
+
+    band_hz: tuple[float, float] = (8.0, 25.0)
+    window_s: float = 0.05
+    limit_nm: float = 0.5
+    hold_s: float = 0.05
+    pole_rad_s: float = 500.0  # the fallback's eq. 14 observer (order 3)
+    lambda_rad_s: float | None = 300.0  # the fallback's inversion bandwidth (None: unchanged)
+    blend_s: float = 0.1
+
+
+@dataclass(frozen=True, slots=True)
 class ControllerParams:
     dt_s: float
     j_shaft_kgm2: float
@@ -123,3 +136,4 @@ class ControllerParams:
     limits: LimitsParams
     torque_sign: float = 1.0
     torque_offset_nm: float = 0.0
+    resonance_guard: ResonanceGuardParams | None = None  # None: off

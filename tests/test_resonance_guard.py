@@ -1,0 +1,158 @@
+"""Issue 11 item 3: the resonance guard (control/ringing.py, controller.resonance_guard in config/noise-aware.yaml).
+
+The noise-aware layer's slow feedforward filter rings up a compliant shaft's mode at 9-16 Hz into the OSCILLATION
+fault; the guard sees the ringing in 8-25 Hz early and falls back to the default's fast feedforward path, which
+holds the mode down. It must not trip in normal driving, and until it trips it must change nothing."""
+
+import math
+
+import numpy as np
+import pytest
+from scipy import signal
+
+from vvdyno_rt import sim
+from vvdyno_rt.config import Config, ConfigError, PlantConfig, load, load_config
+from vvdyno_rt.control.core import Controller
+from vvdyno_rt.control.ringing import BandMeter, ResonanceGuard
+from vvdyno_rt.flags import FLAG_RESONANCE_FALLBACK
+
+DT = 1e-3
+NA = ["config/paper-rig.yaml", "config/noise-aware.yaml"]
+
+
+def test_the_band_meter_is_a_4th_order_butterworth_high_and_low_pass():
+    """The guard's statistic, tick by tick, is scipy's Butterworth HP(8 Hz) x LP(25 Hz), squared, averaged."""
+    x = np.random.default_rng(3).normal(0.0, 1.0, 4000) + 40.0  # an offset: a constant torque is no ringing
+    m = BandMeter(8.0, 25.0, 0.05, DT)
+    got = np.array([m.step(v) for v in x])
+    sos = np.vstack([signal.butter(4, 8.0, "highpass", fs=1 / DT, output="sos"),
+                     signal.butter(4, 25.0, "lowpass", fs=1 / DT, output="sos")])
+    y = signal.sosfilt(sos, x - x[0])
+    k = DT / 0.05
+    ref = signal.lfilter([k], [1.0, -(1.0 - k)], y * y)
+    assert np.max(np.abs(got - ref)) < 1e-9 * max(1.0, ref.max())
+    w, h = signal.sosfreqz(sos, worN=[2.0, 12.0, 100.0], fs=1 / DT)
+    assert abs(h[0]) < 0.02 and abs(abs(h[1]) - 1.0) < 0.1 and abs(h[2]) < 0.01  # the band is where the modes are
+
+
+def _guard(**kw):
+    p = dict(band_hz=(8.0, 25.0), window_s=0.05, limit_nm=0.5, hold_s=0.05, blend_s=0.1, dt=DT)
+    p.update(kw)
+    return ResonanceGuard(**p)
+
+
+def _trip_time(g, x):
+    for k, v in enumerate(x):
+        if g.step(v):
+            return k * DT
+    return None
+
+
+def test_the_guard_trips_on_sustained_ringing_not_on_noise_or_a_short_burst():
+    t = np.arange(0, 3.0, DT)
+    # the cell's own noise (0.3 N m per sample, 0.05 N m steps) is far below the limit in the band
+    noise = np.round((20.0 + np.random.default_rng(2).normal(0, 0.3, len(t))) / 0.05) * 0.05
+    assert _trip_time(_guard(), noise) is None
+    # KNOWN LIMIT (README): a torque step sharper than the emulator's cycles give (10 N m within ~0.1 s) rings the
+    # 4th-order band-pass itself long enough to trip it -- the fallback is the default's path: safe, less quiet
+    assert _trip_time(_guard(), np.where(t > 0.5, 10.0, 0.0)) is not None
+    # a 12 Hz ringing of 0.5 N m amplitude (RMS 0.35) is below the limit; of 1 N m (RMS 0.71) it trips
+    assert _trip_time(_guard(), 0.5 * np.sin(2 * math.pi * 12 * t)) is None
+    g = _guard()
+    tt = _trip_time(g, 30.0 + 1.0 * np.sin(2 * math.pi * 12 * t))
+    assert tt is not None and 0.05 < tt < 0.3 and g.tripped and 0.5 < g.trip_rms_nm < 0.75
+    # a ring that comes and goes shorter than the hold does not trip
+    burst = np.where((t % 0.5) < 0.04, 3.0 * np.sin(2 * math.pi * 12 * t), 0.0)
+    assert _trip_time(_guard(hold_s=0.2), burst) is None
+
+
+def test_a_tripped_guard_blends_in_and_stays_latched_through_a_reset():
+    t = np.arange(0, 1.0, DT)
+    g2 = _guard(blend_s=0.1)
+    x = np.sin(2 * math.pi * 12 * t)
+    k = next(i for i, v in enumerate(x) if g2.step(v))
+    betas = [g2.beta] + [(g2.step(0.0), g2.beta)[1] for _ in range(120)]
+    assert betas[0] == pytest.approx(DT / 0.1) and np.all(np.diff(betas) >= 0) and betas[-1] == 1.0
+    assert betas[49] == pytest.approx(0.5, abs=0.011)
+    g2.reset()
+    assert g2.tripped and g2.beta == 1.0 and not g2.step(0.0)  # the driveline did not change between two runs
+    assert k * DT < 0.3
+
+
+def test_an_untripped_guard_changes_nothing():
+    """The same inputs through the noise-aware controller with and without the guard: bit-identical commands
+    while the guard has not tripped (a torque history with a 30 N m tip-in, noise and a ramp, no ringing)."""
+    cfg_on = load_config(NA)
+    cfg_off = load_config(NA, ["controller.resonance_guard.enabled=false"])
+    a, b = Controller.from_config(cfg_on), Controller.from_config(cfg_off)
+    assert a.guard is not None and b.guard is None
+    rng = np.random.default_rng(5)
+    dp = cfg_on.rig.dp_nominal_pa
+    for c in (a, b):
+        c.reset(10.0, 5.0, dp)
+    w = 10.0
+    for k in range(6000):
+        tq = 5.0 + 30.0 * (1.0 - math.exp(-max(0, k - 2000) * DT / 0.5)) + 0.01 * max(0, k - 4000) + rng.normal(0, 0.3)
+        sa, sb = a.step(w, tq, dp), b.step(w, tq, dp)
+        assert sa == sb, (k, sa, sb)
+        w += 0.001 * (sa.w_v - w) * 50
+    assert not a.guard.tripped
+
+
+@pytest.mark.parametrize("f_hz", [12.0])
+def test_noise_aware_on_a_compliant_shaft_falls_back_instead_of_faulting(f_hz):
+    """Without the guard the noise-aware layer rings a 12 Hz shaft up into OSCILLATION within 2 s; with it the
+    guard trips within a second, the event says so, and the run goes on without a fault and without ringing
+    beyond the fault's limit."""
+    pc = PlantConfig()
+    pc.shaft.resonance_hz = f_hz
+    off = sim.run(load(Config, NA, ["controller.resonance_guard.enabled=false"]), pc, duration_s=6.0)
+    assert off.fault == "OSCILLATION" and off.metrics["fault_t_s"] < 3.0
+    on = sim.run(load(Config, NA, []), pc, duration_s=6.0)
+    assert on.fault == "NONE", on.metrics.get("fault_detail")
+    assert on.metrics["resonance_fallback_at_s"] is not None and on.metrics["resonance_fallback_at_s"] < 1.5
+    ev = [e for e in on.events if e[2] == "resonance_fallback"]
+    assert len(ev) == 1 and ev[0][3]["rms_nm"] > 0.5 and ev[0][3]["band_hz"] == [8.0, 25.0]
+    fl = on.samples["flags"].astype(int)
+    first = int(np.argmax((fl & FLAG_RESONANCE_FALLBACK) != 0))
+    assert ((fl[first:] & FLAG_RESONANCE_FALLBACK) != 0).all()  # latched
+    assert on.metrics["cell_oscillation_max_nm"] < 4.0
+    # after the fallback the mode is held down: the last 2 s ring less than the ring-up did at the trip
+    cell = on.samples["t_meas_nm"]
+    m = BandMeter(8.0, 25.0, 0.05, DT)
+    rms = np.sqrt([m.step(v) for v in cell])
+    assert rms[-2000:].max() < ev[0][3]["rms_nm"], (rms[-2000:].max(), ev[0][3])
+
+
+def test_noise_aware_on_a_rigid_shaft_never_falls_back():
+    """US06's hardest minute (the tip-in at 48.8 s that a plain 5 Hz high-pass mistook for ringing): no trip, and
+    the guard's statistic stays well under its limit (0.20 N m at most over the whole cycle, measured)."""
+    r = sim.run(load(Config, NA, []), _plant_cycle("us06"), duration_s=60.0)
+    assert r.fault == "NONE" and r.metrics["resonance_fallback_at_s"] is None
+    m = BandMeter(8.0, 25.0, 0.05, DT)
+    rms = np.sqrt([m.step(v) for v in r.samples["t_meas_nm"]])
+    assert rms[1000:].max() < 0.5 * 0.6, rms[1000:].max()
+
+
+def _plant_cycle(cycle):
+    pc = PlantConfig()
+    pc.driver.cycle = cycle
+    return pc
+
+
+@pytest.mark.parametrize("sets, words", [
+    (["controller.resonance_guard.limit_nm=5"], ["resonance_guard.limit_nm", "oscillation_limit_nm", "before the fault"]),
+    (["controller.resonance_guard.band_hz=[25, 8]"], ["band_hz", "low below high"]),
+    (["controller.feedforward.inversion=tustin"], ["resonance_guard.lambda_rad_s", "inversion: model"]),
+    (["controller.resonance_guard.band_hz=[8, 250]", "loop.rate_hz=500"], ["band_hz", "0.4 x loop.rate_hz"]),
+])
+def test_a_bad_guard_setting_names_the_field(sets, words):
+    with pytest.raises(ConfigError) as ei:
+        load_config(NA, sets)
+    msg = str(ei.value)
+    assert all(w in msg for w in words), msg
+
+
+def test_the_default_controller_has_no_guard():
+    assert Config().controller.resonance_guard.enabled is False
+    assert Controller.from_config(load_config(["config/paper-rig.yaml"])).guard is None

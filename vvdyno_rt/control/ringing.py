@@ -1,0 +1,170 @@
+"""The cell torque's ringing, and the controller's answer to a driveline mode it rings up.
+
+RingMeter is the one statistic both use: the supervisor's OSCILLATION fault (supervisor.py) and, below its limit,
+the controller's ResonanceGuard. metrics.py runs the same filter offline (cell_oscillation_max_nm).
+
+ResonanceGuard (controller.resonance_guard, issue 11): a slow feedforward filter (the noise-aware observer's)
+leaves the dyno's side of a compliant shaft free to move at a torsional mode below ~18 Hz, and the loop rings
+the mode up; the default's fast path (eq. 14 at 500 rad/s into an inversion at lambda 300 rad/s) passes the
+shaft's torque on at once and holds the mode down, at the price of the cell's noise in the dyno's torque. The
+guard measures the ringing in a band (BandMeter: 4th-order Butterworth high- and low-pass, 8-25 Hz by default,
+where a tip-in's transient has little: its highest 50 ms RMS on US06 is 0.20 N m, a 12 Hz ring-up passes 0.5 N m
+0.66 s after the start); once it has stayed above ``limit_nm`` for ``hold_s`` it latches the fallback: the
+feedforward takes its torque from a fast eq. 14 observer that has run alongside all along, and the inversion
+moves to ``lambda_rad_s``, both blended in over ``blend_s``. It stays latched for the controller's life (the
+driveline does not change between two runs). Pure arithmetic: no clock, no I/O.
+"""
+
+from __future__ import annotations
+
+import math
+
+
+def highpass2(f_hz: float, dt: float) -> tuple[float, float, float, float, float]:
+    """(b0, b1, b2, a1, a2) of a 2nd-order Butterworth high-pass at f_hz, bilinear with pre-warping."""
+    c = math.tan(math.pi * f_hz * dt)
+    r2 = math.sqrt(2.0)
+    n = 1.0 / (1.0 + r2 * c + c * c)
+    return n, -2.0 * n, n, 2.0 * (c * c - 1.0) * n, (1.0 - r2 * c + c * c) * n
+
+
+class RingMeter:
+    """The cell torque's ringing: a 2nd-order Butterworth high-pass at ``above_hz`` (bilinear, pre-warped; DF2T),
+    clipped to +-``clip`` (a torque step's one large transient must not hold the average up for long), squared,
+    averaged exponentially over ``window_s``: ``ms`` is the mean square [N^2 m^2]. The first sample sets the
+    filter at rest on it (no start-up step). ~10 multiply-adds a tick."""
+
+    __slots__ = ("b0", "b1", "b2", "a1", "a2", "z1", "z2", "k", "ms", "primed", "clip")
+
+    def __init__(self, above_hz: float, window_s: float, dt: float, clip: float = math.inf):
+        self.b0, self.b1, self.b2, self.a1, self.a2 = highpass2(above_hz, dt)
+        self.clip = clip
+        self.k = min(1.0, dt / window_s)
+        self.z1 = self.z2 = self.ms = 0.0
+        self.primed = False
+
+    def restart(self) -> None:
+        """At rest again on the next sample (a new run)."""
+        self.z1 = self.z2 = self.ms = 0.0
+        self.primed = False
+
+    def step(self, x: float) -> float:
+        if not self.primed:
+            self.z2 = self.b2 * x
+            self.z1 = self.b1 * x + self.z2
+            self.primed = True
+        y = self.b0 * x + self.z1
+        self.z1 = self.b1 * x - self.a1 * y + self.z2
+        self.z2 = self.b2 * x - self.a2 * y
+        c = self.clip
+        if y > c:
+            y = c
+        elif y < -c:
+            y = -c
+        self.ms += self.k * (y * y - self.ms)
+        return self.ms
+
+
+def _biquad(kind: str, f_hz: float, q: float, dt: float) -> tuple[float, float, float, float, float]:
+    """(b0, b1, b2, a1, a2) of a 2nd-order low- or high-pass section of quality q, bilinear, pre-warped."""
+    c = math.tan(math.pi * f_hz * dt)
+    n = 1.0 / (1.0 + c / q + c * c)
+    a1, a2 = 2.0 * (c * c - 1.0) * n, (1.0 - c / q + c * c) * n
+    if kind == "low":
+        return c * c * n, 2.0 * c * c * n, c * c * n, a1, a2
+    return n, -2.0 * n, n, a1, a2
+
+
+_Q4 = (1.0 / (2.0 * math.cos(math.pi / 8)), 1.0 / (2.0 * math.cos(3 * math.pi / 8)))  # 4th-order Butterworth
+
+
+def band4(lo_hz: float, hi_hz: float, dt: float) -> list[tuple[float, float, float, float, float]]:
+    """A 4th-order Butterworth high-pass at lo_hz then a 4th-order Butterworth low-pass at hi_hz: 4 sections."""
+    return [_biquad("high", lo_hz, q, dt) for q in _Q4] + [_biquad("low", hi_hz, q, dt) for q in _Q4]
+
+
+class BandMeter:
+    """RingMeter's statistic through ``band4``: the mean square ``ms`` [N^2 m^2] of the cell torque in the band
+    (clipped at +-``clip``), averaged exponentially over ``window_s``. Starts at rest on its first sample."""
+
+    __slots__ = ("secs", "z", "k", "ms", "primed", "clip", "x0")
+
+    def __init__(self, lo_hz: float, hi_hz: float, window_s: float, dt: float, clip: float = math.inf):
+        self.secs = tuple(band4(lo_hz, hi_hz, dt))
+        self.z = [0.0] * (2 * len(self.secs))
+        self.k = min(1.0, dt / window_s)
+        self.clip = clip
+        self.ms = 0.0
+        self.primed = False
+        self.x0 = 0.0
+
+    def restart(self) -> None:
+        self.z = [0.0] * (2 * len(self.secs))
+        self.ms = 0.0
+        self.primed = False
+
+    def step(self, x: float) -> float:
+        if not self.primed:  # the high-pass at rest on the first sample: its input is x - x0 (a constant is no ring)
+            self.x0 = x
+            self.primed = True
+        y = x - self.x0
+        z = self.z
+        i = 0
+        for b0, b1, b2, a1, a2 in self.secs:
+            x_in = y
+            y = b0 * x_in + z[i]
+            z[i] = b1 * x_in - a1 * y + z[i + 1]
+            z[i + 1] = b2 * x_in - a2 * y
+            i += 2
+        c = self.clip
+        if y > c:
+            y = c
+        elif y < -c:
+            y = -c
+        self.ms += self.k * (y * y - self.ms)
+        return self.ms
+
+
+GUARD_CLIP = 3.0  # the guard's meter clips the high-passed torque at this many times its limit (as the supervisor)
+
+
+class ResonanceGuard:
+    """The trip logic of the fallback (module doc). step(t_meas) -> True on the tick the guard trips; then
+    ``tripped`` stays True and ``beta`` ramps 0 -> 1 over the blend (the share of the fallback's path)."""
+
+    __slots__ = ("meter", "lim2", "hold_s", "dt", "over_s", "tripped", "beta", "dbeta", "trip_rms_nm")
+
+    def __init__(self, band_hz: tuple[float, float], window_s: float, limit_nm: float, hold_s: float,
+                 blend_s: float, dt: float):
+        self.meter = BandMeter(band_hz[0], band_hz[1], window_s, dt, GUARD_CLIP * limit_nm)
+        self.lim2 = limit_nm * limit_nm
+        self.hold_s = hold_s
+        self.dt = dt
+        self.over_s = 0.0
+        self.tripped = False
+        self.beta = 0.0
+        self.dbeta = 1.0 if blend_s <= 0 else min(1.0, dt / blend_s)
+        self.trip_rms_nm = math.nan
+
+    def reset(self) -> None:
+        """A new run: the meter starts at rest; a tripped guard stays tripped, fully on its fallback."""
+        self.meter.restart()
+        self.over_s = 0.0
+        if self.tripped:
+            self.beta = 1.0
+
+    def step(self, t_meas: float) -> bool:
+        if self.tripped:
+            b = self.beta + self.dbeta
+            self.beta = 1.0 if b > 1.0 else b
+            return False
+        if self.meter.step(t_meas) > self.lim2:
+            self.over_s += self.dt
+            if self.over_s > self.hold_s:
+                self.tripped = True
+                self.trip_rms_nm = math.sqrt(self.meter.ms)
+                self.beta = self.dbeta
+                return True
+        else:
+            self.over_s = 0.0
+        return False
