@@ -5,11 +5,10 @@
 # 0.0291 N*m (paper-literal 0.0312, paper-rig 0.133). Cell noise doubled in the plant: 1.78 (paper-literal 4.87); in the
 # plant and in sensors.*: 2.53. PM 47.6 deg, GM 16.3 dB (vvdyno-rt design). Not the default yet: its 0-10 Hz error is
 # 1.2x the default's (below 0.8 N*m only at phase margins ~37 deg: README); verify response at 0.5 mph/s settles in
-# 80 / 72 ms instead of 39 / 29 ms (inside the regulation's 100 ms, not our 50 ms goal); and NOT for a driveline with a
-# torsional mode below ~18 Hz: on a 9, 12 or 16 Hz compliant shaft it rings the mode up into the OSCILLATION fault
-# (1.5-3.8 s; as paper-literal at 12 Hz); the slow feedforward filter no longer passes the shaft's torque on at once,
-# which is what makes the dyno a wall at the mode with the default controller (20 and 30 Hz: stable, 1.61 and 1.42
-# N*m at the dyno's flange; README, Configuration).
+# 80 / 72 ms instead of 39 / 29 ms (inside the regulation's 100 ms, not our 50 ms goal). On a driveline with a
+# torsional mode below ~18 Hz the slow feedforward filter rings the mode up (without the guard below: OSCILLATION at
+# 1.5-3.8 s on 9-16 Hz shafts); the resonance guard falls back to the default's fast path at 0.65-1.66 s and the run
+# goes on at the default's fidelity (~5 N*m at the flange); 20 and 30 Hz: no fallback, 1.61 and 1.42 N*m (README).
 controller:
   observer:
     kind: kalman                  # steady-state Kalman filters designed on the noise model below (kalman.py)
