@@ -13,30 +13,32 @@ from scipy import signal
 from vvdyno_rt import sim
 from vvdyno_rt.config import Config, ConfigError, PlantConfig, load, load_config
 from vvdyno_rt.control.core import Controller
-from vvdyno_rt.control.ringing import BandMeter, ResonanceGuard
+from vvdyno_rt.control.ringing import BandMeter, BandPass, ResonanceGuard
 from vvdyno_rt.flags import FLAG_RESONANCE_FALLBACK
 
 DT = 1e-3
 NA = ["config/paper-rig.yaml", "config/noise-aware.yaml"]
 
 
-def test_the_band_meter_is_a_4th_order_butterworth_high_and_low_pass():
-    """The guard's statistic, tick by tick, is scipy's Butterworth HP(8 Hz) x LP(25 Hz), squared, averaged."""
+def test_the_band_filter_is_a_4th_order_butterworth_high_and_low_pass():
+    """The guard's band, tick by tick, is scipy's Butterworth HP(8 Hz) x LP(25 Hz); BandMeter squares and averages."""
     x = np.random.default_rng(3).normal(0.0, 1.0, 4000) + 40.0  # an offset: a constant torque is no ringing
-    m = BandMeter(8.0, 25.0, 0.05, DT)
-    got = np.array([m.step(v) for v in x])
+    bp = BandPass(8.0, 25.0, DT)
+    got = np.array([bp.step(v) for v in x])
     sos = np.vstack([signal.butter(4, 8.0, "highpass", fs=1 / DT, output="sos"),
                      signal.butter(4, 25.0, "lowpass", fs=1 / DT, output="sos")])
     y = signal.sosfilt(sos, x - x[0])
+    assert np.max(np.abs(got - y)) < 1e-9
+    m = BandMeter(8.0, 25.0, 0.05, DT)
+    ms = np.array([m.step(v) for v in x])
     k = DT / 0.05
-    ref = signal.lfilter([k], [1.0, -(1.0 - k)], y * y)
-    assert np.max(np.abs(got - ref)) < 1e-9 * max(1.0, ref.max())
-    w, h = signal.sosfreqz(sos, worN=[2.0, 12.0, 100.0], fs=1 / DT)
+    assert np.max(np.abs(ms - signal.lfilter([k], [1.0, -(1.0 - k)], y * y))) < 1e-9
+    _, h = signal.sosfreqz(sos, worN=[2.0, 12.0, 100.0], fs=1 / DT)
     assert abs(h[0]) < 0.02 and abs(abs(h[1]) - 1.0) < 0.1 and abs(h[2]) < 0.01  # the band is where the modes are
 
 
 def _guard(**kw):
-    p = dict(band_hz=(8.0, 25.0), window_s=0.05, limit_nm=0.5, hold_s=0.05, blend_s=0.1, dt=DT)
+    p = dict(band_hz=(8.0, 25.0), amplitude_nm=0.5, lobes=4, growth_min=0.7, blend_s=0.1, dt=DT)
     p.update(kw)
     return ResonanceGuard(**p)
 
@@ -48,35 +50,45 @@ def _trip_time(g, x):
     return None
 
 
-def test_the_guard_trips_on_sustained_ringing_not_on_noise_or_a_short_burst():
-    t = np.arange(0, 3.0, DT)
-    # the cell's own noise (0.3 N m per sample, 0.05 N m steps) is far below the limit in the band
-    noise = np.round((20.0 + np.random.default_rng(2).normal(0, 0.3, len(t))) / 0.05) * 0.05
-    assert _trip_time(_guard(), noise) is None
-    # KNOWN LIMIT (README): a torque step sharper than the emulator's cycles give (10 N m within ~0.1 s) rings the
-    # 4th-order band-pass itself long enough to trip it -- the fallback is the default's path: safe, less quiet
-    assert _trip_time(_guard(), np.where(t > 0.5, 10.0, 0.0)) is not None
-    # a 12 Hz ringing of 0.5 N m amplitude (RMS 0.35) is below the limit; of 1 N m (RMS 0.71) it trips
-    assert _trip_time(_guard(), 0.5 * np.sin(2 * math.pi * 12 * t)) is None
+T = np.arange(0, 3.0, DT)
+
+
+@pytest.mark.parametrize("name, x", [
+    ("a 1000 N m step at once", np.where(T > 0.5, 1000.0, 0.0)),
+    ("a 95 N m e-motor tip-in, 10 ms", np.where(T > 0.5, 95.0 * (1.0 - np.exp(-(T - 0.5) / 0.01)), 0.0)),
+    ("50 N m steps up and down every 0.4 s", 50.0 * ((T // 0.4) % 2)),
+    ("the cell's noise doubled, quantized", np.round(np.random.default_rng(2).normal(20.0, 0.6, len(T)) / 0.05) * 0.05),
+    ("a 12 Hz ring of 0.4 N m", 0.4 * np.sin(2 * math.pi * 12 * T)),
+    ("a 40 Hz ring of 1 N m (above the band: noise-aware is stable at 30 Hz)", np.sin(2 * math.pi * 40 * T)),
+])
+def test_the_guard_does_not_trip_on_steps_noise_or_small_rings(name, x):
+    """A step rings the band filter as well, but its lobes die by 0.27-0.44 per lobe after the second: at most two
+    in a row, whatever its size (the RMS statistic of the supervisor cannot tell it from a ringing)."""
+    assert _trip_time(_guard(), x) is None, name
+
+
+@pytest.mark.parametrize("name, x, t_max", [
+    ("a 12 Hz ring of 0.6 N m", 30.0 + 0.6 * np.sin(2 * math.pi * 12 * T), 0.3),
+    ("the same in the cell's noise", 30.0 + 0.6 * np.sin(2 * math.pi * 12 * T)
+     + np.random.default_rng(4).normal(0, 0.3, len(T)), 0.3),
+    ("a 12 Hz ring-up from 0.05 N m (x e per 0.29 s)", 0.05 * np.exp(T * 3.5) * np.sin(2 * math.pi * 12 * T), 0.95),
+    ("a 9 Hz ring of 1 N m", np.sin(2 * math.pi * 9 * T), 0.4),
+])
+def test_the_guard_trips_on_a_ring_that_holds_or_grows(name, x, t_max):
     g = _guard()
-    tt = _trip_time(g, 30.0 + 1.0 * np.sin(2 * math.pi * 12 * t))
-    assert tt is not None and 0.05 < tt < 0.3 and g.tripped and 0.5 < g.trip_rms_nm < 0.75
-    # a ring that comes and goes shorter than the hold does not trip
-    burst = np.where((t % 0.5) < 0.04, 3.0 * np.sin(2 * math.pi * 12 * t), 0.0)
-    assert _trip_time(_guard(hold_s=0.2), burst) is None
+    tt = _trip_time(g, x)
+    assert tt is not None and tt < t_max and g.tripped and g.trip_amplitude_nm >= 0.5, (name, tt)
 
 
 def test_a_tripped_guard_blends_in_and_stays_latched_through_a_reset():
-    t = np.arange(0, 1.0, DT)
-    g2 = _guard(blend_s=0.1)
-    x = np.sin(2 * math.pi * 12 * t)
-    k = next(i for i, v in enumerate(x) if g2.step(v))
-    betas = [g2.beta] + [(g2.step(0.0), g2.beta)[1] for _ in range(120)]
-    assert betas[0] == pytest.approx(DT / 0.1) and np.all(np.diff(betas) >= 0) and betas[-1] == 1.0
+    g = _guard(blend_s=0.1)
+    k = _trip_time(g, np.sin(2 * math.pi * 12 * T))
+    assert k is not None and g.beta == pytest.approx(DT / 0.1)
+    betas = [g.beta] + [(g.step(0.0), g.beta)[1] for _ in range(120)]
+    assert np.all(np.diff(betas) >= 0) and betas[-1] == 1.0
     assert betas[49] == pytest.approx(0.5, abs=0.011)
-    g2.reset()
-    assert g2.tripped and g2.beta == 1.0 and not g2.step(0.0)  # the driveline did not change between two runs
-    assert k * DT < 0.3
+    g.reset()
+    assert g.tripped and g.beta == 1.0 and not g.step(0.0)  # the driveline did not change between two runs
 
 
 def test_an_untripped_guard_changes_nothing():
@@ -112,26 +124,22 @@ def test_noise_aware_on_a_compliant_shaft_falls_back_instead_of_faulting(f_hz):
     assert on.fault == "NONE", on.metrics.get("fault_detail")
     assert on.metrics["resonance_fallback_at_s"] is not None and on.metrics["resonance_fallback_at_s"] < 1.5
     ev = [e for e in on.events if e[2] == "resonance_fallback"]
-    assert len(ev) == 1 and ev[0][3]["rms_nm"] > 0.5 and ev[0][3]["band_hz"] == [8.0, 25.0]
+    assert len(ev) == 1 and ev[0][3]["amplitude_nm"] >= 0.5 and ev[0][3]["band_hz"] == [8.0, 25.0]
     fl = on.samples["flags"].astype(int)
     first = int(np.argmax((fl & FLAG_RESONANCE_FALLBACK) != 0))
     assert ((fl[first:] & FLAG_RESONANCE_FALLBACK) != 0).all()  # latched
     assert on.metrics["cell_oscillation_max_nm"] < 4.0
-    # after the fallback the mode is held down: the last 2 s ring less than the ring-up did at the trip
-    cell = on.samples["t_meas_nm"]
-    m = BandMeter(8.0, 25.0, 0.05, DT)
-    rms = np.sqrt([m.step(v) for v in cell])
-    assert rms[-2000:].max() < ev[0][3]["rms_nm"], (rms[-2000:].max(), ev[0][3])
+    # after the fallback the mode is held down: the last 2 s of the band's torque peak below the trip's lobe
+    bp = BandPass(8.0, 25.0, DT)
+    y = np.array([bp.step(v) for v in on.samples["t_meas_nm"]])
+    assert np.abs(y[-2000:]).max() < ev[0][3]["amplitude_nm"], (np.abs(y[-2000:]).max(), ev[0][3])
 
 
 def test_noise_aware_on_a_rigid_shaft_never_falls_back():
-    """US06's hardest minute (the tip-in at 48.8 s that a plain 5 Hz high-pass mistook for ringing): no trip, and
-    the guard's statistic stays well under its limit (0.20 N m at most over the whole cycle, measured)."""
+    """US06's hardest minute (its tip-in at 48.8 s holds a 5 Hz high-pass's 50 ms RMS at 2.4 N m): no trip."""
     r = sim.run(load(Config, NA, []), _plant_cycle("us06"), duration_s=60.0)
     assert r.fault == "NONE" and r.metrics["resonance_fallback_at_s"] is None
-    m = BandMeter(8.0, 25.0, 0.05, DT)
-    rms = np.sqrt([m.step(v) for v in r.samples["t_meas_nm"]])
-    assert rms[1000:].max() < 0.5 * 0.6, rms[1000:].max()
+    assert r.metrics["cell_oscillation_max_nm"] is not None
 
 
 def _plant_cycle(cycle):
@@ -141,7 +149,9 @@ def _plant_cycle(cycle):
 
 
 @pytest.mark.parametrize("sets, words", [
-    (["controller.resonance_guard.limit_nm=5"], ["resonance_guard.limit_nm", "oscillation_limit_nm", "before the fault"]),
+    (["controller.resonance_guard.amplitude_nm=5"], ["resonance_guard.amplitude_nm", "oscillation_limit_nm", "before the fault"]),
+    (["controller.resonance_guard.lobes=2"], ["resonance_guard.lobes", "3"]),
+    (["controller.resonance_guard.lobes=true"], ["resonance_guard.lobes"]),
     (["controller.resonance_guard.band_hz=[25, 8]"], ["band_hz", "low below high"]),
     (["controller.feedforward.inversion=tustin"], ["resonance_guard.lambda_rad_s", "inversion: model"]),
     (["controller.resonance_guard.band_hz=[8, 250]", "loop.rate_hz=500"], ["band_hz", "0.4 x loop.rate_hz"]),

@@ -294,16 +294,17 @@ class SensorsConfig(_Model):
 
 class ResonanceGuardConfig(_Model):
     # Resonance guard (control/ringing.py, issue 11): for a controller whose feedforward filter is slow (the
-    # noise-aware observer), which rings up a driveline mode below ~18 Hz. The cell torque's RMS in band_hz
-    # (4th-order Butterworth high- and low-pass; over window_s, exponentially) staying above limit_nm for hold_s
-    # latches the fallback: the feedforward takes its torque from an eq. 14 observer at pole_rad_s (run alongside
-    # all along) and the inversion moves to lambda_rad_s (null: unchanged), blended in over blend_s. The fault's
-    # limit (supervisor.oscillation_limit_nm) stays the hard one, above this one.
+    # noise-aware observer), which rings up a driveline mode below ~18 Hz. The cell torque in band_hz (4th-order
+    # Butterworth high- and low-pass) is cut into half-cycles; `lobes` of them in a row, each peaking at
+    # amplitude_nm or more and at least growth_min times the one before (a ringing that holds or grows; a torque
+    # step's decays), latch the fallback: the feedforward takes its torque from an eq. 14 observer at pole_rad_s
+    # (run alongside all along) and the inversion moves to lambda_rad_s (null: unchanged), blended in over
+    # blend_s. The fault (supervisor.oscillation_limit_nm) stays the hard limit, above this one.
     enabled: StrictBool = False
     band_hz: tuple[Q(ge=0.5, le=200), Q(ge=1, le=400)] = (8.0, 25.0)
-    window_s: Q(ge=0.005, le=1) = 0.05
-    limit_nm: Q(gt=0, le=100) = 0.5
-    hold_s: Q(ge=0, le=5) = 0.05
+    amplitude_nm: Q(gt=0, le=100) = 0.5
+    lobes: Annotated[int, BeforeValidator(_not_bool), Field(ge=3, le=100)] = 4
+    growth_min: Q(ge=0.3, le=2) = 0.7
     pole_rad_s: Q(ge=1, le=1e5) = 500.0
     lambda_rad_s: Q(ge=0.1, le=1e5) | None = 300.0
     blend_s: Q(ge=0, le=5) = 0.1
@@ -593,8 +594,8 @@ class Config(_Model):
                 raise ValueError(f"controller.resonance_guard.band_hz upper edge {g.band_hz[1]:g} Hz: expected below "
                                  f"0.4 x loop.rate_hz = {0.4 * rate:g} Hz")
             lim = self.supervisor.oscillation_limit_nm
-            if lim is not None and g.limit_nm >= lim:
-                raise ValueError(f"controller.resonance_guard.limit_nm {g.limit_nm:g} N m: expected below "
+            if lim is not None and g.amplitude_nm >= lim:
+                raise ValueError(f"controller.resonance_guard.amplitude_nm {g.amplitude_nm:g} N m: expected below "
                                  f"supervisor.oscillation_limit_nm {lim:g} N m (the guard must act before the fault)")
         return self
 

@@ -114,7 +114,7 @@ class Tick:
                 if ev is not None:
                     g = ctl.params.resonance_guard
                     ev.append((t_s, "warning", "resonance_fallback",
-                               {"rms_nm": round(ctl.guard.trip_rms_nm, 3), "limit_nm": g.limit_nm,
+                               {"amplitude_nm": round(ctl.guard.trip_amplitude_nm, 3), "threshold_nm": g.amplitude_nm, "lobes": g.lobes,
                                 "band_hz": list(g.band_hz), "pole_rad_s": g.pole_rad_s, "lambda_rad_s": g.lambda_rad_s}))
             u = sup.command(s.u)
         else:

@@ -79,7 +79,7 @@ class Controller:
         self.fast_obs: TorqueObserver | None = None
         self.guard_tripped_now = False  # this step tripped the guard (the tick reports it as an event)
         if g is not None:
-            self.guard = ResonanceGuard(g.band_hz, g.window_s, g.limit_nm, g.hold_s, g.blend_s, dt)
+            self.guard = ResonanceGuard(g.band_hz, g.amplitude_nm, g.lobes, g.growth_min, g.blend_s, dt)
             self.fast_obs = TorqueObserver(o.j_trans, g.pole_rad_s, dt, 3)
             inv = self.ff.inv
             self._gl0 = self._gl1 = getattr(inv, "gl", 0.0)

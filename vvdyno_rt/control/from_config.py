@@ -102,7 +102,8 @@ def resonance_guard(cfg: Config) -> ResonanceGuardParams | None:
     g = cfg.controller.resonance_guard
     if not g.enabled:
         return None
-    return ResonanceGuardParams(band_hz=(float(g.band_hz[0]), float(g.band_hz[1])), window_s=g.window_s, limit_nm=g.limit_nm, hold_s=g.hold_s,
+    return ResonanceGuardParams(band_hz=(float(g.band_hz[0]), float(g.band_hz[1])), amplitude_nm=g.amplitude_nm, lobes=int(g.lobes),
+                                growth_min=g.growth_min,
                                 pole_rad_s=g.pole_rad_s, lambda_rad_s=g.lambda_rad_s, blend_s=g.blend_s)
 
 

@@ -116,9 +116,9 @@ class ResonanceGuardParams:
     """The resonance guard (control/ringing.py): trip on the cell's ringing, then the fast feedforward path."""
 
     band_hz: tuple[float, float] = (8.0, 25.0)
-    window_s: float = 0.05
-    limit_nm: float = 0.5
-    hold_s: float = 0.05
+    amplitude_nm: float = 0.5
+    lobes: int = 4
+    growth_min: float = 0.7
     pole_rad_s: float = 500.0  # the fallback's eq. 14 observer (order 3)
     lambda_rad_s: float | None = 300.0  # the fallback's inversion bandwidth (None: unchanged)
     blend_s: float = 0.1

@@ -7,9 +7,9 @@ ResonanceGuard (controller.resonance_guard, issue 11): a slow feedforward filter
 leaves the dyno's side of a compliant shaft free to move at a torsional mode below ~18 Hz, and the loop rings
 the mode up; the default's fast path (eq. 14 at 500 rad/s into an inversion at lambda 300 rad/s) passes the
 shaft's torque on at once and holds the mode down, at the price of the cell's noise in the dyno's torque. The
-guard measures the ringing in a band (BandMeter: 4th-order Butterworth high- and low-pass, 8-25 Hz by default,
-where a tip-in's transient has little: its highest 50 ms RMS on US06 is 0.20 N m, a 12 Hz ring-up passes 0.5 N m
-0.66 s after the start); once it has stayed above ``limit_nm`` for ``hold_s`` it latches the fallback: the
+guard watches the cell torque in a band (BandPass: 4th-order Butterworth high- and low-pass, 8-25 Hz by default)
+for a ringing that holds or grows (ResonanceGuard: lobes in a row above an amplitude, none much smaller than the
+one before); then it latches the fallback: the
 feedforward takes its torque from a fast eq. 14 observer that has run alongside all along, and the inversion
 moves to ``lambda_rad_s``, both blended in over ``blend_s``. It stays latched for the controller's life (the
 driveline does not change between two runs). Pure arithmetic: no clock, no I/O.
@@ -83,28 +83,24 @@ def band4(lo_hz: float, hi_hz: float, dt: float) -> list[tuple[float, float, flo
     return [_biquad("high", lo_hz, q, dt) for q in _Q4] + [_biquad("low", hi_hz, q, dt) for q in _Q4]
 
 
-class BandMeter:
-    """RingMeter's statistic through ``band4``: the mean square ``ms`` [N^2 m^2] of the cell torque in the band
-    (clipped at +-``clip``), averaged exponentially over ``window_s``. Starts at rest on its first sample."""
+class BandPass:
+    """``band4`` as a running filter (DF2T sections). Starts at rest on its first sample: its input is x - x0 (a
+    constant torque is no ringing)."""
 
-    __slots__ = ("secs", "z", "k", "ms", "primed", "clip", "x0")
+    __slots__ = ("secs", "z", "primed", "x0")
 
-    def __init__(self, lo_hz: float, hi_hz: float, window_s: float, dt: float, clip: float = math.inf):
+    def __init__(self, lo_hz: float, hi_hz: float, dt: float):
         self.secs = tuple(band4(lo_hz, hi_hz, dt))
         self.z = [0.0] * (2 * len(self.secs))
-        self.k = min(1.0, dt / window_s)
-        self.clip = clip
-        self.ms = 0.0
         self.primed = False
         self.x0 = 0.0
 
     def restart(self) -> None:
         self.z = [0.0] * (2 * len(self.secs))
-        self.ms = 0.0
         self.primed = False
 
     def step(self, x: float) -> float:
-        if not self.primed:  # the high-pass at rest on the first sample: its input is x - x0 (a constant is no ring)
+        if not self.primed:
             self.x0 = x
             self.primed = True
         y = x - self.x0
@@ -116,6 +112,27 @@ class BandMeter:
             z[i] = b1 * x_in - a1 * y + z[i + 1]
             z[i + 1] = b2 * x_in - a2 * y
             i += 2
+        return y
+
+
+class BandMeter:
+    """The RMS statistic of RingMeter through ``BandPass``: the mean square ``ms`` [N^2 m^2] of the band's torque
+    (clipped at +-``clip``), averaged exponentially over ``window_s`` (offline checks and reports)."""
+
+    __slots__ = ("bp", "k", "ms", "clip")
+
+    def __init__(self, lo_hz: float, hi_hz: float, window_s: float, dt: float, clip: float = math.inf):
+        self.bp = BandPass(lo_hz, hi_hz, dt)
+        self.k = min(1.0, dt / window_s)
+        self.clip = clip
+        self.ms = 0.0
+
+    def restart(self) -> None:
+        self.bp.restart()
+        self.ms = 0.0
+
+    def step(self, x: float) -> float:
+        y = self.bp.step(x)
         c = self.clip
         if y > c:
             y = c
@@ -125,31 +142,39 @@ class BandMeter:
         return self.ms
 
 
-GUARD_CLIP = 3.0  # the guard's meter clips the high-passed torque at this many times its limit (as the supervisor)
-
-
 class ResonanceGuard:
-    """The trip logic of the fallback (module doc). step(t_meas) -> True on the tick the guard trips; then
-    ``tripped`` stays True and ``beta`` ramps 0 -> 1 over the blend (the share of the fallback's path)."""
+    """The trip logic of the fallback (module doc). The band's torque is cut into lobes (half-cycles, between
+    crossings of +-amplitude/2, a hysteresis the cell's noise in the band does not reach); the guard trips when
+    ``lobes`` lobes in a row each peak at ``amplitude_nm`` or more AND at least ``growth_min`` times the lobe
+    before: a ringing that holds or grows. A torque step rings the band filter too, but its lobes die by
+    0.27-0.44 per lobe after the second (4th-order Butterworth), so a step of any size makes at most two in a row.
+    step(t_meas) -> True on the tick the guard trips; then ``tripped`` stays True and ``beta`` ramps 0 -> 1 over
+    the blend (the share of the fallback's path)."""
 
-    __slots__ = ("meter", "lim2", "hold_s", "dt", "over_s", "tripped", "beta", "dbeta", "trip_rms_nm")
+    __slots__ = ("bp", "amp", "hyst", "lobes", "growth", "sign", "peak", "prev", "count", "tripped", "beta",
+                 "dbeta", "trip_amplitude_nm")
 
-    def __init__(self, band_hz: tuple[float, float], window_s: float, limit_nm: float, hold_s: float,
+    def __init__(self, band_hz: tuple[float, float], amplitude_nm: float, lobes: int, growth_min: float,
                  blend_s: float, dt: float):
-        self.meter = BandMeter(band_hz[0], band_hz[1], window_s, dt, GUARD_CLIP * limit_nm)
-        self.lim2 = limit_nm * limit_nm
-        self.hold_s = hold_s
-        self.dt = dt
-        self.over_s = 0.0
+        self.bp = BandPass(band_hz[0], band_hz[1], dt)
+        self.amp = amplitude_nm
+        self.hyst = 0.5 * amplitude_nm
+        self.lobes = lobes
+        self.growth = growth_min
+        self.sign = 0
+        self.peak = self.prev = 0.0
+        self.count = 0
         self.tripped = False
         self.beta = 0.0
         self.dbeta = 1.0 if blend_s <= 0 else min(1.0, dt / blend_s)
-        self.trip_rms_nm = math.nan
+        self.trip_amplitude_nm = math.nan
 
     def reset(self) -> None:
-        """A new run: the meter starts at rest; a tripped guard stays tripped, fully on its fallback."""
-        self.meter.restart()
-        self.over_s = 0.0
+        """A new run: the filter starts at rest; a tripped guard stays tripped, fully on its fallback."""
+        self.bp.restart()
+        self.sign = 0
+        self.peak = self.prev = 0.0
+        self.count = 0
         if self.tripped:
             self.beta = 1.0
 
@@ -158,13 +183,38 @@ class ResonanceGuard:
             b = self.beta + self.dbeta
             self.beta = 1.0 if b > 1.0 else b
             return False
-        if self.meter.step(t_meas) > self.lim2:
-            self.over_s += self.dt
-            if self.over_s > self.hold_s:
-                self.tripped = True
-                self.trip_rms_nm = math.sqrt(self.meter.ms)
-                self.beta = self.dbeta
-                return True
+        y = self.bp.step(t_meas)
+        h = self.hyst
+        sg = self.sign
+        if sg > 0:
+            if y > self.peak:
+                self.peak = y
+                return False
+            if y >= -h:
+                return False
+        elif sg < 0:
+            if -y > self.peak:
+                self.peak = -y
+                return False
+            if y <= h:
+                return False
         else:
-            self.over_s = 0.0
+            if y > h:
+                self.sign, self.peak = 1, y
+            elif y < -h:
+                self.sign, self.peak = -1, -y
+            return False
+        # the lobe ended: y crossed the other side's hysteresis
+        p = self.peak
+        if p >= self.amp and p >= self.growth * self.prev:
+            self.count += 1
+        else:
+            self.count = 0
+        self.prev = p
+        self.sign, self.peak = -sg, abs(y)
+        if self.count >= self.lobes:
+            self.tripped = True
+            self.trip_amplitude_nm = p
+            self.beta = self.dbeta
+            return True
         return False
