@@ -8,7 +8,8 @@ Every number is from the emulator's truth (metrics.compute): the full-band eq. 5
 (one-segment periodogram, the bands add up in quadrature to the full band), its mean, the same error through the
 10 Hz zero-phase low-pass (the paper's method, blind above it), the speed tracking and the dyno torque noise
 (std of the true dyno torque above 10 Hz). --plant-set goes to the emulator (e.g. torque_cell.noise_std_nm=0.6,
-shaft.resonance_hz=12), --set to both controllers. Prints one JSON object; default: full UDDS x 0.65, seed 1.
+shaft.resonance_hz=12: the README's compliant-shaft table, with the fault and the resonance guard's fallback time),
+--set to all controllers. Prints one JSON object; default: full UDDS x 0.65, seed 1.
 """
 
 from __future__ import annotations
@@ -34,7 +35,7 @@ PLANT = [ROOT / "config/plant/paper-rig.yaml"]
 ROW_KEYS = ("torque_err_true_fullband_std_nm", "torque_err_true_below_10hz_std_nm", "torque_err_true_above_10hz_std_nm",
             "torque_err_true_mean_nm", "torque_err_true_lowpass_std_nm", "speed_track_rms_rpm", "speed_track_max_rpm",
             "dyno_torque_noise_nm", "u_noise_above_10hz", "road_fidelity_rms_rpm", "observer_err_std_nm",
-            "u_saturated_fraction")
+            "u_saturated_fraction", "cell_oscillation_max_nm", "resonance_fallback_at_s", "fault", "fault_t_s")
 
 
 def one(name: str, sets: list[str], plant_sets: list[str], seed: int, duration: float | None, cycle: str | None) -> dict:
