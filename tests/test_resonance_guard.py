@@ -111,16 +111,16 @@ def test_an_untripped_guard_changes_nothing():
     assert not a.guard.tripped
 
 
-@pytest.mark.parametrize("f_hz", [12.0])
-def test_noise_aware_on_a_compliant_shaft_falls_back_instead_of_faulting(f_hz):
+@pytest.mark.parametrize("sets", [[], ["controller.feedforward.inversion=tustin"]], ids=["model", "tustin"])
+def test_noise_aware_on_a_compliant_shaft_falls_back_instead_of_faulting(sets):
     """Without the guard the noise-aware layer rings a 12 Hz shaft up into OSCILLATION within 2 s; with it the
     guard trips within a second, the event says so, and the run goes on without a fault and without ringing
     beyond the fault's limit."""
     pc = PlantConfig()
-    pc.shaft.resonance_hz = f_hz
-    off = sim.run(load(Config, NA, ["controller.resonance_guard.enabled=false"]), pc, duration_s=6.0)
+    pc.shaft.resonance_hz = 12.0
+    off = sim.run(load(Config, NA, sets + ["controller.resonance_guard.enabled=false"]), pc, duration_s=6.0)
     assert off.fault == "OSCILLATION" and off.metrics["fault_t_s"] < 3.0
-    on = sim.run(load(Config, NA, []), pc, duration_s=6.0)
+    on = sim.run(load(Config, NA, sets), pc, duration_s=6.0)  # tustin: a second eq. 16 filter at lambda 300
     assert on.fault == "NONE", on.metrics.get("fault_detail")
     assert on.metrics["resonance_fallback_at_s"] is not None and on.metrics["resonance_fallback_at_s"] < 1.5
     ev = [e for e in on.events if e[2] == "resonance_fallback"]
@@ -153,7 +153,6 @@ def _plant_cycle(cycle):
     (["controller.resonance_guard.lobes=2"], ["resonance_guard.lobes", "3"]),
     (["controller.resonance_guard.lobes=true"], ["resonance_guard.lobes"]),
     (["controller.resonance_guard.band_hz=[25, 8]"], ["band_hz", "low below high"]),
-    (["controller.feedforward.inversion=tustin"], ["resonance_guard.lambda_rad_s", "inversion: model"]),
     (["controller.resonance_guard.band_hz=[8, 250]", "loop.rate_hz=500"], ["band_hz", "0.4 x loop.rate_hz"]),
 ])
 def test_a_bad_guard_setting_names_the_field(sets, words):

@@ -325,15 +325,6 @@ class ControllerConfig(_Model):
     sensors: SensorsConfig = Field(default_factory=SensorsConfig)
     resonance_guard: ResonanceGuardConfig = Field(default_factory=ResonanceGuardConfig)
 
-    @model_validator(mode="after")
-    def _guard_inversion(self) -> ControllerConfig:
-        g = self.resonance_guard
-        if g.enabled and g.lambda_rad_s is not None and self.feedforward.inversion != "model":
-            raise ValueError(f"resonance_guard.lambda_rad_s {g.lambda_rad_s:g}: the fallback moves the inversion's "
-                             "bandwidth only with feedforward.inversion: model (a Tustin filter would jump); set "
-                             "lambda_rad_s: null or inversion: model")
-        return self
-
 
 class LoopConfig(_Model):
     rate_hz: Q(ge=10, le=20_000) = 1000.0

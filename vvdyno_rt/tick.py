@@ -16,7 +16,7 @@ from dataclasses import dataclass
 from typing import Protocol
 
 from .control.core import Controller, Step
-from .flags import FLAG_NO_NEW_CELL, FLAG_OVERRUN, SATURATED, State
+from .flags import FLAG_NO_NEW_CELL, FLAG_OVERRUN, FLAG_RESONANCE_FALLBACK, SATURATED, State
 from .rundb import Sample
 
 _NAN = math.nan
@@ -109,7 +109,8 @@ class Tick:
         if running:
             s = ctl.step(r.w, r.t_meas, r.dp)
             flags |= s.flags
-            if ctl.guard_tripped_now:  # once per controller: the resonance guard latched its fallback
+            if s.flags & FLAG_RESONANCE_FALLBACK and ctl.guard_tripped_now:  # once: the resonance guard latched
+                # (the flag first: identify's Excitation takes the controller's place and has no guard)
                 ev = getattr(sup, "events", None)  # the live supervisor's event list (the replay has none)
                 if ev is not None:
                     g = ctl.params.resonance_guard

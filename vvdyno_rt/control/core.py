@@ -19,7 +19,7 @@ from .adaptive import AdaptiveGain
 from .design import DesignError, FeedbackDesign, synthesize
 from .feedback import Feedback
 from .feedforward import Feedforward
-from .feedforward import ModelInversion
+from .feedforward import ActuatorInversion, ModelInversion
 from .kalman import build_observer
 from .observer import TorqueObserver
 from .params import ControllerParams
@@ -83,8 +83,14 @@ class Controller:
             self.fast_obs = TorqueObserver(o.j_trans, g.pole_rad_s, dt, 3)
             inv = self.ff.inv
             self._gl0 = self._gl1 = getattr(inv, "gl", 0.0)
-            if g.lambda_rad_s is not None and isinstance(inv, ModelInversion):
-                self._gl1 = (1.0 - math.exp(-g.lambda_rad_s * dt)) / inv.ea
+            # the fallback's inversion bandwidth: the model inversion's gain moves (its state is the swashplate
+            # model's, so nothing jumps); a Tustin filter (eq. 16) runs a second one at the new lambda alongside
+            self._inv_fast: ActuatorInversion | None = None
+            if g.lambda_rad_s is not None:
+                if isinstance(inv, ModelInversion):
+                    self._gl1 = (1.0 - math.exp(-g.lambda_rad_s * dt)) / inv.ea
+                elif ff.enabled:
+                    self._inv_fast = ActuatorInversion(ff.a_rad_s, g.lambda_rad_s, dt)
 
     @classmethod
     def from_config(cls, cfg, design: FeedbackDesign | None = None) -> Controller:  # noqa: ANN001 - a Config
@@ -122,6 +128,8 @@ class Controller:
         self.last = Step(self.u, w, t_meas, self.ff.t_ff, 0.0, 0.0, 0)
         if self.guard is not None:
             self.fast_obs.reset(w, t_meas)
+            if self._inv_fast is not None:
+                self._inv_fast.reset(self.ff.d_cmd)
             self.guard.reset()
             self.guard_tripped_now = False
 
@@ -150,6 +158,10 @@ class Controller:
                     self.ff.inv.gl = self._gl0 + beta * (self._gl1 - self._gl0)
                 flags = FLAG_RESONANCE_FALLBACK
         u_ff = self.ff.step(t_use, self.vehicle.road.torque(w_v), w_v, dp_pa)
+        if g is not None and self._inv_fast is not None:
+            u_fast = self._inv_fast.step(self.ff.d_cmd)
+            if g.tripped:
+                u_ff += g.beta * (u_fast - u_ff)
         rec = self.recovery
         e = w_v - obs.w_fb  # the speed the feedback sees (the observer's low-pass on w, if any)
         if rec.on and (self.flags & SATURATED or rec.delta != 0.0 or rec.hold is not None):
