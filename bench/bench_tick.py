@@ -2,7 +2,7 @@
 supervised controller step, encode + send DynoCommand, the telemetry Sample into the shared-memory ring), and its
 ratio to a bare recv+send echo on the same bus, same run.
 
-    python bench/bench_tick.py [--ticks N] [--interface virtual|socketcan] [--channel vcan0]
+    python bench/bench_tick.py [--ticks N] [--interface virtual|socketcan] [--channel vcan0] [-c YAML ...] [--set k=v]
 A feeder bus injects one TorqueCell frame per tick (and a DynoStatus every 10); the daemon is autostarted and
 RUNNING before the timed ticks. Prints one JSON object (microseconds, medians and p99). To compare two trees in
 one run: PYTHONPATH=<other checkout> python bench/bench_tick.py (it finds the daemon in either layout).
@@ -16,7 +16,7 @@ import can
 import numpy as np
 
 from vvdyno_rt.bus.codec import Codec
-from vvdyno_rt.config import Config
+from vvdyno_rt.config import Config, load_config
 from vvdyno_rt.rundb import SAMPLE_COLUMNS
 from vvdyno_rt.telemetry.ring import SampleRing
 
@@ -38,8 +38,10 @@ def main() -> None:
     ap.add_argument("--ticks", type=int, default=20000)
     ap.add_argument("--interface", default="virtual")
     ap.add_argument("--channel", default="bench-tick")
+    ap.add_argument("-c", "--config", action="append", default=[], help="layered YAML (default: the embedded one)")
+    ap.add_argument("--set", action="append", default=[], help="dotted.path=value")
     a = ap.parse_args()
-    base = Config()
+    base = load_config(a.config, a.set) if (a.config or a.set) else Config()
     # the feeder runs faster than the 1 ms nominal period: no arrival-rate check; the fed shaft does not follow the
     # virtual vehicle (the controller saturates): the saturation fault waits 59 s (within its bound), so every timed tick is a RUNNING one (--ticks up to ~50000)
     cfg = base.model_copy(update={"can": base.can.model_copy(update={"rate_check_factor": None}),
@@ -85,7 +87,7 @@ def main() -> None:
         echo[k] = (clock() - t0) * 1e-3
         while feeder.recv(0) is not None:
             pass
-    out = {"interface": a.interface, "ticks": n, "daemon": Daemon.__module__, "state_during": state,
+    out = {"interface": a.interface, "config": a.config, "set": a.set, "ticks": n, "daemon": Daemon.__module__, "state_during": state,
            "tick_p50_us": float(np.percentile(tick_us, 50)), "tick_p99_us": float(np.percentile(tick_us, 99)),
            "echo_p50_us": float(np.percentile(echo, 50)), "echo_p99_us": float(np.percentile(echo, 99))}
     out["tick_over_echo_p50"] = out["tick_p50_us"] / out["echo_p50_us"]
