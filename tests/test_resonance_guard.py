@@ -165,3 +165,14 @@ def test_a_bad_guard_setting_names_the_field(sets, words):
 def test_the_default_controller_has_no_guard():
     assert Config().controller.resonance_guard.enabled is False
     assert Controller.from_config(load_config(["config/paper-rig.yaml"])).guard is None
+
+
+def test_design_says_what_the_guard_does(capsys):
+    from vvdyno_rt.cli import main
+
+    assert main(["design", "-c", "config/paper-rig.yaml", "-c", "config/noise-aware.yaml"]) == 0
+    out = capsys.readouterr().out
+    line = next(x for x in out.splitlines() if x.startswith("resonance"))
+    assert "4 half-cycles" in line and "8-25 Hz" in line and "0.5 N·m" in line and "lambda 300" in line, line
+    assert main(["design", "-c", "config/paper-rig.yaml"]) == 0
+    assert not any(x.startswith("resonance") for x in capsys.readouterr().out.splitlines())  # off: not a word

@@ -34,6 +34,7 @@ def run(args) -> int:
     obs = build_observer(observer_params(cfg))
     out["noise_gain"] = noise_gains(cfg, des, obs)
     out["sensors"] = cfg.controller.sensors.model_dump(mode="json")
+    out["resonance_guard"] = cfg.controller.resonance_guard.model_dump(mode="json")
     if cfg.controller.observer.kind == "kalman":
         out["observer"]["poles_rad_s"] = {"t_hat": obs.fast.design.poles_rad_s(), "t_ff": obs.slow.design.poles_rad_s()}
     disc = des.checks["discrete"]
@@ -86,6 +87,12 @@ def run(args) -> int:
             print(f"               (k_source: model -- from the feedback model, K = k J_shaft / a = {cfg.controller.feedback.model.k:g}"
                   f" x {cfg.rig.j_shaft_kgm2:g} / {a:.4g}; the rig's physics gives K = eta dP D_max / 2 pi = "
                   f"{cfg.rig.k_nm_per_u:.4g} N·m/U, which verify and the emulator use; k_source: rig takes that one)")
+        g = cfg.controller.resonance_guard
+        if g.enabled:
+            lam = f"lambda {g.lambda_rad_s:g} rad/s" if g.lambda_rad_s is not None else "lambda unchanged"
+            print(f"resonance      guard on: {g.lobes} half-cycles in a row in {g.band_hz[0]:g}-{g.band_hz[1]:g} Hz, each "
+                  f">= {g.amplitude_nm:g} N·m and >= {g.growth_min:g}x the one before -> the feedforward falls back to "
+                  f"eq. 14 at {g.pole_rad_s:g} rad/s, {lam} (the feedback and its margins above are unchanged)")
     if not disc["stable"]:
         print(f"vvdyno-rt design: the discrete closed loop is unstable (max |z| = {disc['max_pole_radius']:.6f} >= 1); "
               "lower controller.feedback.omega_n_rad_s or raise loop.rate_hz", file=sys.stderr)
