@@ -13,7 +13,7 @@ from scipy import signal
 from vvdyno_rt import sim
 from vvdyno_rt.config import Config, ConfigError, PlantConfig, load, load_config
 from vvdyno_rt.control.core import Controller
-from vvdyno_rt.control.ringing import BandMeter, BandPass, ResonanceGuard
+from vvdyno_rt.control.ringing import BandPass, ResonanceGuard
 from vvdyno_rt.flags import FLAG_RESONANCE_FALLBACK
 
 DT = 1e-3
@@ -21,7 +21,7 @@ NA = ["config/paper-rig.yaml", "config/noise-aware.yaml"]
 
 
 def test_the_band_filter_is_a_4th_order_butterworth_high_and_low_pass():
-    """The guard's band, tick by tick, is scipy's Butterworth HP(8 Hz) x LP(25 Hz); BandMeter squares and averages."""
+    """The guard's band, tick by tick, is scipy's Butterworth HP(8 Hz) x LP(25 Hz)."""
     x = np.random.default_rng(3).normal(0.0, 1.0, 4000) + 40.0  # an offset: a constant torque is no ringing
     bp = BandPass(8.0, 25.0, DT)
     got = np.array([bp.step(v) for v in x])
@@ -29,10 +29,6 @@ def test_the_band_filter_is_a_4th_order_butterworth_high_and_low_pass():
                      signal.butter(4, 25.0, "lowpass", fs=1 / DT, output="sos")])
     y = signal.sosfilt(sos, x - x[0])
     assert np.max(np.abs(got - y)) < 1e-9
-    m = BandMeter(8.0, 25.0, 0.05, DT)
-    ms = np.array([m.step(v) for v in x])
-    k = DT / 0.05
-    assert np.max(np.abs(ms - signal.lfilter([k], [1.0, -(1.0 - k)], y * y))) < 1e-9
     _, h = signal.sosfreqz(sos, worN=[2.0, 12.0, 100.0], fs=1 / DT)
     assert abs(h[0]) < 0.02 and abs(abs(h[1]) - 1.0) < 0.1 and abs(h[2]) < 0.01  # the band is where the modes are
 

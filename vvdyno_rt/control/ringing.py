@@ -43,11 +43,6 @@ class RingMeter:
         self.z1 = self.z2 = self.ms = 0.0
         self.primed = False
 
-    def restart(self) -> None:
-        """At rest again on the next sample (a new run)."""
-        self.z1 = self.z2 = self.ms = 0.0
-        self.primed = False
-
     def step(self, x: float) -> float:
         if not self.primed:
             self.z2 = self.b2 * x
@@ -113,33 +108,6 @@ class BandPass:
             z[i + 1] = b2 * x_in - a2 * y
             i += 2
         return y
-
-
-class BandMeter:
-    """The RMS statistic of RingMeter through ``BandPass``: the mean square ``ms`` [N^2 m^2] of the band's torque
-    (clipped at +-``clip``), averaged exponentially over ``window_s`` (offline checks and reports)."""
-
-    __slots__ = ("bp", "k", "ms", "clip")
-
-    def __init__(self, lo_hz: float, hi_hz: float, window_s: float, dt: float, clip: float = math.inf):
-        self.bp = BandPass(lo_hz, hi_hz, dt)
-        self.k = min(1.0, dt / window_s)
-        self.clip = clip
-        self.ms = 0.0
-
-    def restart(self) -> None:
-        self.bp.restart()
-        self.ms = 0.0
-
-    def step(self, x: float) -> float:
-        y = self.bp.step(x)
-        c = self.clip
-        if y > c:
-            y = c
-        elif y < -c:
-            y = -c
-        self.ms += self.k * (y * y - self.ms)
-        return self.ms
 
 
 class ResonanceGuard:
