@@ -1,18 +1,18 @@
 """The cell torque's ringing, and the controller's answer to a driveline mode it rings up.
 
-RingMeter is the one statistic both use: the supervisor's OSCILLATION fault (supervisor.py) and, below its limit,
-the controller's ResonanceGuard. metrics.py runs the same filter offline (cell_oscillation_max_nm).
+RingMeter is the supervisor's OSCILLATION statistic (supervisor.py); metrics.py runs the same filter offline
+(cell_oscillation_max_nm). ResonanceGuard acts below that fault.
 
 ResonanceGuard (controller.resonance_guard, issue 11): a slow feedforward filter (the noise-aware observer's)
 leaves the dyno's side of a compliant shaft free to move at a torsional mode below ~18 Hz, and the loop rings
-the mode up; the default's fast path (eq. 14 at 500 rad/s into an inversion at lambda 300 rad/s) passes the
-shaft's torque on at once and holds the mode down, at the price of the cell's noise in the dyno's torque. The
-guard watches the cell torque in a band (BandPass: 4th-order Butterworth high- and low-pass, 8-25 Hz by default)
-for a ringing that holds or grows (ResonanceGuard: lobes in a row above an amplitude, none much smaller than the
-one before); then it latches the fallback: the
-feedforward takes its torque from a fast eq. 14 observer that has run alongside all along, and the inversion
-moves to ``lambda_rad_s``, both blended in over ``blend_s``. It stays latched for the controller's life (the
-driveline does not change between two runs). Pure arithmetic: no clock, no I/O.
+the mode up; a fast path (eq. 14 at 500 rad/s into a fast inversion) passes the shaft's torque on at once and
+holds the mode down, at the price of the cell's noise in the dyno's torque. The guard watches the cell torque in
+a band (BandPass: 4th-order Butterworth high- and low-pass, 8-25 Hz by default) for a ringing that holds or grows
+(lobes in a row above an amplitude, none much smaller than the one before); then it latches the fallback: the
+feedforward takes its torque from the fast eq. 14 observer that has run alongside all along, and the inversion
+moves to ``lambda_rad_s`` (1000 rad/s: the default's 300 rang a mode of damping ratio 0.01 up after 40 s), both
+blended in over ``blend_s``. It stays latched for the controller's life (the driveline does not change between
+two runs). Pure arithmetic: no clock, no I/O.
 """
 
 from __future__ import annotations
