@@ -7,8 +7,8 @@
 # 1.2x the default's (below 0.8 N*m only at phase margins ~37 deg: README); verify response at 0.5 mph/s settles in
 # 80 / 72 ms instead of 39 / 29 ms (inside the regulation's 100 ms, not our 50 ms goal). On a driveline with a
 # torsional mode below ~18 Hz the slow feedforward filter rings the mode up (without the guard below: OSCILLATION at
-# 1.5-3.8 s on 9-16 Hz shafts); the resonance guard falls back to a fast path at 0.64-1.47 s and the run goes on at
-# ~6.6 N*m at the flange (the default: 4.8); 20 and 30 Hz: no fallback, 1.61 and 1.42 N*m (README).
+# 1.5-3.8 s on 9-16 Hz shafts); the resonance guard falls back to the default's fast path at 0.64-1.47 s (5 Hz: 5.2 s)
+# and the run goes on at ~5.0 N*m at the flange (the default: 4.8); 20 and 30 Hz: no fallback, 1.61 and 1.42 N*m.
 controller:
   observer:
     kind: kalman                  # steady-state Kalman filters designed on the noise model below (kalman.py)
@@ -35,7 +35,7 @@ controller:
   resonance_guard:                # a driveline mode below ~18 Hz, which the slow feedforward filter rings up into the
     enabled: true                 # OSCILLATION fault: 4 half-cycles in a row of the cell torque in 8-25 Hz, each
     band_hz: [8, 25]              # >= 0.5 N m and >= 0.7x the one before (a ring that holds or grows), switch the
-    amplitude_nm: 0.5             # feedforward to a fast path (eq. 14 at 500 rad/s, the inversion at lambda 1000:
-    lobes: 4                      # the mode held down also at damping ratio 0.005) for the controller's life
+    amplitude_nm: 0.5             # feedforward to the default's fast path (eq. 14 at 500 rad/s, the inversion at
+    lobes: 4                      # lambda 300) for the controller's life: a wall at the mode again
     growth_min: 0.7
-    lambda_rad_s: 1000
+    lambda_rad_s: 300

@@ -299,7 +299,8 @@ class ResonanceGuardConfig(_Model):
     # amplitude_nm or more and at least growth_min times the one before (a ringing that holds or grows; a torque
     # step's decays), latch the fallback: the feedforward takes its torque from an eq. 14 observer at pole_rad_s
     # (run alongside all along) and the inversion moves to lambda_rad_s (null: unchanged), blended in over
-    # blend_s. 1000 rad/s: the fallback holds a 6-16 Hz mode down also at damping ratio 0.005 (300: at 0.02 only).
+    # blend_s. 300 rad/s (the default controller's): holds 5-16 Hz modes of damping ratio 0.02 down; 1000 held 0.01
+    # at 12 Hz but rang a 5 Hz one up; at 0.01 the default controller faults too (the fault is then the protection).
     # The fault (supervisor.oscillation_limit_nm) stays the hard limit, above this one.
     enabled: StrictBool = False
     band_hz: tuple[Q(ge=0.5, le=200), Q(ge=1, le=400)] = (8.0, 25.0)
@@ -307,7 +308,7 @@ class ResonanceGuardConfig(_Model):
     lobes: Annotated[int, BeforeValidator(_not_bool), Field(ge=3, le=100)] = 4
     growth_min: Q(ge=0.3, le=2) = 0.7
     pole_rad_s: Q(ge=1, le=1e5) = 500.0
-    lambda_rad_s: Q(ge=0.1, le=1e5) | None = 1000.0
+    lambda_rad_s: Q(ge=0.1, le=1e5) | None = 300.0
     blend_s: Q(ge=0, le=5) = 0.1
 
     @model_validator(mode="after")

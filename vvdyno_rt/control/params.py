@@ -120,7 +120,7 @@ class ResonanceGuardParams:
     lobes: int = 4
     growth_min: float = 0.7
     pole_rad_s: float = 500.0  # the fallback's eq. 14 observer (order 3)
-    lambda_rad_s: float | None = 1000.0  # the fallback's inversion bandwidth (None: unchanged)
+    lambda_rad_s: float | None = 300.0  # the fallback's inversion bandwidth (None: unchanged)
     blend_s: float = 0.1
 
 

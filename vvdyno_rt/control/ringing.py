@@ -10,8 +10,7 @@ holds the mode down, at the price of the cell's noise in the dyno's torque. The 
 a band (BandPass: 4th-order Butterworth high- and low-pass, 8-25 Hz by default) for a ringing that holds or grows
 (lobes in a row above an amplitude, none much smaller than the one before); then it latches the fallback: the
 feedforward takes its torque from the fast eq. 14 observer that has run alongside all along, and the inversion
-moves to ``lambda_rad_s`` (1000 rad/s: the default's 300 rang a mode of damping ratio 0.01 up after 40 s), both
-blended in over ``blend_s``. It stays latched for the controller's life (the driveline does not change between
+moves to ``lambda_rad_s`` (the default's 300 rad/s), both blended in over ``blend_s``. It stays latched for the controller's life (the driveline does not change between
 two runs). Pure arithmetic: no clock, no I/O.
 """
 
