@@ -156,7 +156,7 @@ class Supervisor:
         self._duty_max = cfg.saturation_duty_max
         # shaft oscillation (OSCILLATION): the cell torque's RMS above oscillation_above_hz, squared limit
         self.osc = (RingMeter(cfg.oscillation_above_hz, cfg.oscillation_window_s, dt,
-                                OSCILLATION_CLIP * cfg.oscillation_limit_nm)
+                              OSCILLATION_CLIP * cfg.oscillation_limit_nm)
                     if cfg.oscillation_limit_nm is not None else None)
         self._osc_lim2 = cfg.oscillation_limit_nm ** 2 if cfg.oscillation_limit_nm is not None else math.inf
         self._osc_hold = cfg.oscillation_hold_s

@@ -18,8 +18,7 @@ from ..flags import (FLAG_NONFINITE, FLAG_RATE_LIMITED, FLAG_RECOVERING, FLAG_RE
 from .adaptive import AdaptiveGain
 from .design import DesignError, FeedbackDesign, synthesize
 from .feedback import Feedback
-from .feedforward import Feedforward
-from .feedforward import ActuatorInversion, ModelInversion
+from .feedforward import ActuatorInversion, Feedforward, ModelInversion
 from .kalman import build_observer
 from .observer import TorqueObserver
 from .params import ControllerParams
@@ -78,14 +77,14 @@ class Controller:
         self.guard: ResonanceGuard | None = None
         self.fast_obs: TorqueObserver | None = None
         self.guard_tripped_now = False  # this step tripped the guard (the tick reports it as an event)
+        # the fallback's inversion bandwidth: the model inversion's gain moves (its state is the swashplate
+        # model's, so nothing jumps); a Tustin filter (eq. 16) runs a second one at the new lambda alongside
+        self._gl0 = self._gl1 = getattr(self.ff.inv, "gl", 0.0)
+        self._inv_fast: ActuatorInversion | None = None
         if g is not None:
             self.guard = ResonanceGuard(g.band_hz, g.amplitude_nm, g.lobes, g.growth_min, g.blend_s, dt)
             self.fast_obs = TorqueObserver(o.j_trans, g.pole_rad_s, dt, 3)
             inv = self.ff.inv
-            self._gl0 = self._gl1 = getattr(inv, "gl", 0.0)
-            # the fallback's inversion bandwidth: the model inversion's gain moves (its state is the swashplate
-            # model's, so nothing jumps); a Tustin filter (eq. 16) runs a second one at the new lambda alongside
-            self._inv_fast: ActuatorInversion | None = None
             if g.lambda_rad_s is not None:
                 if isinstance(inv, ModelInversion):
                     self._gl1 = (1.0 - math.exp(-g.lambda_rad_s * dt)) / inv.ea
@@ -158,7 +157,7 @@ class Controller:
                     self.ff.inv.gl = self._gl0 + beta * (self._gl1 - self._gl0)
                 flags = FLAG_RESONANCE_FALLBACK
         u_ff = self.ff.step(t_use, self.vehicle.road.torque(w_v), w_v, dp_pa)
-        if g is not None and self._inv_fast is not None:
+        if self._inv_fast is not None:  # (a guard with a Tustin inversion: the fast filter stays warm)
             u_fast = self._inv_fast.step(self.ff.d_cmd)
             if g.tripped:
                 u_ff += g.beta * (u_fast - u_ff)

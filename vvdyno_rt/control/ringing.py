@@ -19,12 +19,22 @@ from __future__ import annotations
 import math
 
 
+def _biquad(kind: str, f_hz: float, inv_q: float, dt: float) -> tuple[float, float, float, float, float]:
+    """(b0, b1, b2, a1, a2) of a 2nd-order low- or high-pass section of quality 1 / inv_q, bilinear, pre-warped."""
+    c = math.tan(math.pi * f_hz * dt)
+    n = 1.0 / (1.0 + inv_q * c + c * c)
+    a1, a2 = 2.0 * (c * c - 1.0) * n, (1.0 - inv_q * c + c * c) * n
+    if kind == "low":
+        return c * c * n, 2.0 * c * c * n, c * c * n, a1, a2
+    return n, -2.0 * n, n, a1, a2
+
+
 def highpass2(f_hz: float, dt: float) -> tuple[float, float, float, float, float]:
     """(b0, b1, b2, a1, a2) of a 2nd-order Butterworth high-pass at f_hz, bilinear with pre-warping."""
-    c = math.tan(math.pi * f_hz * dt)
-    r2 = math.sqrt(2.0)
-    n = 1.0 / (1.0 + r2 * c + c * c)
-    return n, -2.0 * n, n, 2.0 * (c * c - 1.0) * n, (1.0 - r2 * c + c * c) * n
+    return _biquad("high", f_hz, math.sqrt(2.0), dt)
+
+
+_INV_Q4 = (2.0 * math.cos(math.pi / 8), 2.0 * math.cos(3 * math.pi / 8))  # 4th-order Butterworth sections
 
 
 class RingMeter:
@@ -59,22 +69,9 @@ class RingMeter:
         return self.ms
 
 
-def _biquad(kind: str, f_hz: float, q: float, dt: float) -> tuple[float, float, float, float, float]:
-    """(b0, b1, b2, a1, a2) of a 2nd-order low- or high-pass section of quality q, bilinear, pre-warped."""
-    c = math.tan(math.pi * f_hz * dt)
-    n = 1.0 / (1.0 + c / q + c * c)
-    a1, a2 = 2.0 * (c * c - 1.0) * n, (1.0 - c / q + c * c) * n
-    if kind == "low":
-        return c * c * n, 2.0 * c * c * n, c * c * n, a1, a2
-    return n, -2.0 * n, n, a1, a2
-
-
-_Q4 = (1.0 / (2.0 * math.cos(math.pi / 8)), 1.0 / (2.0 * math.cos(3 * math.pi / 8)))  # 4th-order Butterworth
-
-
 def band4(lo_hz: float, hi_hz: float, dt: float) -> list[tuple[float, float, float, float, float]]:
     """A 4th-order Butterworth high-pass at lo_hz then a 4th-order Butterworth low-pass at hi_hz: 4 sections."""
-    return [_biquad("high", lo_hz, q, dt) for q in _Q4] + [_biquad("low", hi_hz, q, dt) for q in _Q4]
+    return [_biquad("high", lo_hz, iq, dt) for iq in _INV_Q4] + [_biquad("low", hi_hz, iq, dt) for iq in _INV_Q4]
 
 
 class BandPass:
