@@ -54,7 +54,7 @@ class IntervalSpeed:
         self.k, self.dp_nom = ff.k, ff.dp_nom
         self.ea = 1.0 - math.exp(-ctl.a_rad_s * dt)
         self.x = self.bias = 0.0
-        self.w = None
+        self.w = 0.0
         self.dp = ff.dp_nom
         self.clamped = self.n = 0
 
@@ -63,14 +63,12 @@ class IntervalSpeed:
 
     def reset(self, w: float, t_meas: float) -> None:
         self.inner.reset(w, t_meas)
-        self.w, self.x, self.bias = w, self.ctl.u, 0.0
-        self.w_fb = w
+        self.w = self.w_fb = w
+        self.bias = 0.0  # (x: the controller sets it to its start command once that is known, below)
 
     def step(self, t_meas: float, w: float) -> float:
         t = self.inner.step(t_meas, w)
         self.x += self.ea * (self.ctl.u - self.x)  # the swashplate, driven by the command last sent
-        if self.w is None:
-            self.w = w
         acc = (self.inner.t_ff + self.k * self.x * self.dp / self.dp_nom + self.bias) / self.j
         p = self.w + self.dt * acc
         lo, hi = w - self.half, w + self.half
@@ -92,6 +90,10 @@ class IntervalController(Controller):
         super().__init__(controller(cfg))
         self.observer = IntervalSpeed(self.observer, self, cfg.controller.sensors.speed_resolution_rpm * RPM_RAD_S,
                                       cfg.rig.j_shaft_kgm2, cfg.loop.dt_s, pull_rad_s, bias_gain)
+
+    def reset(self, *args, **kwargs) -> None:
+        super().reset(*args, **kwargs)
+        self.observer.x = self.u  # the swashplate model starts where the controller's command does
 
     def step(self, w: float, t_meas_raw: float, dp_pa: float):  # noqa: ANN201
         self.observer.dp = dp_pa
