@@ -33,71 +33,7 @@ sys.path.insert(0, str(ROOT))
 
 from vvdyno_rt import sim  # noqa: E402
 from vvdyno_rt.config import load_config, load_plant  # noqa: E402
-from vvdyno_rt.control.core import Controller  # noqa: E402
 from vvdyno_rt.cycles import load_cycle  # noqa: E402
-from vvdyno_rt.units import RPM_RAD_S  # noqa: E402
-
-
-class IntervalSpeed:
-    """Wraps the controller's observer (duck-typed: the Controller reads t_ff, t_rate, w_fb, w_hat after step) and
-    replaces w_fb by the interval estimate. Pure: no clock, no I/O; the controller's last command is read from it."""
-
-    def __init__(self, inner, ctl: Controller, resolution_rad_s: float, j_shaft: float, dt: float,
-                 pull_rad_s: float = 20.0, bias_gain: float = 0.01):
-        self.inner, self.ctl = inner, ctl
-        self.order = inner.order
-        self.half = 0.5 * resolution_rad_s
-        self.j, self.dt = j_shaft, dt
-        self.kp = 1.0 - math.exp(-pull_rad_s * dt)
-        self.gb = bias_gain * j_shaft / dt
-        ff = ctl.ff
-        self.k, self.dp_nom = ff.k, ff.dp_nom
-        self.ea = 1.0 - math.exp(-ctl.a_rad_s * dt)
-        self.x = self.bias = 0.0
-        self.w = 0.0
-        self.dp = ff.dp_nom
-        self.clamped = self.n = 0
-
-    def __getattr__(self, name):  # t_hat, t_ff, t_rate, w_hat ... from the wrapped observer
-        return getattr(self.inner, name)
-
-    def reset(self, w: float, t_meas: float) -> None:
-        self.inner.reset(w, t_meas)
-        self.w = self.w_fb = w
-        self.bias = 0.0  # (x: the controller sets it to its start command once that is known, below)
-
-    def step(self, t_meas: float, w: float) -> float:
-        t = self.inner.step(t_meas, w)
-        self.x += self.ea * (self.ctl.u - self.x)  # the swashplate, driven by the command last sent
-        acc = (self.inner.t_ff + self.k * self.x * self.dp / self.dp_nom + self.bias) / self.j
-        p = self.w + self.dt * acc
-        lo, hi = w - self.half, w + self.half
-        c = (lo - p) if p < lo else (hi - p) if p > hi else 0.0
-        x = p + c
-        self.n += 1
-        if c != 0.0:
-            self.clamped += 1
-            self.bias += self.gb * c
-        x += self.kp * (w - x)
-        self.w = self.w_fb = x
-        return t
-
-
-class IntervalController(Controller):
-    def __init__(self, cfg, pull_rad_s: float, bias_gain: float):  # noqa: ANN001 - a Config
-        from vvdyno_rt.control.from_config import controller
-
-        super().__init__(controller(cfg))
-        self.observer = IntervalSpeed(self.observer, self, cfg.controller.sensors.speed_resolution_rpm * RPM_RAD_S,
-                                      cfg.rig.j_shaft_kgm2, cfg.loop.dt_s, pull_rad_s, bias_gain)
-
-    def reset(self, *args, **kwargs) -> None:
-        super().reset(*args, **kwargs)
-        self.observer.x = self.u  # the swashplate model starts where the controller's command does
-
-    def step(self, w: float, t_meas_raw: float, dp_pa: float):  # noqa: ANN201
-        self.observer.dp = dp_pa
-        return super().step(w, t_meas_raw, dp_pa)
 
 
 def main() -> int:
@@ -110,22 +46,28 @@ def main() -> int:
     ap.add_argument("--bias-gain", type=float, default=0.01)
     ap.add_argument("--plain", action="store_true", help="noise-aware as shipped (the low-passed reading)")
     a = ap.parse_args()
-    cfg = load_config([ROOT / "config/paper-rig.yaml", ROOT / "config/noise-aware.yaml"], a.set)
+    est = [] if a.plain else ["controller.sensors.speed_estimator=interval", "controller.sensors.speed_filter_rad_s=null",
+                              f"controller.sensors.interval_pull_rad_s={a.pull_rad_s}",
+                              f"controller.sensors.interval_bias_gain={a.bias_gain}"]
+    cfg = load_config([ROOT / "config/paper-rig.yaml", ROOT / "config/noise-aware.yaml"], est + a.set)
     pc = load_plant([ROOT / "config/plant/paper-rig.yaml"], a.plant_set)
     pc.seed = a.seed
     d = pc.driver
     cyc = load_cycle(d.cycle, d.speed_scale, d.min_speed_mps)
-    ctl = None if a.plain else IntervalController(cfg, a.pull_rad_s, a.bias_gain)
+    from vvdyno_rt.control.core import Controller
+
+    ctl = Controller.from_config(cfg)
     r = sim.run(cfg, pc, duration_s=a.duration, cycle=cyc, controller=ctl)
     m = r.metrics
     out = dict(estimator="lowpass (as shipped)" if a.plain else "interval", set=a.set, plant_set=a.plant_set,
                duration_s=a.duration, seed=a.seed,
                **{k: m.get(k) for k in ("torque_err_true_fullband_std_nm", "torque_err_true_below_10hz_std_nm",
                                         "torque_err_true_above_10hz_std_nm", "torque_err_true_bands_nm",
-                                        "speed_track_rms_rpm", "dyno_torque_noise_nm", "fault")})
-    if ctl is not None:
-        out["clamped_fraction"] = ctl.observer.clamped / max(ctl.observer.n, 1)
-        out["bias_nm"] = ctl.observer.bias
+                                        "speed_track_rms_rpm", "dyno_torque_noise_nm", "fault", "fault_t_s",
+                                        "resonance_fallback_at_s")})
+    if ctl.speed_est is not None:
+        out["clamped_fraction"] = ctl.speed_est.clamped / max(ctl.speed_est.n, 1)
+        out["bias_nm"] = ctl.speed_est.bias
     print(json.dumps(out, indent=1, default=float))
     return 0
 

@@ -283,12 +283,28 @@ class SensorsConfig(_Model):
     # first-order low-pass on the speed the feedback sees [rad/s] (null: none): the encoder's resolution steps
     # would otherwise reach the swashplate through the feedback's high-frequency gain; `design` includes it
     speed_filter_rad_s: Q(ge=1, le=1e5) | None = None
+    # the speed the feedback sees: "reading" (the encoder's, through speed_filter_rad_s if set) or "interval"
+    # (control/interval_speed.py: the shaft's physics held inside the reading's rounding interval, +-resolution/2
+    # widened by interval_margin_sigma x speed_noise_std_rpm; no low-pass, so speed_filter_rad_s must be null). It
+    # assumes the encoder ROUNDS its speed; interval_pull_rad_s pulls the estimate to the reading's centre,
+    # interval_bias_gain is the share of each correction learned as a torque bias (K's error, efficiencies, drag)
+    speed_estimator: Literal["reading", "interval"] = "reading"
+    interval_pull_rad_s: Q(gt=0, le=1e4) = 20.0
+    interval_bias_gain: Q(ge=0, le=1) = 0.01
+    interval_margin_sigma: Q(ge=0, le=10) = 3.0
 
     @model_validator(mode="after")
     def _some_noise(self) -> SensorsConfig:
         if self.torque_noise_std_nm == 0 and self.torque_resolution_nm == 0:
             raise ValueError("torque_noise_std_nm and torque_resolution_nm cannot both be 0 (the Kalman design needs a "
                              "noise; give the cell's resolution at least)")
+        if self.speed_estimator == "interval":
+            if self.speed_filter_rad_s is not None:
+                raise ValueError(f"speed_estimator interval replaces the speed low-pass: speed_filter_rad_s must be null "
+                                 f"(got {self.speed_filter_rad_s})")
+            if self.speed_resolution_rpm == 0 and self.speed_noise_std_rpm == 0:
+                raise ValueError("speed_estimator interval needs the encoder's interval: speed_resolution_rpm > 0 (or "
+                                 "speed_noise_std_rpm > 0); with neither, use speed_estimator: reading")
         return self
 
 

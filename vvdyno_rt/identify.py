@@ -231,7 +231,7 @@ class Excitation:
         self.flags = 0
         self.last = Step(0.0, w, self.t_sign * t_meas - self.t_offset, 0.0, 0.0, 0.0, 0)
 
-    def step(self, w: float, t_meas: float, dp: float) -> Step:
+    def step(self, w: float, t_meas: float, dp: float, fresh: bool = True) -> Step:  # (fresh: unused)
         k = self.k
         self.k = k + 1
         w_set = self.sets[min(k // self.n_per_set, len(self.sets) - 1)]

@@ -107,7 +107,7 @@ class Tick:
                 state, running = sup.state, False
                 flags |= FLAG_OVERRUN
         if running:
-            s = ctl.step(r.w, r.t_meas, r.dp)
+            s = ctl.step(r.w, r.t_meas, r.dp, r.cell_new)
             flags |= s.flags
             if s.flags & FLAG_RESONANCE_FALLBACK and ctl.guard_tripped_now:  # once: the resonance guard latched
                 # (the flag first: identify's Excitation takes the controller's place and has no guard)

@@ -76,6 +76,13 @@ def run(args) -> int:
               f"{sn.speed_resolution_rpm:g} rpm resolution) -> dyno torque {ng['band_hz'][0]:g}-{ng['band_hz'][1]:g} Hz: "
               f"{ng['dyno_torque_noise_nm']:.3g} N·m std (cell {ng['torque_cell_to_dyno_torque_nm']:.3g}, encoder "
               f"{ng['encoder_to_dyno_torque_nm']:.3g}); x J_veh/J_shaft = {ng['vehicle_side_equivalent_nm']:.3g} N·m at the vehicle")
+        if sn.speed_estimator == "interval":
+            print(f"speed          interval estimator (sensors.speed_estimator; control/interval_speed.py): nonlinear. The margins "
+                  f"above are its linear surrogate's (the raw reading, no low-pass; exact where its model is); the encoder "
+                  f"figure above is the raw reading's, an upper bound (the estimate keeps most steps off: measure it with "
+                  f"bench/bench_interval_speed.py). Interval +-{sn.speed_resolution_rpm / 2:g} rpm"
+                  f"{f' + {sn.interval_margin_sigma:g} x {sn.speed_noise_std_rpm:g} rpm' if sn.speed_noise_std_rpm else ''}, pull "
+                  f"{sn.interval_pull_rad_s:g} rad/s, bias gain {sn.interval_bias_gain:g}")
         if "poles_rad_s" in out["observer"]:
             pr = out["observer"]["poles_rad_s"]
             print(f"observer       Kalman: virtual vehicle |s| {', '.join(f'{x:.4g}' for x in pr['t_hat'])} rad/s; "

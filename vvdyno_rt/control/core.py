@@ -4,7 +4,8 @@ Pure and deterministic: no I/O, no clock, no globals; the same inputs give the s
 parameters (control/params.py; ``Controller.from_config`` adapts a Config), importable with numpy alone.
     step(w [rad/s], T_meas [N*m, raw from the cell], dP [Pa]) -> Step(u, w_v, t_veh_hat, t_ff, u_ff, u_fb, flags)
 One step reads: observer -> virtual vehicle -> feedforward -> saturation recovery -> feedback -> adaptive
-gain -> limits. With a resonance guard (ringing.py), a fast eq. 14 observer runs alongside and, once the cell's
+gain -> limits. With sensors.speed_estimator interval (interval_speed.py) the feedback's speed is the shaft's
+physics held inside the encoder's rounding interval instead of the (low-passed) reading. With a resonance guard (ringing.py), a fast eq. 14 observer runs alongside and, once the cell's
 ringing has tripped the guard, the feedforward takes its torque and a faster inversion (blended in).
 """
 
@@ -19,6 +20,7 @@ from .adaptive import AdaptiveGain
 from .design import DesignError, FeedbackDesign, synthesize
 from .feedback import Feedback
 from .feedforward import ActuatorInversion, Feedforward, ModelInversion
+from .interval_speed import IntervalSpeed
 from .kalman import build_observer
 from .observer import TorqueObserver
 from .params import ControllerParams
@@ -73,6 +75,11 @@ class Controller:
         self.u = self.safe_u
         self.flags = 0  # the last step's (the recovery reads it: was U clamped?)
         self.last = Step(self.safe_u, 0.0, 0.0, 0.0, 0.0, 0.0, 0)
+        self.speed_est: IntervalSpeed | None = None
+        if p.speed_interval is not None:
+            self.speed_est = IntervalSpeed(p.speed_interval, j_shaft=p.j_shaft_kgm2, k_nm_per_u=ff.k_nm_per_u,
+                                           a_rad_s=ff.a_rad_s, damping_nms_per_rad=ff.damping_nms_per_rad,
+                                           dp_nominal_pa=p.dp_nominal_pa, dt=dt)
         g = p.resonance_guard
         self.guard: ResonanceGuard | None = None
         self.fast_obs: TorqueObserver | None = None
@@ -120,6 +127,8 @@ class Controller:
         self.u = self.safe_u if u_now is None else u_now
         self.ff.reset(t_meas, self.vehicle.road.torque(w), w, dp_pa, x_now=self.u)
         self.fb.reset(w)
+        if self.speed_est is not None:
+            self.speed_est.reset(w, self.u, keep_bias=resume)
         self.recovery.reset()
         if not resume:
             self.adaptive.reset()
@@ -132,7 +141,8 @@ class Controller:
             self.guard.reset()
             self.guard_tripped_now = False
 
-    def step(self, w: float, t_meas_raw: float, dp_pa: float) -> Step:
+    def step(self, w: float, t_meas_raw: float, dp_pa: float, fresh: bool = True) -> Step:
+        """fresh: w and t_meas_raw are a new cell sample (False: the held one; only the interval estimator reads it)."""
         if not (math.isfinite(w) and math.isfinite(t_meas_raw) and math.isfinite(dp_pa)):
             self.flags = FLAG_NONFINITE
             self.u = self.safe_u
@@ -143,6 +153,8 @@ class Controller:
         t_meas = self.t_sign * t_meas_raw - self.t_offset
         obs = self.observer
         t_hat = obs.step(t_meas, w)
+        est = self.speed_est
+        w_fb = obs.w_fb if est is None else est.step(w, obs.t_ff, self.u, dp_pa, fresh)  # (self.u: the command last sent)
         w_v = self.vehicle.step(t_hat)
         t_use = obs.t_ff + self.prediction_s * obs.t_rate if self.prediction_s else obs.t_ff  # i11: the feedforward's estimate
         flags = 0
@@ -162,7 +174,7 @@ class Controller:
             if g.tripped:
                 u_ff += g.beta * (u_fast - u_ff)
         rec = self.recovery
-        e = w_v - obs.w_fb  # the speed the feedback sees (the observer's low-pass on w, if any)
+        e = w_v - w_fb  # the speed the feedback sees
         if rec.on and (self.flags & SATURATED or rec.delta != 0.0 or rec.hold is not None):
             e = rec.error(e, self.flags)  # (otherwise it would return e unchanged)
         if rec.delta != 0.0:

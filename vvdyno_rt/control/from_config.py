@@ -10,8 +10,8 @@ import math
 
 from ..config import CoastdownRoadLoad, Config, VehicleConfig
 from ..units import G
-from .params import (ControllerParams, FeedbackParams, FeedforwardParams, LimitsParams, NoiseModel, ObserverParams,
-                     ResonanceGuardParams, RoadLoadParams, VehicleParams)
+from .params import (ControllerParams, FeedbackParams, FeedforwardParams, IntervalSpeedParams, LimitsParams, NoiseModel,
+                     ObserverParams, ResonanceGuardParams, RoadLoadParams, VehicleParams)
 
 
 def road_load(veh: VehicleConfig) -> RoadLoadParams:
@@ -95,7 +95,19 @@ def controller(cfg: Config) -> ControllerParams:
         torque_sign=float(c.sensors.torque_sign),
         torque_offset_nm=c.sensors.torque_offset_nm,
         resonance_guard=resonance_guard(cfg),
+        speed_interval=speed_interval(cfg),
     )
+
+
+def speed_interval(cfg: Config) -> IntervalSpeedParams | None:
+    from ..units import RPM_RAD_S
+
+    s = cfg.controller.sensors
+    if s.speed_estimator != "interval":
+        return None
+    return IntervalSpeedParams(resolution_rad_s=s.speed_resolution_rpm * RPM_RAD_S,
+                               noise_std_rad_s=s.speed_noise_std_rpm * RPM_RAD_S, margin_sigma=s.interval_margin_sigma,
+                               pull_rad_s=s.interval_pull_rad_s, bias_gain=s.interval_bias_gain)
 
 
 def resonance_guard(cfg: Config) -> ResonanceGuardParams | None:

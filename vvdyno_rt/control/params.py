@@ -125,6 +125,17 @@ class ResonanceGuardParams:
 
 
 @dataclass(frozen=True, slots=True)
+class IntervalSpeedParams:
+    """The interval speed estimator (control/interval_speed.py): the feedback's speed from a rounding encoder."""
+
+    resolution_rad_s: float  # the encoder's step r: the true speed is within r / 2 of the reading
+    noise_std_rad_s: float = 0.0  # the encoder's own noise, widening the interval by margin_sigma x this
+    margin_sigma: float = 3.0
+    pull_rad_s: float = 20.0  # the estimate's pull to the reading's centre
+    bias_gain: float = 0.01  # the share of each clamp correction learned as a torque bias
+
+
+@dataclass(frozen=True, slots=True)
 class ControllerParams:
     dt_s: float
     j_shaft_kgm2: float
@@ -137,3 +148,4 @@ class ControllerParams:
     torque_sign: float = 1.0
     torque_offset_nm: float = 0.0
     resonance_guard: ResonanceGuardParams | None = None  # None: off
+    speed_interval: IntervalSpeedParams | None = None  # None: the feedback sees the observer's w_fb (the reading, low-passed if so set)
