@@ -1,23 +1,19 @@
-"""Research harness (issue 11, the 0-10 Hz target): a quantization-aware speed for the feedback. The CLI never builds it.
+"""Issue 11: the interval speed estimator (control/interval_speed.py, sensors.speed_estimator: interval) on the emulator.
 
-What it tests. On noise-aware the 10-500 Hz error is mostly the encoder's 0.1 rpm steps through the speed loop, and
-that, not the phase margin, is what keeps the loop gain (and so the 0-10 Hz error) where it is: with a 0.05 rpm
-encoder in the plant and in sensors.*, noise-aware with feedback omega_n 180 rad/s (PM 48.0 deg discrete) meets every
-band target of issue 11 on the full cycle (README). The cell reports round(w / r) r one sample late, so the true
-speed is inside [w_meas - r/2, w_meas + r/2]: this estimator predicts the speed from the shaft's physics
-(J_shaft dw/dt = T_ff + K x dP/dP_nom + bias, x a model of the swashplate driven by the command sent, T_ff the
-feedforward's Kalman estimate of the vehicle torque), clamps the prediction into that interval, learns the bias from
-the clamp's corrections and pulls gently (pull_rad_s) to the reading. The feedback sees that speed instead of the
-low-passed reading.
+noise-aware (config/noise-aware.yaml) ships with it: the feedback's speed is the shaft's physics (J_shaft dw/dt =
+T_veh + K x dP/dP_nom - b w + bias, x a model of the swashplate driven by the command sent, T_veh the feedforward's
+Kalman estimate) held within +-r/2 of the encoder's rounded reading, the clamp teaching the bias, a pull to the
+reading. It replaces the 400 rad/s low-pass whose phase capped the feedback at omega_n 130 rad/s; at 220 the
+0-10 Hz error falls below 0.8 N m with 10-500 Hz below paper-literal's (README). The loop is nonlinear, so this bench is
+how it is measured: pass --plant-set / --set to move the rig away from the model (K, delay, compliant shafts, noise,
+cycles) and compare with --plain (the reading through the 400 rad/s low-pass at omega_n 130: noise-aware before).
 
-Why it is not in the product. It is nonlinear: `design`'s margins do not describe the loop it closes (inside the
-interval the feedback sees the model, not the shaft), and it is unmeasured on a compliant shaft, with a K mismatch
-beyond the rig's, on a bus, and in `verify`. Those are the next steps.
+    python bench/bench_interval_speed.py [--duration S] [--seed N] [--set k=v ...] [--plant-set k=v ...] [--plain]
+                                         [--pull-rad-s X] [--bias-gain X]
 
-    python bench/bench_interval_speed.py [--duration S] [--set k=v ...] [--plant-set k=v ...] [--plain]
-
-Prints one JSON object: the full-band error, 0-10 / 10-500 Hz, the four bands, speed RMS, dyno torque noise, fault,
-for noise-aware with the estimator (or without: --plain), full UDDS x 0.65, seed 1 unless told.
+Prints one JSON object: the full-band error, 0-10 / 10-500 Hz, the four bands, speed RMS, dyno torque noise, fault
+and the resonance guard's fallback time, the share of ticks the interval corrected and the learned bias, for
+noise-aware, full UDDS x 0.65, seed 1 unless told.
 """
 
 from __future__ import annotations
@@ -42,13 +38,18 @@ def main() -> int:
     ap.add_argument("--seed", type=int, default=1)
     ap.add_argument("--set", action="append", default=[], help="controller override (dotted.path=value)")
     ap.add_argument("--plant-set", action="append", default=[], help="emulator override (dotted.path=value)")
-    ap.add_argument("--pull-rad-s", type=float, default=20.0)
-    ap.add_argument("--bias-gain", type=float, default=0.01)
-    ap.add_argument("--plain", action="store_true", help="noise-aware as shipped (the low-passed reading)")
+    ap.add_argument("--pull-rad-s", type=float, default=None, help="sensors.interval_pull_rad_s (default: the config's)")
+    ap.add_argument("--bias-gain", type=float, default=None, help="sensors.interval_bias_gain (default: the config's)")
+    ap.add_argument("--plain", action="store_true", help="noise-aware before the estimator (the low-passed reading, omega_n 130)")
     a = ap.parse_args()
-    est = [] if a.plain else ["controller.sensors.speed_estimator=interval", "controller.sensors.speed_filter_rad_s=null",
-                              f"controller.sensors.interval_pull_rad_s={a.pull_rad_s}",
-                              f"controller.sensors.interval_bias_gain={a.bias_gain}"]
+    est = (["controller.sensors.speed_estimator=reading", "controller.sensors.speed_filter_rad_s=400",
+            "controller.feedback.omega_n_rad_s=130", "controller.resonance_guard.band_hz=[8,25]",
+            "controller.resonance_guard.lobes=4"] if a.plain
+           else ["controller.sensors.speed_estimator=interval", "controller.sensors.speed_filter_rad_s=null"])
+    if a.pull_rad_s is not None:
+        est.append(f"controller.sensors.interval_pull_rad_s={a.pull_rad_s}")
+    if a.bias_gain is not None:
+        est.append(f"controller.sensors.interval_bias_gain={a.bias_gain}")
     cfg = load_config([ROOT / "config/paper-rig.yaml", ROOT / "config/noise-aware.yaml"], est + a.set)
     pc = load_plant([ROOT / "config/plant/paper-rig.yaml"], a.plant_set)
     pc.seed = a.seed
@@ -59,7 +60,7 @@ def main() -> int:
     ctl = Controller.from_config(cfg)
     r = sim.run(cfg, pc, duration_s=a.duration, cycle=cyc, controller=ctl)
     m = r.metrics
-    out = dict(estimator="lowpass (as shipped)" if a.plain else "interval", set=a.set, plant_set=a.plant_set,
+    out = dict(estimator="reading, low-passed (noise-aware before)" if a.plain else "interval", set=a.set, plant_set=a.plant_set,
                duration_s=a.duration, seed=a.seed,
                **{k: m.get(k) for k in ("torque_err_true_fullband_std_nm", "torque_err_true_below_10hz_std_nm",
                                         "torque_err_true_above_10hz_std_nm", "torque_err_true_bands_nm",

@@ -21,10 +21,13 @@ controller:
     torque_resolution_nm: 0.05
     speed_noise_std_rpm: 0.0
     speed_resolution_rpm: 0.1
-    speed_filter_rad_s: 400       # the feedback's speed low-pass (the encoder's 0.1 rpm steps stay off the swashplate;
-                                  # 300 cost 4 deg of phase margin, PM 44 < 45)
+    speed_filter_rad_s: null      # no low-pass on the feedback's speed: the interval estimator keeps the encoder's
+    speed_estimator: interval     # 0.1 rpm steps off the swashplate instead (control/interval_speed.py: the shaft's
+    interval_pull_rad_s: 100      # physics held within +-0.05 rpm of the reading; the low-pass at 400 rad/s cost the
+    interval_bias_gain: 0.03      # phase that capped omega_n at 130). It assumes the cell ROUNDS its speed.
   feedback:
-    omega_n_rad_s: 130            # with the band boost below, PM 47.6 deg, GM 16.3 dB (vvdyno-rt design)
+    omega_n_rad_s: 220            # with the band boost below, PM 58.2 deg, GM 17.8 dB (vvdyno-rt design; the linear
+                                  # surrogate: the raw reading, which the estimate is where its model holds)
     zeta: 1.55                    # the D term's filter pole 2 zeta wn = 400 rad/s
     slow_pole_rad_s: 25.0
     boost_hz: 1.2                 # x1.8 loop gain at 1.2 Hz, where the tip-ins' error is, falling off above: ...
@@ -33,9 +36,10 @@ controller:
   feedforward:
     lambda_rad_s: 120             # the inversion's HF gain lambda/a 54 -> 22: the cell's noise the swashplate cannot follow
   resonance_guard:                # a driveline mode below ~18 Hz, which the slow feedforward filter rings up into the
-    enabled: true                 # OSCILLATION fault: 4 half-cycles in a row of the cell torque in 8-25 Hz, each
-    band_hz: [8, 25]              # >= 0.5 N m and >= 0.7x the one before (a ring that holds or grows), switch the
+    enabled: true                 # OSCILLATION fault: 10 half-cycles in a row of the cell torque in 4-25 Hz, each
+    band_hz: [4, 25]              # >= 0.5 N m and >= 0.7x the one before (a ring that holds or grows), switch the
     amplitude_nm: 0.5             # feedforward to the default's fast path (eq. 14 at 500 rad/s, the inversion at
-    lobes: 4                      # lambda 300) for the controller's life: a wall at the mode again
-    growth_min: 0.7
-    lambda_rad_s: 300
+    lobes: 10                     # lambda 300) and the feedback's speed to the reading low-passed at 400 rad/s, for
+    growth_min: 0.7               # the controller's life: a wall at the mode again. 4-25 Hz and 10 half-cycles (1 s
+    lambda_rad_s: 300             # of a 5 Hz ring, 0.4 s at 12 Hz): 4 lobes from 4 Hz tripped on US06's tip-ins
+    speed_filter_rad_s: 400

@@ -59,15 +59,18 @@ def _run(est, u, t_veh, meas, fresh=None):
     return out
 
 
-def test_tracks_the_true_speed_far_better_than_the_reading():
+@pytest.mark.parametrize("pull, ratio", [(20.0, 0.15), (100.0, 0.3)], ids=["pull 20", "pull 100 (default)"])
+def test_tracks_the_true_speed_far_better_than_the_reading(pull, ratio):
+    """The pull to the reading's centre lets some of its rounding back in (the shipped 100 rad/s: ~0.24x the
+    reading's error open loop; in closed loop it bought more than it cost: bench/bench_interval_speed.py)."""
     u, t_veh, w, meas = _plant(6000)
-    est = _est()
+    est = _est(pull_rad_s=pull)
     e = _run(est, u, t_veh, meas)
     w_late = np.concatenate([[w[0]], w[:-1]])  # the reading's time: the estimate refers to the same sample
     err_reading = np.std((meas - w_late)[500:])
     err_est = np.std((e - w_late)[500:])
     assert err_reading > 0.25 * R  # the rounding: ~R / sqrt(12)
-    assert err_est < 0.15 * err_reading, (err_est, err_reading)
+    assert err_est < ratio * err_reading, (err_est, err_reading)
     assert 0 < est.clamped < est.n  # the interval did correct some predictions, not all
 
 
@@ -86,7 +89,7 @@ def test_a_k_mismatch_is_learned_as_a_bias_and_the_reading_still_bounds_the_esti
     w_late = np.concatenate([[w[0]], w[:-1]])
     err, err_reading = np.std((e - w_late)[-5000:]), np.std((meas - w_late)[-5000:])
     assert err < 1.5 * err_reading, (err, err_reading)
-    assert est.clamped > 0.3 * est.n  # (it does ride the edge: the correction is working, not idle)
+    assert est.clamped > 0.2 * est.n  # (it does ride the edge: the correction is working, not idle)
 
 
 @settings(max_examples=60, deadline=None)
@@ -147,7 +150,7 @@ def test_config_rules_name_the_field():
 
 
 def test_closed_loop_it_keeps_the_encoder_steps_off_the_swashplate_without_a_low_pass():
-    """The sim, 40 s of UDDS x 0.65, the same feedback (omega_n 220 rad/s) fed three speeds: the raw reading (its
+    """The sim, 40 s of UDDS x 0.65, noise-aware's feedback (omega_n 220 rad/s) fed three speeds: the raw reading (its
     0.1 rpm steps go through the feedback's high-frequency gain into the dyno torque, which the vehicle's side feels
     as 10-500 Hz error), the reading through the 400 rad/s low-pass (fewer steps, but lag: worse tracking), and the
     interval estimate, which must beat both at 10-500 Hz and the low-pass at tracking, with less dyno noise."""
@@ -158,14 +161,42 @@ def test_closed_loop_it_keeps_the_encoder_steps_off_the_swashplate_without_a_low
     pc = load_plant(["config/plant/paper-rig.yaml"], [])
     d = pc.driver
     cyc = load_cycle(d.cycle, d.speed_scale, d.min_speed_mps)
-    wn = "controller.feedback.omega_n_rad_s=220"
-    no_lp = "controller.sensors.speed_filter_rad_s=null"
-    raw = sim.run(_cfg(wn, no_lp), pc, duration_s=40.0, cycle=cyc).metrics
-    lp = sim.run(_cfg(wn), pc, duration_s=40.0, cycle=cyc).metrics
-    itv = sim.run(_cfg(wn, no_lp, "controller.sensors.speed_estimator=interval"), pc, duration_s=40.0,
-                  cycle=cyc).metrics
+    rd = ["controller.sensors.speed_estimator=reading", "controller.resonance_guard.enabled=false"]
+    raw = sim.run(_cfg(*rd), pc, duration_s=40.0, cycle=cyc).metrics
+    lp = sim.run(_cfg(*rd, "controller.sensors.speed_filter_rad_s=400"), pc, duration_s=40.0, cycle=cyc).metrics
+    itv = sim.run(_cfg(), pc, duration_s=40.0, cycle=cyc).metrics  # noise-aware as shipped: interval, omega_n 220
     assert raw["fault"] == lp["fault"] == itv["fault"] == "NONE"
     hi = "torque_err_true_above_10hz_std_nm"
     assert itv[hi] < 0.6 * raw[hi] and itv[hi] < 0.75 * lp[hi], (itv[hi], raw[hi], lp[hi])
     assert itv["dyno_torque_noise_nm"] < 0.8 * min(raw["dyno_torque_noise_nm"], lp["dyno_torque_noise_nm"])
     assert itv["speed_track_rms_rpm"] < 0.85 * lp["speed_track_rms_rpm"]
+
+
+def test_after_a_resonance_fallback_the_feedback_sees_the_low_passed_reading():
+    """noise-aware's guard trips on a 12 Hz ring in the cell: the feedforward takes the fast path and the feedback's
+    speed moves from the interval estimate (whose rigid model lacks the mode) to the reading through the guard's
+    400 rad/s low-pass, blended over blend_s; before the trip it is the estimate, within the reading's interval."""
+    from vvdyno_rt.control.core import Controller
+
+    cfg = _cfg()
+    assert cfg.controller.sensors.speed_estimator == "interval"
+    ctl = Controller.from_config(cfg)
+    dp = cfg.rig.dp_nominal_pa
+    w0 = 50.0
+    ctl.reset(w0, 20.0, dp)
+    k_lp = 1.0 - math.exp(-cfg.controller.resonance_guard.speed_filter_rad_s * DT)
+    lp = w0
+    rng = np.random.default_rng(7)
+    tripped_at = None
+    for k in range(3000):
+        w = round((w0 + 0.02 * math.sin(2 * math.pi * 12 * k * DT) + 1e-4 * k) / R) * R
+        tq = 20.0 + 3.0 * math.sin(2 * math.pi * 12 * k * DT) + rng.normal(0, 0.3)
+        ctl.step(w, tq, dp)
+        lp += k_lp * (w - lp)
+        if ctl.guard.tripped and tripped_at is None:
+            tripped_at = k
+        if tripped_at is None:
+            assert abs(ctl.w_fb - w) <= 0.5 * R + 1e-12  # the estimate, inside the reading's interval
+    assert tripped_at is not None and tripped_at < 1500
+    assert ctl.guard.beta == 1.0
+    assert ctl.w_fb == pytest.approx(lp, abs=1e-12)  # fully blended: the low-passed reading

@@ -107,7 +107,16 @@ def test_noise_gain_is_lower_for_ours_and_grows_with_the_configured_noise():
     assert loud["torque_cell_to_dyno_torque_nm"] > 1.2 * ours["torque_cell_to_dyno_torque_nm"]
     old_cfg = Config()
     old = noise_gains(old_cfg, synthesize(old_cfg), build_observer(observer_params(old_cfg)))
-    assert old["dyno_torque_noise_nm"] > 3 * ours["dyno_torque_noise_nm"]
+    assert old["torque_cell_to_dyno_torque_nm"] > 8 * ours["torque_cell_to_dyno_torque_nm"]
+    # noise-aware's interval speed estimator is nonlinear: design takes the raw reading, an upper bound on its
+    # encoder path, and says so (measured in closed loop: tests/test_interval_speed.py, bench/bench_fidelity.py)
+    assert ours["encoder_path"].startswith("raw reading: an upper bound") and old["encoder_path"] == "reading"
+    assert old["dyno_torque_noise_nm"] > 2.5 * ours["dyno_torque_noise_nm"]
+    # the same layer with its speed low-pass and omega_n 130 (noise-aware before the estimator): linear, 5x lower
+    lp = noise_aware("controller.sensors.speed_estimator=reading", "controller.sensors.speed_filter_rad_s=400",
+                     "controller.feedback.omega_n_rad_s=130")
+    lp_g = noise_gains(lp, synthesize(lp), build_observer(observer_params(lp)))
+    assert lp_g["encoder_path"] == "reading, low-passed" and old["dyno_torque_noise_nm"] > 5 * lp_g["dyno_torque_noise_nm"]
 
 
 def test_controller_stays_pure_and_deterministic():

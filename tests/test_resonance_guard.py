@@ -57,10 +57,25 @@ T = np.arange(0, 3.0, DT)
     ("a 12 Hz ring of 0.4 N m", 0.4 * np.sin(2 * math.pi * 12 * T)),
     ("a 40 Hz ring of 1 N m (above the band: noise-aware is stable at 30 Hz)", np.sin(2 * math.pi * 40 * T)),
 ])
-def test_the_guard_does_not_trip_on_steps_noise_or_small_rings(name, x):
+@pytest.mark.parametrize("band, lobes", [((8.0, 25.0), 4), ((4.0, 25.0), 10)], ids=["8-25Hz/4", "4-25Hz/10 (noise-aware)"])
+def test_the_guard_does_not_trip_on_steps_noise_or_small_rings(name, x, band, lobes):
     """A step rings the band filter as well, but its lobes die by 0.27-0.44 per lobe after the second: at most two
     in a row, whatever its size (the RMS statistic of the supervisor cannot tell it from a ringing)."""
-    assert _trip_time(_guard(), x) is None, name
+    assert _trip_time(_guard(band_hz=band, lobes=lobes), x) is None, name
+
+
+@pytest.mark.parametrize("name, x, t_max", [
+    ("a 5 Hz ring of 1 N m", 30.0 + np.sin(2 * math.pi * 5 * T), 1.3),
+    ("a 5 Hz ring-up from 0.1 N m in the cell's noise (x e per 0.5 s)", 30.0 + 0.1 * np.exp(T * 2.0)
+     * np.sin(2 * math.pi * 5 * T) + np.random.default_rng(6).normal(0, 0.3, len(T)), 2.2),
+    ("a 12 Hz ring of 0.6 N m", 30.0 + 0.6 * np.sin(2 * math.pi * 12 * T), 0.6),
+])
+def test_the_noise_aware_setting_sees_a_5_hz_ring_in_time(name, x, t_max):
+    """noise-aware's guard (4-25 Hz, 10 half-cycles: the interval speed estimator's rigid model lacks a 5 Hz mode,
+    which at omega_n 220 rings up slowly): a 5 Hz ring trips it after 10 lobes, about a second."""
+    g = _guard(band_hz=(4.0, 25.0), lobes=10)
+    tt = _trip_time(g, x)
+    assert tt is not None and tt < t_max and g.trip_amplitude_nm >= 0.5, (name, tt)
 
 
 @pytest.mark.parametrize("name, x, t_max", [
@@ -120,13 +135,13 @@ def test_noise_aware_on_a_compliant_shaft_falls_back_instead_of_faulting(sets):
     assert on.fault == "NONE", on.metrics.get("fault_detail")
     assert on.metrics["resonance_fallback_at_s"] is not None and on.metrics["resonance_fallback_at_s"] < 1.5
     ev = [e for e in on.events if e[2] == "resonance_fallback"]
-    assert len(ev) == 1 and ev[0][3]["amplitude_nm"] >= 0.5 and ev[0][3]["band_hz"] == [8.0, 25.0]
+    assert len(ev) == 1 and ev[0][3]["amplitude_nm"] >= 0.5 and ev[0][3]["band_hz"] == [4.0, 25.0]
     fl = on.samples["flags"].astype(int)
     first = int(np.argmax((fl & FLAG_RESONANCE_FALLBACK) != 0))
     assert ((fl[first:] & FLAG_RESONANCE_FALLBACK) != 0).all()  # latched
     assert on.metrics["cell_oscillation_max_nm"] < 4.0
     # after the fallback the mode is held down: the last 2 s of the band's torque peak below the trip's lobe
-    bp = BandPass(8.0, 25.0, DT)
+    bp = BandPass(4.0, 25.0, DT)
     y = np.array([bp.step(v) for v in on.samples["t_meas_nm"]])
     assert np.abs(y[-2000:]).max() < ev[0][3]["amplitude_nm"], (np.abs(y[-2000:]).max(), ev[0][3])
 
@@ -169,7 +184,7 @@ def test_design_says_what_the_guard_does(capsys):
     assert main(["design", "-c", "config/paper-rig.yaml", "-c", "config/noise-aware.yaml"]) == 0
     out = capsys.readouterr().out
     line = next(x for x in out.splitlines() if x.startswith("resonance"))
-    assert "4 half-cycles" in line and "8-25 Hz" in line and "0.5 N·m" in line and "lambda 300" in line, line
+    assert "10 half-cycles" in line and "4-25 Hz" in line and "0.5 N·m" in line and "lambda 300" in line, line
     assert main(["design", "-c", "config/paper-rig.yaml"]) == 0
     assert not any(x.startswith("resonance") for x in capsys.readouterr().out.splitlines())  # off: not a word
 

@@ -289,8 +289,8 @@ class SensorsConfig(_Model):
     # assumes the encoder ROUNDS its speed; interval_pull_rad_s pulls the estimate to the reading's centre,
     # interval_bias_gain is the share of each correction learned as a torque bias (K's error, efficiencies, drag)
     speed_estimator: Literal["reading", "interval"] = "reading"
-    interval_pull_rad_s: Q(gt=0, le=1e4) = 20.0
-    interval_bias_gain: Q(ge=0, le=1) = 0.01
+    interval_pull_rad_s: Q(gt=0, le=1e4) = 100.0
+    interval_bias_gain: Q(ge=0, le=1) = 0.03
     interval_margin_sigma: Q(ge=0, le=10) = 3.0
 
     @model_validator(mode="after")
@@ -326,6 +326,9 @@ class ResonanceGuardConfig(_Model):
     pole_rad_s: Q(ge=1, le=1e5) = 500.0
     lambda_rad_s: Q(ge=0.1, le=1e5) | None = 300.0
     blend_s: Q(ge=0, le=5) = 0.1
+    # with sensors.speed_estimator interval: after a trip the feedback's speed moves (blended) from the interval
+    # estimate, whose rigid-shaft model lacks the mode, to the reading through this low-pass (null: the raw reading)
+    speed_filter_rad_s: Q(ge=1, le=1e5) | None = 400.0
 
     @model_validator(mode="after")
     def _band(self) -> ResonanceGuardConfig:

@@ -84,6 +84,9 @@ class Controller:
         self.guard: ResonanceGuard | None = None
         self.fast_obs: TorqueObserver | None = None
         self.guard_tripped_now = False  # this step tripped the guard (the tick reports it as an event)
+        self._kw_fb = 1.0  # the fallback's low-pass on the reading for the feedback (interval estimator only)
+        self._w_lp = 0.0
+        self.w_fb = 0.0  # the speed the feedback saw in the last step [rad/s]
         # the fallback's inversion bandwidth: the model inversion's gain moves (its state is the swashplate
         # model's, so nothing jumps); a Tustin filter (eq. 16) runs a second one at the new lambda alongside
         self._gl0 = self._gl1 = getattr(self.ff.inv, "gl", 0.0)
@@ -91,6 +94,10 @@ class Controller:
         if g is not None:
             self.guard = ResonanceGuard(g.band_hz, g.amplitude_nm, g.lobes, g.growth_min, g.blend_s, dt)
             self.fast_obs = TorqueObserver(o.j_trans, g.pole_rad_s, dt, 3)
+            if self.speed_est is not None:
+                from .kalman import speed_filter_gain
+
+                self._kw_fb = speed_filter_gain(g.speed_filter_rad_s, dt)
             inv = self.ff.inv
             if g.lambda_rad_s is not None:
                 if isinstance(inv, ModelInversion):
@@ -135,6 +142,7 @@ class Controller:
         self.flags = 0
         self.last = Step(self.u, w, t_meas, self.ff.t_ff, 0.0, 0.0, 0)
         if self.guard is not None:
+            self._w_lp = w
             self.fast_obs.reset(w, t_meas)
             if self._inv_fast is not None:
                 self._inv_fast.reset(self.ff.d_cmd)
@@ -162,9 +170,13 @@ class Controller:
         if g is not None:
             t_fast = self.fast_obs.step(t_meas, w)
             self.guard_tripped_now = g.step(t_meas)
+            if est is not None:
+                self._w_lp += self._kw_fb * (w - self._w_lp)
             if g.tripped:
                 beta = g.beta
                 t_use += beta * (t_fast - t_use)
+                if est is not None:  # the interval estimate's rigid model lacks the mode: the reading takes over
+                    w_fb += beta * (self._w_lp - w_fb)
                 if self._gl1 != self._gl0:
                     self.ff.inv.gl = self._gl0 + beta * (self._gl1 - self._gl0)
                 flags = FLAG_RESONANCE_FALLBACK
@@ -174,6 +186,7 @@ class Controller:
             if g.tripped:
                 u_ff += g.beta * (u_fast - u_ff)
         rec = self.recovery
+        self.w_fb = w_fb
         e = w_v - w_fb  # the speed the feedback sees
         if rec.on and (self.flags & SATURATED or rec.delta != 0.0 or rec.hold is not None):
             e = rec.error(e, self.flags)  # (otherwise it would return e unchanged)

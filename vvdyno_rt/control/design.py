@@ -382,6 +382,9 @@ def noise_gains(cfg, des: FeedbackDesign, observer, *, f_lo_hz: float = 10.0, de
     tot = math.hypot(std_t, std_w)
     ratio = cfg.vehicle.j_veh_kgm2 / cfg.rig.j_shaft_kgm2
     return {"band_hz": [f_lo_hz, 0.5 / dt], "torque_cell_to_dyno_torque_nm": std_t, "encoder_to_dyno_torque_nm": std_w,
+            # the interval estimator (nonlinear) is modelled as the raw reading: its encoder figure is an upper bound
+            "encoder_path": "raw reading: an upper bound (interval estimator)" if sens.speed_estimator == "interval"
+            else "reading" if not sens.speed_filter_rad_s else "reading, low-passed",
             "dyno_torque_noise_nm": tot, "vehicle_side_equivalent_nm": tot * ratio,
             "gain_cell_to_dyno_torque_at_20_hz": float(abs(np.interp(20.0, f, np.abs(h_t)))),
             "gain_cell_to_dyno_torque_at_100_hz": float(abs(np.interp(100.0, f, np.abs(h_t))))}

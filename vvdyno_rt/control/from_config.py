@@ -116,7 +116,8 @@ def resonance_guard(cfg: Config) -> ResonanceGuardParams | None:
         return None
     return ResonanceGuardParams(band_hz=(float(g.band_hz[0]), float(g.band_hz[1])), amplitude_nm=g.amplitude_nm, lobes=int(g.lobes),
                                 growth_min=g.growth_min,
-                                pole_rad_s=g.pole_rad_s, lambda_rad_s=g.lambda_rad_s, blend_s=g.blend_s)
+                                pole_rad_s=g.pole_rad_s, lambda_rad_s=g.lambda_rad_s, blend_s=g.blend_s,
+                                speed_filter_rad_s=g.speed_filter_rad_s)
 
 
 def design(cfg: Config, *, delay_samples: int = 1):  # noqa: ANN201 - a control.design.FeedbackDesign

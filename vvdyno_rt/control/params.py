@@ -122,6 +122,7 @@ class ResonanceGuardParams:
     pole_rad_s: float = 500.0  # the fallback's eq. 14 observer (order 3)
     lambda_rad_s: float | None = 300.0  # the fallback's inversion bandwidth (None: unchanged)
     blend_s: float = 0.1
+    speed_filter_rad_s: float | None = 400.0  # the fallback's feedback speed (with the interval estimator only)
 
 
 @dataclass(frozen=True, slots=True)
@@ -131,8 +132,8 @@ class IntervalSpeedParams:
     resolution_rad_s: float  # the encoder's step r: the true speed is within r / 2 of the reading
     noise_std_rad_s: float = 0.0  # the encoder's own noise, widening the interval by margin_sigma x this
     margin_sigma: float = 3.0
-    pull_rad_s: float = 20.0  # the estimate's pull to the reading's centre
-    bias_gain: float = 0.01  # the share of each clamp correction learned as a torque bias
+    pull_rad_s: float = 100.0  # the estimate's pull to the reading's centre
+    bias_gain: float = 0.03  # the share of each clamp correction learned as a torque bias
 
 
 @dataclass(frozen=True, slots=True)
