@@ -1,14 +1,15 @@
 # Issue 11: the controller designed against the sensors' noise. Layer it on the rig:
 #   vvdyno-rt sim -c config/paper-rig.yaml -c config/noise-aware.yaml
-# Full UDDS x 0.65, seed 1 (bench/bench_fidelity.py): full-band error 1.39 N*m (paper-rig alone 4.63, paper-literal
-# 4.08), 0-10 Hz 0.98 (paper-rig 0.80), 10-500 Hz 0.982 (paper-literal 1.020), speed RMS 0.123 rpm, dyno torque noise
-# 0.0291 N*m (paper-literal 0.0312, paper-rig 0.133). Cell noise doubled in the plant: 1.78 (paper-literal 4.87); in the
-# plant and in sensors.*: 2.53. PM 47.6 deg, GM 16.3 dB (vvdyno-rt design). Not the default yet: its 0-10 Hz error is
-# 1.2x the default's (below 0.8 N*m only at phase margins ~37 deg: README); verify response at 0.5 mph/s settles in
-# 80 / 72 ms instead of 39 / 29 ms (inside the regulation's 100 ms, not our 50 ms goal). On a driveline with a
-# torsional mode below ~18 Hz the slow feedforward filter rings the mode up (without the guard below: OSCILLATION at
-# 1.5-3.8 s on 9-16 Hz shafts); the resonance guard falls back to the default's fast path at 0.64-1.47 s (5 Hz: 5.2 s)
-# and the run goes on at ~5.0 N*m at the flange (the default: 4.8); 20 and 30 Hz: no fallback, 1.61 and 1.42 N*m.
+# Full UDDS x 0.65, seed 1 (bench/bench_fidelity.py): full-band error 1.20 N*m (paper-rig alone 4.63, paper-literal
+# 4.08), 0-10 Hz 0.755 (paper-rig 0.81), 10-500 Hz 0.938 (paper-literal 1.020), speed RMS 0.064 rpm, dyno torque
+# noise 0.0281 N*m (paper-literal 0.0312, paper-rig 0.133). Cell noise doubled in the plant: 1.66 (paper-literal 4.87).
+# PM 58.2 deg, GM 17.8 dB on the interval estimator's linear surrogate (vvdyno-rt design; the estimator is nonlinear:
+# bench/bench_interval_speed.py measures it off-model, README). Not the default yet: verify response at 0.5 mph/s
+# settles in 70 / 61 ms instead of 39 / 29 (inside the regulation's 100 ms, not our 50 ms goal), a K error costs it
+# more than the default (K +20 %: 10-500 Hz 1.16), and on a driveline with a torsional mode below ~18 Hz the slow
+# feedforward filter rings the mode up (without the guard below: OSCILLATION at 2.2-5.0 s on 9-16 Hz shafts); the
+# resonance guard falls back to the default's fast path at 0.9-2.1 s (5 Hz: 27 s) and the run goes on at ~5.3 N*m at
+# the flange (the default: 4.8); 20-50 Hz: no fallback, 1.44-1.21 N*m.
 controller:
   observer:
     kind: kalman                  # steady-state Kalman filters designed on the noise model below (kalman.py)
