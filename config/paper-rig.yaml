@@ -30,7 +30,10 @@ controller:
     torque_resolution_nm: 0.05
     speed_noise_std_rpm: 0.0
     speed_resolution_rpm: 0.1
-    speed_filter_rad_s: null      # the feedback's speed low-pass (noise-aware.yaml: 300 rad/s)
+    speed_filter_rad_s: null      # the feedback's speed low-pass (none: the default's feedback gain is low enough)
+    speed_estimator: reading      # the encoder's reading (noise-aware.yaml: interval)
+    dp_filter_rad_s: 3            # the dP the pressure compensation reads, low-passed: the power unit moves it on
+                                  # seconds, a dP sensor's noise would reach the dyno torque
   feedforward:
     enabled: true
     lambda_rad_s: 300

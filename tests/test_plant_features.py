@@ -15,7 +15,7 @@ import pytest
 from vvdyno_rt import sim
 from vvdyno_rt.bus.codec import Codec, RxState
 from vvdyno_rt.bus.config import CanConfig
-from vvdyno_rt.config import Config, ConfigError, PlantConfig, load_plant
+from vvdyno_rt.config import Config, ConfigError, PlantConfig, load_config, load_plant
 from vvdyno_rt.emulator import Emulator
 from vvdyno_rt.plant.model import Plant
 from vvdyno_rt.plant.shaft import CompliantShaft
@@ -125,6 +125,31 @@ def test_sim_controller_reads_the_held_dp():
     assert 0.095 * len(dp) < changed <= 0.1 * len(dp) + 1  # a new value every 10 ticks (noise: every one differs)
     base = sim.run(Config(), PlantConfig(), duration_s=10.0).samples["dp_pa"]
     assert np.count_nonzero(np.diff(base) != 0) > 0.5 * len(base)  # the exact dP moves (nearly) every tick
+
+
+def test_the_controllers_dp_filter_keeps_the_dp_sensors_noise_off_the_dyno_torque():
+    """sensors.dp_filter_rad_s (3 rad/s, the default): the pressure compensation divides by the dP it reads, so a
+    noisy, held dP sensor (5 psi at 100 Hz) modulates the dyno torque; through the low-pass it does not. 40 s of
+    UDDS, the default controller: the dyno torque's noise above 10 Hz with the filter is the exact-dP run's."""
+    noisy = load_plant([], ["pressure.sensor_rate_hz=100", "pressure.sensor_noise_std_psi=5"])
+    on = sim.run(Config(), noisy, duration_s=40.0).metrics
+    off = sim.run(load_config([], ["controller.sensors.dp_filter_rad_s=null"]), noisy, duration_s=40.0).metrics
+    exact = sim.run(Config(), PlantConfig(), duration_s=40.0).metrics
+    assert Config().controller.sensors.dp_filter_rad_s == 3.0
+    assert off["dyno_torque_noise_nm"] > 1.1 * exact["dyno_torque_noise_nm"], (off, exact)
+    assert on["dyno_torque_noise_nm"] < 1.02 * exact["dyno_torque_noise_nm"], (on, exact)
+    assert on["torque_err_true_fullband_std_nm"] < off["torque_err_true_fullband_std_nm"]
+
+
+def test_the_dp_filter_is_a_first_order_lag_from_the_reset_value():
+    from vvdyno_rt.control.core import Controller
+
+    ctl = Controller.from_config(Config())
+    dp0 = ctl.params.dp_nominal_pa
+    ctl.reset(50.0, 10.0, dp0)
+    for _ in range(333):  # 1 / 3 rad/s
+        ctl.step(50.0, 10.0, 1.1 * dp0)
+    assert ctl._dp == pytest.approx(dp0 * (1.0 + 0.1 * (1.0 - math.exp(-3.0 * 0.333))), rel=1e-6)
 
 
 def test_emulator_dynostatus_carries_the_held_noisy_dp():

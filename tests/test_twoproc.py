@@ -76,10 +76,12 @@ def start_pair(rig: Rig, tmp_path, *, daemon_args=(), emu_args=(), cycle="us06",
     return probe, emu, dmn, db, truth
 
 
-def _closed_loop_then_sigterm(rig, tmp_path, lockstep):
+def _closed_loop_then_sigterm(rig, tmp_path, lockstep, files=()):
     """Closed loop on a US06 segment, then SIGTERM: the last DynoCommand is the safe one, a samples row per tick.
-    Returns (the run's metrics over RUNNING, the offline sim's on the same cycle segment)."""
-    probe, emu, dmn, db, truth = start_pair(rig, tmp_path, daemon_args=["--autostart"], lockstep=lockstep)
+    files: the daemon's config layers (the reference sim's too). Returns (the run's metrics over RUNNING, the offline
+    sim's on the same cycle segment)."""
+    layers = [a for f in files for a in ("-c", f)]
+    probe, emu, dmn, db, truth = start_pair(rig, tmp_path, daemon_args=["--autostart", *layers], lockstep=lockstep)
     try:
         assert probe.wait_state(RUNNING, 60 * SLOW), diagnose(tmp_path, probe)
         t_run = 12.0 if not IN_GUEST else 20.0
@@ -118,7 +120,7 @@ def _closed_loop_then_sigterm(rig, tmp_path, lockstep):
     assert merge_truth(db, truth, int(meta["t0_monotonic_ns"])) > 0
     s = read_samples(db)
     run_ = s["state"] == RUNNING
-    cfg = load_config(sets=rig.set_values())
+    cfg = load_config(list(files), sets=rig.set_values())
     m = M.compute(cfg, {k: v[run_] for k, v in s.items()}, rig.dt)
     tr = read_truth(truth)
     t_cyc0 = float(np.interp(s["t_s"][run_][0] + int(meta["t0_monotonic_ns"]) * 1e-9, tr["t_mono_ns"] * 1e-9, tr["t_s"]))
@@ -169,6 +171,16 @@ def test_closed_loop_in_lockstep_over_the_hub_tracks_the_sim(hub_rig, tmp_path):
     tracking and torque fidelity must be the offline sim's."""
     m, ref = _closed_loop_then_sigterm(hub_rig, tmp_path, lockstep=True)
     print(f"two-process lockstep vs sim (hub): speed {m['speed_track_rms_rpm']:.4f} vs {ref['speed_track_rms_rpm']:.4f} rpm, "
+          f"torque {m['torque_err_true_lowpass_std_nm']:.4f} vs {ref['torque_err_true_lowpass_std_nm']:.4f} N m")
+    _tracks_the_sim(m, ref)
+
+
+def test_noise_aware_with_its_interval_speed_estimator_in_lockstep_over_the_hub_tracks_the_sim(hub_rig, tmp_path):
+    """noise-aware (Kalman observers, the interval speed estimator fed the tick's cell_new, the resonance guard) as
+    the daemon runs it over a transport: the sim's figures, as for the default controller."""
+    files = ("config/paper-rig.yaml", "config/noise-aware.yaml")
+    m, ref = _closed_loop_then_sigterm(hub_rig, tmp_path, lockstep=True, files=files)
+    print(f"noise-aware lockstep vs sim (hub): speed {m['speed_track_rms_rpm']:.4f} vs {ref['speed_track_rms_rpm']:.4f} rpm, "
           f"torque {m['torque_err_true_lowpass_std_nm']:.4f} vs {ref['torque_err_true_lowpass_std_nm']:.4f} N m")
     _tracks_the_sim(m, ref)
 

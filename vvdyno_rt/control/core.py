@@ -75,6 +75,10 @@ class Controller:
         self.u = self.safe_u
         self.flags = 0  # the last step's (the recovery reads it: was U clamped?)
         self.last = Step(self.safe_u, 0.0, 0.0, 0.0, 0.0, 0.0, 0)
+        from .kalman import speed_filter_gain
+
+        self._k_dp = speed_filter_gain(p.dp_filter_rad_s, dt)  # 1: no dP filter
+        self._dp = p.dp_nominal_pa
         self.speed_est: IntervalSpeed | None = None
         if p.speed_interval is not None:
             self.speed_est = IntervalSpeed(p.speed_interval, j_shaft=p.j_shaft_kgm2, k_nm_per_u=ff.k_nm_per_u,
@@ -127,6 +131,7 @@ class Controller:
         periods the swashplate is where the inversion's model has it (the drive held or had just dropped the
         last command), and the learned torque gains stay (the rig did not change)."""
         t_meas = self.t_sign * t_meas_raw - self.t_offset
+        self._dp = dp_pa
         self.observer.reset(w, t_meas)
         self.vehicle.reset(w)
         if resume and u_now is None:
@@ -159,6 +164,8 @@ class Controller:
                                    FLAG_NONFINITE)
             return out
         t_meas = self.t_sign * t_meas_raw - self.t_offset
+        if self._k_dp != 1.0:
+            self._dp = dp_pa = self._dp + self._k_dp * (dp_pa - self._dp)
         obs = self.observer
         t_hat = obs.step(t_meas, w)
         est = self.speed_est

@@ -96,6 +96,7 @@ def controller(cfg: Config) -> ControllerParams:
         torque_offset_nm=c.sensors.torque_offset_nm,
         resonance_guard=resonance_guard(cfg),
         speed_interval=speed_interval(cfg),
+        dp_filter_rad_s=c.sensors.dp_filter_rad_s,
     )
 
 

@@ -149,4 +149,5 @@ class ControllerParams:
     torque_sign: float = 1.0
     torque_offset_nm: float = 0.0
     resonance_guard: ResonanceGuardParams | None = None  # None: off
+    dp_filter_rad_s: float | None = None  # the low-pass on the dP the controller reads (None: none)
     speed_interval: IntervalSpeedParams | None = None  # None: the feedback sees the observer's w_fb (the reading, low-passed if so set)
