@@ -107,6 +107,7 @@ def test_a_fresh_estimate_is_never_outside_the_readings_interval(seq, noise_rpm)
         assert math.isfinite(out)
         if fresh:
             assert abs(out - w_meas) <= h * (1 + 1e-12) + 1e-12
+        assert abs(est.bias) <= K  # a broken model's "bias" stops at the dyno's full-scale torque
 
 
 def test_a_held_sample_is_predicted_through_not_clamped_to_its_old_interval():

@@ -90,3 +90,44 @@ def test_replay_stays_bit_exact_across_loop_gaps_and_late_ticks():
         b.close()
     res = replay(b.cfg, log)
     assert res.running_ticks > 1400 and res.bit_exact and res.payload_exact, res.as_dict()
+
+
+def test_replay_of_noise_aware_is_bit_exact_across_held_cell_samples(monkeypatch):
+    """noise-aware's interval speed estimator predicts through a held cell sample instead of clamping to it: the
+    replay must know which ticks had no new cell frame, as the daemon did (every 7th frame withheld here)."""
+    import copy
+
+    from test_rt_loop import Bench
+
+    from vvdyno_rt.replay import replay
+
+    log: list = []
+
+    def keep(msg, is_rx):
+        m = copy.copy(msg)
+        m.is_rx = bool(is_rx)
+        log.append(m)
+
+    b = Bench("replay-held", layers=("config/paper-rig.yaml", "config/noise-aware.yaml"), push_frame=keep)
+    try:
+        assert b.d.ctl.speed_est is not None
+        for k in range(1500):
+            b.w = round((100.0 + 0.004 * k) / 0.0104719755) * 0.0104719755  # a ramp through the 0.1 rpm steps
+            b.t = b.d.ctl.vehicle.road.torque(b.w) + 3.0
+            b.tick(cell=k % 7 != 3)
+        held = b.d.stats.ticks_without_cell
+        assert held >= 150, held
+    finally:
+        b.close()
+    res = replay(b.cfg, log)
+    assert res.running_ticks > 1400 and res.bit_exact and res.payload_exact, res.as_dict()
+    # and it is the held samples that needed it: a replay told every tick had a new frame diverges
+    import vvdyno_rt.replay as R
+    from vvdyno_rt.tick import Reading
+
+    class EveryTickNew(Reading):
+        cell_new = property(lambda self: True, lambda self, v: None)
+
+    monkeypatch.setattr(R, "Reading", EveryTickNew)
+    blind = replay(b.cfg, log)
+    assert not blind.bit_exact and blind.mismatches > 100, blind.as_dict()

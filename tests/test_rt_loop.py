@@ -19,9 +19,15 @@ PERIOD = 1_000_000
 class Bench:
     """A Daemon on a virtual bus, fed a TorqueCell every period and a DynoStatus every 10, clock injected."""
 
-    def __init__(self, name: str, **daemon_kw):
+    def __init__(self, name: str, layers=(), **daemon_kw):
         # the virtual bus stamps frames with the wall clock and these tests run ticks in microseconds: no rate check
-        self.cfg = Config(can=CanConfig(interface="virtual", channel=name, rate_check_factor=None))
+        can_cfg = CanConfig(interface="virtual", channel=name, rate_check_factor=None)
+        if layers:  # config files (e.g. the noise-aware layer) under the bench's bus
+            from vvdyno_rt.config import load_config
+
+            self.cfg = load_config(list(layers)).model_copy(update={"can": can_cfg})
+        else:
+            self.cfg = Config(can=can_cfg)
         self.feeder = can.Bus(interface="virtual", channel=name, receive_own_messages=False)
         self.bus = can.Bus(interface="virtual", channel=name, receive_own_messages=False)
         self.codec, self.enc = Codec(self.cfg.can), Codec(self.cfg.can)
@@ -36,8 +42,8 @@ class Bench:
         # the cell reads the road load at w: the virtual vehicle cruises at w, a steady state for the loop
         self.t = self.d.ctl.vehicle.road.torque(self.w)
 
-    def feed(self) -> None:
-        msgs = [*self.enc.encode_cell(self.w, self.t)]
+    def feed(self, cell: bool = True) -> None:
+        msgs = [*self.enc.encode_cell(self.w, self.t)] if cell else []
         if self.n % 10 == 0:
             msgs.append(self.enc.encode_dyno_status(1.45e7, 0.0, 0))
         self.n += 1
@@ -47,9 +53,9 @@ class Bench:
         while self.feeder.recv(0) is not None:
             pass
 
-    def tick(self, gap_periods: int = 0) -> State:
+    def tick(self, gap_periods: int = 0, cell: bool = True) -> State:
         self.now += (1 + gap_periods) * PERIOD
-        self.feed()
+        self.feed(cell)
         return self.d.tick(self.now, skipped=gap_periods)
 
     def command(self) -> dict:

@@ -145,6 +145,7 @@ def replay(cfg: Config, messages: list[can.Message], tare_offset_nm: float | Non
     t_first = None
     rx_frames = 0
     counter_synced = False
+    cell_seq_seen = 0  # (RxState's before any cell frame; the daemon starts there too)
     for m in messages:
         if t_first is None:
             t_first = m.timestamp
@@ -161,6 +162,10 @@ def replay(cfg: Config, messages: list[can.Message], tare_offset_nm: float | Non
         enabled = bool(rec["DC_Enable"])
         if rx.cell is not None:
             r.w, r.t_meas = rx.cell
+        # a new cell pair since the last tick, or the held one (as the daemon decides it: the interval speed
+        # estimator predicts through a held sample)
+        r.cell_new = rx.cell_seq != cell_seq_seen
+        cell_seq_seen = rx.cell_seq
         ds = rx.dyno_status
         r.dp = ds.dp_pa if ds is not None else dp_nominal
         sup.enabled = enabled

@@ -4,9 +4,11 @@ Pure and deterministic: no I/O, no clock, no globals; the same inputs give the s
 parameters (control/params.py; ``Controller.from_config`` adapts a Config), importable with numpy alone.
     step(w [rad/s], T_meas [N*m, raw from the cell], dP [Pa]) -> Step(u, w_v, t_veh_hat, t_ff, u_ff, u_fb, flags)
 One step reads: observer -> virtual vehicle -> feedforward -> saturation recovery -> feedback -> adaptive
-gain -> limits. With sensors.speed_estimator interval (interval_speed.py) the feedback's speed is the shaft's
-physics held inside the encoder's rounding interval instead of the (low-passed) reading. With a resonance guard (ringing.py), a fast eq. 14 observer runs alongside and, once the cell's
-ringing has tripped the guard, the feedforward takes its torque and a faster inversion (blended in).
+gain -> limits. The dP read is low-passed (sensors.dp_filter_rad_s). With sensors.speed_estimator interval
+(interval_speed.py) the feedback's speed is the shaft's physics held inside the encoder's rounding interval instead
+of the (low-passed) reading. With a resonance guard (ringing.py), a fast eq. 14 observer runs alongside and, once the
+cell's ringing has tripped the guard, the feedforward takes its torque and a faster inversion (blended in), and an
+interval estimator's speed gives way to the low-passed reading.
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ from .design import DesignError, FeedbackDesign, synthesize
 from .feedback import Feedback
 from .feedforward import ActuatorInversion, Feedforward, ModelInversion
 from .interval_speed import IntervalSpeed
-from .kalman import build_observer
+from .kalman import build_observer, speed_filter_gain
 from .observer import TorqueObserver
 from .params import ControllerParams
 from .recovery import SaturationRecovery
@@ -75,8 +77,6 @@ class Controller:
         self.u = self.safe_u
         self.flags = 0  # the last step's (the recovery reads it: was U clamped?)
         self.last = Step(self.safe_u, 0.0, 0.0, 0.0, 0.0, 0.0, 0)
-        from .kalman import speed_filter_gain
-
         self._k_dp = speed_filter_gain(p.dp_filter_rad_s, dt)  # 1: no dP filter
         self._dp = p.dp_nominal_pa
         self.speed_est: IntervalSpeed | None = None
@@ -99,8 +99,6 @@ class Controller:
             self.guard = ResonanceGuard(g.band_hz, g.amplitude_nm, g.lobes, g.growth_min, g.blend_s, dt)
             self.fast_obs = TorqueObserver(o.j_trans, g.pole_rad_s, dt, 3)
             if self.speed_est is not None:
-                from .kalman import speed_filter_gain
-
                 self._kw_fb = speed_filter_gain(g.speed_filter_rad_s, dt)
             inv = self.ff.inv
             if g.lambda_rad_s is not None:

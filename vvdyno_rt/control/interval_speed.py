@@ -8,8 +8,9 @@ which caps the feedback's gain; this estimator (sensors.speed_estimator: interva
     predict  w' = w + dt (T_veh + K x dP/dP_nom - b w + bias) / J_shaft     the shaft (DESIGN §1); T_veh the
              observer's feedforward estimate, x a first-order model (pole a) of the swashplate driven by the
              command last sent, K, a, b the feedforward's
-    clamp    w' into [w_meas - h, w_meas + h]; the correction c teaches the bias (bias += bias_gain J_shaft / dt c):
-             what the model lacks (K's error, the efficiencies, the drag) is learned where it shows
+    clamp    w' into [w_meas - h, w_meas + h]; the correction c teaches the bias (bias += bias_gain J_shaft / dt c,
+             within +-K, the dyno's full-scale torque): what the model lacks (K's error, the efficiencies, the drag)
+             is learned where it shows
     pull     w' += k (w_meas - w'), k = 1 - exp(-pull_rad_s dt): a slow pull to the reading's centre
 
 On a held sample (no new cell frame this tick) only the prediction runs: the held reading's interval is an older
@@ -31,7 +32,8 @@ from .params import IntervalSpeedParams  # noqa: F401 - its parameters (a plain 
 
 
 class IntervalSpeed:
-    __slots__ = ("half", "j", "dt", "k_pull", "g_bias", "k", "b", "dp_nom", "ea", "w", "x", "bias", "clamped", "n")
+    __slots__ = ("half", "j", "dt", "k_pull", "g_bias", "k", "b", "dp_nom", "ea", "bias_max", "w", "x", "bias", "clamped",
+                 "n")
 
     def __init__(self, p: IntervalSpeedParams, *, j_shaft: float, k_nm_per_u: float, a_rad_s: float,
                  damping_nms_per_rad: float, dp_nominal_pa: float, dt: float):
@@ -41,6 +43,7 @@ class IntervalSpeed:
         self.g_bias = p.bias_gain * j_shaft / dt
         self.k, self.b, self.dp_nom = k_nm_per_u, damping_nms_per_rad, dp_nominal_pa
         self.ea = 1.0 - math.exp(-a_rad_s * dt)
+        self.bias_max = abs(k_nm_per_u)  # the dyno's full-scale torque: a larger "bias" is a broken model, not a bias
         self.w = self.x = self.bias = 0.0
         self.clamped = self.n = 0  # ticks whose prediction the interval corrected / ticks with a new sample
 
@@ -70,5 +73,8 @@ class IntervalSpeed:
                 self.clamped += 1
                 p = hi
             p += self.k_pull * (w_meas - p)
+            bm = self.bias_max
+            if not -bm <= self.bias <= bm:
+                self.bias = bm if self.bias > bm else -bm
         self.w = p
         return p
