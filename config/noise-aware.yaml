@@ -1,8 +1,8 @@
 # Issue 11: the controller designed against the sensors' noise. Layer it on the rig:
 #   vvdyno-rt sim -c config/paper-rig.yaml -c config/noise-aware.yaml
 # Full UDDS x 0.65, seed 1 (bench/bench_fidelity.py): full-band error 1.20 N*m (paper-rig alone 4.63, paper-literal
-# 4.08), 0-10 Hz 0.755 (paper-rig 0.81), 10-500 Hz 0.938 (paper-literal 1.020), speed RMS 0.064 rpm, dyno torque
-# noise 0.0281 N*m (paper-literal 0.0312, paper-rig 0.133). Cell noise doubled in the plant: 1.66 (paper-literal 4.87).
+# 4.08), 0-10 Hz 0.754 (paper-rig 0.81), 10-500 Hz 0.936 (paper-literal 1.020), speed RMS 0.064 rpm, dyno torque
+# noise 0.0280 N*m (paper-literal 0.0312, paper-rig 0.133). Cell noise doubled in the plant: 1.66 (paper-literal 4.87).
 # PM 58.2 deg, GM 17.8 dB on the interval estimator's linear surrogate (vvdyno-rt design; the estimator is nonlinear:
 # bench/bench_interval_speed.py measures it off-model, README). Not the default yet: verify response at 0.5 mph/s
 # settles in 70 / 61 ms instead of 39 / 29 (inside the regulation's 100 ms, not our 50 ms goal), a K error costs it
