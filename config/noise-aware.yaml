@@ -5,7 +5,7 @@
 # noise 0.0280 N*m (paper-literal 0.0312, paper-rig 0.133). Cell noise doubled in the plant: 1.66 (paper-literal 4.87).
 # PM 58.2 deg, GM 17.8 dB on the interval estimator's linear surrogate (vvdyno-rt design; the estimator is nonlinear:
 # bench/bench_interval_speed.py measures it off-model, README). Not the default yet: verify response at 0.5 mph/s
-# settles in 70 / 61 ms instead of 39 / 29 (inside the regulation's 100 ms, not our 50 ms goal), a K error costs it
+# settles in 70 / 60 ms instead of 39 / 29 (inside the regulation's 100 ms, not our 50 ms goal), a K error costs it
 # more than the default (K +20 %: 10-500 Hz 1.16), and on a driveline with a torsional mode below ~18 Hz the slow
 # feedforward filter rings the mode up (without the guard below: OSCILLATION at 2.2-5.0 s on 9-16 Hz shafts); the
 # resonance guard falls back to the default's fast path at 0.9-2.1 s (5 Hz: 27 s) and the run goes on at ~5.3 N*m at
