@@ -7,10 +7,14 @@ import math
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from vvdyno_rt.config import Config
+import pytest
+
+from vvdyno_rt.config import Config, load_config
 from vvdyno_rt.control.core import Controller
 
 CFG = Config()
+# noise-aware: Kalman observers, the interval speed estimator (its bias learns from whatever the history was), the guard
+NOISE_AWARE = load_config(["config/paper-rig.yaml", "config/noise-aware.yaml"])
 DP = CFG.rig.dp_nominal_pa
 LIM = CFG.controller.limits
 
@@ -21,10 +25,11 @@ segment = st.tuples(
 )
 
 
+@pytest.mark.parametrize("cfg", [CFG, NOISE_AWARE], ids=["default", "noise-aware"])
 @settings(max_examples=60, deadline=None, suppress_health_check=list(HealthCheck), derandomize=True)
 @given(history=st.lists(segment, min_size=1, max_size=12), direction=st.sampled_from([1.0, -1.0]))
-def test_command_is_bounded_and_no_clamp_latches(history, direction):
-    ctl = Controller.from_config(CFG)
+def test_command_is_bounded_and_no_clamp_latches(cfg, history, direction):
+    ctl = Controller.from_config(cfg)
     ctl.reset(100.0, 0.0, DP)
     for n, dw, t in history:
         for _ in range(n):
