@@ -289,14 +289,14 @@ class SensorsConfig(_Model):
     # assumes the encoder ROUNDS its speed; interval_pull_rad_s pulls the estimate to the reading's centre,
     # interval_bias_gain is the share of each correction learned as a torque bias (K's error, efficiencies, drag)
     speed_estimator: Literal["reading", "interval"] = "reading"
+    interval_pull_rad_s: Q(gt=0, le=1e4) = 100.0
+    interval_bias_gain: Q(ge=0, le=1) = 0.03
+    interval_margin_sigma: Q(ge=0, le=10) = 3.0
     # first-order low-pass on the dP the controller reads (the pressure compensation, the interval estimator) [rad/s]
     # (null: none). The power unit moves dP on seconds; a dP sensor's own noise would reach the dyno torque through
     # the compensation (the plant's pressure.sensor_noise_std_psi 5 psi at 100 Hz: full band 4.63 -> 5.42 N m on the
     # default controller without it, 4.63 with it; with exact dP 3 rad/s costs 0.003)
     dp_filter_rad_s: Q(ge=0.01, le=1e5) | None = 3.0
-    interval_pull_rad_s: Q(gt=0, le=1e4) = 100.0
-    interval_bias_gain: Q(ge=0, le=1) = 0.03
-    interval_margin_sigma: Q(ge=0, le=10) = 3.0
 
     @model_validator(mode="after")
     def _some_noise(self) -> SensorsConfig:

@@ -11,6 +11,11 @@ from __future__ import annotations
 import math
 
 
+def k_at_pressure(k: float, dp_pa: float, dp_nominal_pa: float) -> float:
+    """K at the measured dP (the torque per U scales with dP); a dP below 10 % of nominal is not trusted: K as is."""
+    return k * dp_pa / dp_nominal_pa if dp_pa > 0.1 * dp_nominal_pa else k
+
+
 class ActuatorInversion:
     """F(s) = (lambda/a) (s + a) / (s + lambda), DC gain 1, discretized by Tustin."""
 
@@ -101,9 +106,7 @@ class Feedforward:
         return -self.c_drag * t_drag_wv - self.c_veh * t_veh_hat
 
     def displacement(self, t_ff: float, w_v: float, dp_pa: float) -> float:
-        k = self.k
-        if self.pressure_comp and dp_pa > 0.1 * self.dp_nom:
-            k = k * dp_pa / self.dp_nom
+        k = k_at_pressure(self.k, dp_pa, self.dp_nom) if self.pressure_comp else self.k
         return (t_ff + self.b * w_v) / k
 
     def reset(self, t_veh_hat: float, t_drag_wv: float, w_v: float, dp_pa: float, x_now: float | None = None) -> None:
@@ -122,9 +125,7 @@ class Feedforward:
             return 0.0
         t_ff = -self.c_drag * t_drag_wv - self.c_veh * t_veh_hat
         self.t_ff = t_ff
-        k = self.k
-        if self.pressure_comp and dp_pa > 0.1 * self.dp_nom:
-            k = k * dp_pa / self.dp_nom
+        k = k_at_pressure(self.k, dp_pa, self.dp_nom) if self.pressure_comp else self.k
         d = (t_ff + self.b * w_v) / k
         self.d_cmd = d
         return self.inv.step(d)

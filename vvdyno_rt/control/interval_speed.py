@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import math
 
+from .feedforward import k_at_pressure
 from .params import IntervalSpeedParams  # noqa: F401 - its parameters (a plain dataclass)
 
 
@@ -56,25 +57,22 @@ class IntervalSpeed:
 
     def step(self, w_meas: float, t_veh: float, u_last: float, dp_pa: float, fresh: bool = True) -> float:
         x = self.x = self.x + self.ea * (u_last - self.x)  # the swashplate, driven by the command last sent
-        k = self.k * dp_pa / self.dp_nom if dp_pa > 0.1 * self.dp_nom else self.k  # (the feedforward's pressure rule)
+        k = k_at_pressure(self.k, dp_pa, self.dp_nom)  # (the true torque scales with dP, compensated or not)
         w = self.w
         p = w + self.dt * (t_veh + k * x - self.b * w + self.bias) / self.j
         if fresh:
             self.n += 1
-            h = self.half
-            lo = w_meas - h
-            hi = w_meas + h
+            lo = w_meas - self.half
+            hi = w_meas + self.half
+            c = 0.0
             if p < lo:
-                self.bias += self.g_bias * (lo - p)
-                self.clamped += 1
-                p = lo
+                c, p = lo - p, lo
             elif p > hi:
-                self.bias += self.g_bias * (hi - p)
+                c, p = hi - p, hi
+            if c != 0.0:
                 self.clamped += 1
-                p = hi
+                b, bm = self.bias + self.g_bias * c, self.bias_max
+                self.bias = bm if b > bm else -bm if b < -bm else b
             p += self.k_pull * (w_meas - p)
-            bm = self.bias_max
-            if not -bm <= self.bias <= bm:
-                self.bias = bm if self.bias > bm else -bm
         self.w = p
         return p
