@@ -49,8 +49,8 @@ def _percentiles(lat_ns: array, overruns: int, extra: dict) -> dict:
 
 
 def run_variant(name: str, cycles: int, period_ns: int) -> dict:
-    from vvdyno_rt.rt import rtsetup
-    from vvdyno_rt.rt.clock import PeriodicSchedule
+    from vvdyno_rt.runtime import rtsetup
+    from vvdyno_rt.runtime.clock import PeriodicSchedule
 
     extra: dict = {}
     setup = None

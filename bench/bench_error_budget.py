@@ -25,7 +25,9 @@ from scipy import signal
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from vvdyno_rt import metrics, sim  # noqa: E402
+from vvdyno_rt.reports import metrics  # noqa: E402
+
+from vvdyno_rt.offline import sim
 from vvdyno_rt.config import load_config, load_plant  # noqa: E402
 from vvdyno_rt.cycles import load_cycle  # noqa: E402
 

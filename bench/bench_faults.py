@@ -34,8 +34,8 @@ import can  # noqa: E402
 
 from twoproc import Probe, Rig, finish, kill_spawned, vvdyno  # noqa: E402
 from vvdyno_rt.bus.hub import CanHub  # noqa: E402
-from vvdyno_rt.rundb import read_events, read_meta, read_samples  # noqa: E402
-from vvdyno_rt.supervisor import Fault, State  # noqa: E402
+from vvdyno_rt.telemetry.rundb import read_events, read_meta, read_samples  # noqa: E402
+from vvdyno_rt.runtime.supervisor import Fault, State  # noqa: E402
 
 RUNNING, FAULT = int(State.RUNNING), int(State.FAULT)
 
@@ -60,7 +60,7 @@ def _first_safe_after(probe: Probe, t0: float, timeout: float) -> float | None:
 
 
 def _drive_zero_after(truth: Path, t0_mono: float) -> float | None:
-    from vvdyno_rt.rundb import read_truth
+    from vvdyno_rt.telemetry.rundb import read_truth
 
     try:
         tr = read_truth(truth)

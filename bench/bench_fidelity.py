@@ -8,7 +8,7 @@ Every number is from the emulator's truth (metrics.compute): the full-band eq. 5
 (one-segment periodogram, the bands add up in quadrature to the full band), its mean, the same error through the
 10 Hz zero-phase low-pass (the paper's method, blind above it), the speed tracking and the dyno torque noise
 (std of the true dyno torque above 10 Hz). --plant-set goes to the emulator (e.g. torque_cell.noise_std_nm=0.6,
-shaft.resonance_hz=12: the README's compliant-shaft table, with the fault and the resonance guard's fallback time),
+shaft.resonance_hz=12: the compliant-shaft table of docs/measurements.md, with the fault and the resonance guard's fallback time),
 --set to all controllers. Prints one JSON object; default: full UDDS x 0.65, seed 1.
 """
 
@@ -22,7 +22,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from vvdyno_rt import sim  # noqa: E402
+from vvdyno_rt.offline import sim  # noqa: E402
 from vvdyno_rt.config import load_config, load_plant  # noqa: E402
 from vvdyno_rt.cycles import load_cycle  # noqa: E402
 

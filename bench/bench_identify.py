@@ -16,8 +16,8 @@ from pathlib import Path
 
 import yaml
 
-from vvdyno_rt import identify as ident
-from vvdyno_rt import sim
+from vvdyno_rt.procedures import identify as ident
+from vvdyno_rt.offline import sim
 from vvdyno_rt.config import load_config, load_plant
 
 ROOT = Path(__file__).resolve().parents[1]

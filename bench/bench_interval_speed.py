@@ -4,7 +4,7 @@ noise-aware (config/noise-aware.yaml) ships with it: the feedback's speed is the
 T_veh + K x dP/dP_nom - b w + bias, x a model of the swashplate driven by the command sent, T_veh the feedforward's
 Kalman estimate) held within +-r/2 of the encoder's rounded reading, the clamp teaching the bias, a pull to the
 reading. It replaces the 400 rad/s low-pass whose phase capped the feedback at omega_n 130 rad/s; at 220 the
-0-10 Hz error falls below 0.8 N m with 10-500 Hz below paper-literal's (README). The loop is nonlinear, so this bench is
+0-10 Hz error falls below 0.8 N m with 10-500 Hz below paper-literal's (docs/measurements.md). The loop is nonlinear, so this bench is
 how it is measured: pass --plant-set / --set to move the rig away from the model (K, delay, compliant shafts, noise,
 cycles) and compare with --plain (the reading through the 400 rad/s low-pass at omega_n 130: noise-aware before).
 
@@ -26,7 +26,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from vvdyno_rt import sim  # noqa: E402
+from vvdyno_rt.offline import sim  # noqa: E402
 from vvdyno_rt.config import load_config, load_plant  # noqa: E402
 from vvdyno_rt.cycles import load_cycle  # noqa: E402
 

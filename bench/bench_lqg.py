@@ -37,7 +37,7 @@ from scipy.linalg import expm, solve_discrete_are
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from vvdyno_rt import sim  # noqa: E402
+from vvdyno_rt.offline import sim  # noqa: E402
 from vvdyno_rt.config import load_config, load_plant  # noqa: E402
 from vvdyno_rt.control.core import Controller, Step  # noqa: E402
 from vvdyno_rt.cycles import load_cycle  # noqa: E402

@@ -18,7 +18,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from vvdyno_rt.rundb import SAMPLE_COLUMNS  # noqa: E402
+from vvdyno_rt.telemetry.rundb import SAMPLE_COLUMNS  # noqa: E402
 from vvdyno_rt.telemetry.ring import _W_HEAD, _W_TAIL, EventRing, FrameRing, SampleRing  # noqa: E402
 
 

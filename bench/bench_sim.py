@@ -10,7 +10,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from vvdyno_rt import sim
+from vvdyno_rt.offline import sim
 from vvdyno_rt.config import Config, PlantConfig
 from vvdyno_rt.control.core import Controller
 from vvdyno_rt.plant.model import Plant

@@ -4,7 +4,7 @@
 # 4.08), 0-10 Hz 0.754 (paper-rig 0.81), 10-500 Hz 0.936 (paper-literal 1.020), speed RMS 0.064 rpm, dyno torque
 # noise 0.0280 N*m (paper-literal 0.0312, paper-rig 0.133). Cell noise doubled in the plant: 1.66 (paper-literal 4.87).
 # PM 58.2 deg, GM 17.8 dB on the interval estimator's linear surrogate (vvdyno-rt design; the estimator is nonlinear:
-# bench/bench_interval_speed.py measures it off-model, README). Not the default yet: verify response at 0.5 mph/s
+# bench/bench_interval_speed.py measures it off-model, docs/measurements.md). Not the default yet: verify response at 0.5 mph/s
 # settles in 70 / 60 ms instead of 39 / 29 (inside the regulation's 100 ms, not our 50 ms goal), a K error costs it
 # more than the default (K +20 %: 10-500 Hz 1.16), and on a driveline with a torsional mode below ~18 Hz the slow
 # feedforward filter rings the mode up (without the guard below: OSCILLATION at 2.2-5.0 s on 9-16 Hz shafts); the
@@ -33,7 +33,7 @@ controller:
     slow_pole_rad_s: 25.0
     boost_hz: 1.2                 # x1.8 loop gain at 1.2 Hz, where the tip-ins' error is, falling off above: ...
     boost_q: 0.7
-    boost_gain: 0.8               # ... found with the loop by Nelder-Mead at PM >= 46 deg (README; lower margins buy more)
+    boost_gain: 0.8               # ... found with the loop by Nelder-Mead at PM >= 46 deg (docs/measurements.md; lower margins buy more)
   feedforward:
     lambda_rad_s: 120             # the inversion's HF gain lambda/a 54 -> 22: the cell's noise the swashplate cannot follow
   resonance_guard:                # a driveline mode below ~18 Hz, which the slow feedforward filter rings up into the

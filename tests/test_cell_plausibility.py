@@ -14,8 +14,8 @@ import pytest
 from vvdyno_rt.bus.codec import Codec, RxState
 from vvdyno_rt.bus.config import CanConfig
 from vvdyno_rt.config import Config, SupervisorConfig
-from vvdyno_rt.daemon import Daemon
-from vvdyno_rt.supervisor import Fault, State, Supervisor, cell_step_limits
+from vvdyno_rt.runtime.daemon import Daemon
+from vvdyno_rt.runtime.supervisor import Fault, State, Supervisor, cell_step_limits
 
 PERIOD = 1_000_000
 FORGED_NM = 300.0
@@ -125,8 +125,8 @@ def test_plant_emulator_cell_never_implausible():
     verify's near-ideal step (time constant 1e-6 s) of the largest torque the dyno can follow."""
     from vvdyno_rt.config import PlantConfig
     from vvdyno_rt.plant.model import Plant
-    from vvdyno_rt.sim import ProfileDriver
-    from vvdyno_rt.verify import Profile
+    from vvdyno_rt.offline.sim import ProfileDriver
+    from vvdyno_rt.procedures.verify import Profile
 
     cfg = Config()
     for tau, profile in ((0.1, None), (1e-6, Profile("step", 20.0, step=100.0, t_on=0.5, t_off=1.0))):

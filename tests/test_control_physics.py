@@ -323,7 +323,7 @@ def test_saturation_recovery_holds_from_each_clamps_own_onset():
 
 def test_sign_convention_vehicle_driving_dyno_absorbs():
     """Vehicle accelerating (T_veh > 0): T_meas > 0, T̂ > 0, the dyno absorbs (U < 0, T_dyno < 0) and w_v rises."""
-    from vvdyno_rt import sim
+    from vvdyno_rt.offline import sim
     from vvdyno_rt.config import PlantConfig
 
     cfg = Config()
@@ -341,7 +341,7 @@ def test_sign_convention_vehicle_driving_dyno_absorbs():
 
 def test_sign_convention_flipped_cell_gives_same_run():
     """A cell wired the other way (plant sign -1) is undone by controller.sensors.torque_sign = -1."""
-    from vvdyno_rt import sim
+    from vvdyno_rt.offline import sim
     from vvdyno_rt.config import PlantConfig
 
     a = sim.run(Config(), PlantConfig(), duration_s=20.0).samples

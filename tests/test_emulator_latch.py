@@ -8,9 +8,9 @@ import pytest
 from vvdyno_rt.bus.codec import Codec, RxState
 from vvdyno_rt.bus.config import CanConfig
 from vvdyno_rt.config import Config, PlantConfig
-from vvdyno_rt.emulator import DS_FAULT_COMMAND_CONFLICT, Emulator
-from vvdyno_rt.daemon import Daemon
-from vvdyno_rt.supervisor import Fault, State
+from vvdyno_rt.plant.emulator import DS_FAULT_COMMAND_CONFLICT, Emulator
+from vvdyno_rt.runtime.daemon import Daemon
+from vvdyno_rt.runtime.supervisor import Fault, State
 
 PERIOD = 1_000_000
 
@@ -166,7 +166,7 @@ def test_the_physics_goes_on_while_the_emulator_is_late(monkeypatch):
     newest command: the plant's time stays the wall clock's (a real shaft does not wait for its torque cell's
     frames), the cell is published once for the newest state; more than CATCH_UP_MAX_STEPS at once are frozen and
     counted. The schedule is scripted: wake 100 comes 49 periods late, wake 200 5000 periods late."""
-    import vvdyno_rt.emulator as em
+    import vvdyno_rt.plant.emulator as em
 
     class Scripted:
         def __init__(self, period_ns):

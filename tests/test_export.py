@@ -7,10 +7,12 @@ import sys
 import numpy as np
 import pytest
 
-from vvdyno_rt import export, sim
+from vvdyno_rt.reports import export
+
+from vvdyno_rt.offline import sim
 from vvdyno_rt.cli import main
 from vvdyno_rt.config import Config, PlantConfig
-from vvdyno_rt.rundb import SAMPLE_COLUMNS, read_meta, read_samples
+from vvdyno_rt.telemetry.rundb import SAMPLE_COLUMNS, read_meta, read_samples
 
 
 @pytest.fixture(scope="module")

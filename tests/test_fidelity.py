@@ -2,10 +2,10 @@
 
 import numpy as np
 
-from vvdyno_rt import metrics as M
+from vvdyno_rt.reports import metrics as M
 from vvdyno_rt.config import Config
-from vvdyno_rt.fidelity import road_fidelity
-from vvdyno_rt.rundb import read_plant_truth, store_plant_truth
+from vvdyno_rt.reports.fidelity import road_fidelity
+from vvdyno_rt.telemetry.rundb import read_plant_truth, store_plant_truth
 
 
 def _road_plant(cfg, n, dt):

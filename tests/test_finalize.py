@@ -7,7 +7,7 @@ import subprocess
 import sys
 import time
 
-from vvdyno_rt.rundb import RunDB, read_meta
+from vvdyno_rt.telemetry.rundb import RunDB, read_meta
 
 HOLDER = """
 import sqlite3, sys, time

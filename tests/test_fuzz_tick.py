@@ -14,8 +14,8 @@ from hypothesis import strategies as st
 from vvdyno_rt.bus.codec import Codec
 from vvdyno_rt.bus.config import CanConfig
 from vvdyno_rt.config import Config
-from vvdyno_rt.daemon import Daemon
-from vvdyno_rt.supervisor import State
+from vvdyno_rt.runtime.daemon import Daemon
+from vvdyno_rt.runtime.supervisor import State
 
 OUR_IDS = [0x010, 0x011, 0x018, 0x020, 0x030]
 FRAMES_PER_EXAMPLE = 500

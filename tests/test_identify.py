@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import yaml
 
-from vvdyno_rt import identify as ident
+from vvdyno_rt.procedures import identify as ident
 from vvdyno_rt.cli import main
 from vvdyno_rt.config import ConfigError, load_config, load_plant
 from vvdyno_rt.units import RPM_RAD_S
@@ -215,7 +215,7 @@ def test_controller_from_identified_model_matches_true_on_udds(results, tmp_path
     controller designed from the identified fragment within 10 % of the torque error (torque_err_true_lowpass_std_nm)
     of the one designed from the plant's true parameters; the paper's model on this rig is clearly worse (the
     comparison can tell a wrong model apart). The full cycle: bench/bench_identify.py (0.451 vs 0.452 N m)."""
-    from vvdyno_rt import sim
+    from vvdyno_rt.offline import sim
 
     res, truth, pc = results["combined"]
     cfg0 = _cfg()
@@ -280,7 +280,7 @@ def test_plan_json_round_trip_and_malformed_plans_name_the_field():
 
 
 def test_vehicle_torque_profile_is_the_same_steps_through_json():
-    from vvdyno_rt.verify import Profile
+    from vvdyno_rt.procedures.verify import Profile
 
     prof = ident.vehicle_torque(20.0, 12.0, 3)
     back = Profile.from_json(prof.to_json())
@@ -447,8 +447,8 @@ def test_identify_killed_leaves_no_daemon_running(tmp_path):
     import sys
     import time
 
-    from vvdyno_rt.procs import child_env
-    from vvdyno_rt.rundb import read_meta
+    from vvdyno_rt.runtime.procs import child_env
+    from vvdyno_rt.telemetry.rundb import read_meta
 
     work = tmp_path / "work"
     proc = subprocess.Popen([sys.executable, "-m", "vvdyno_rt", "identify", "-c", RIG, "--passive-s", "30",
@@ -491,7 +491,7 @@ def test_identify_over_the_bus_on_a_full_disk_says_why(tmp_path):
     import subprocess
     import sys
 
-    from vvdyno_rt.procs import child_env
+    from vvdyno_rt.runtime.procs import child_env
 
     mnt = tmp_path / "full"
     mnt.mkdir()

@@ -155,7 +155,7 @@ def test_closed_loop_it_keeps_the_encoder_steps_off_the_swashplate_without_a_low
     0.1 rpm steps go through the feedback's high-frequency gain into the dyno torque, which the vehicle's side feels
     as 10-500 Hz error), the reading through the 400 rad/s low-pass (fewer steps, but lag: worse tracking), and the
     interval estimate, which must beat both at 10-500 Hz and the low-pass at tracking, with less dyno noise."""
-    from vvdyno_rt import sim
+    from vvdyno_rt.offline import sim
     from vvdyno_rt.config import load_plant
     from vvdyno_rt.cycles import load_cycle
 

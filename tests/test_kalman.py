@@ -130,7 +130,7 @@ def test_controller_stays_pure_and_deterministic():
 
 def test_noise_aware_layer_on_a_cycle_segment_beats_the_default_over_the_full_band():
     """60 s of UDDS x 0.65: the layer's full-band error and dyno torque noise against today's default's."""
-    from vvdyno_rt import sim
+    from vvdyno_rt.offline import sim
     from vvdyno_rt.config import PlantConfig
 
     base = sim.run(Config(), PlantConfig(), duration_s=60.0).metrics

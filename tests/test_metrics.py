@@ -6,7 +6,9 @@ import math
 import numpy as np
 import pytest
 
-from vvdyno_rt import metrics, sim
+from vvdyno_rt.reports import metrics
+
+from vvdyno_rt.offline import sim
 from vvdyno_rt.config import Config, PlantConfig
 from vvdyno_rt.control.vehicle import RoadLoad
 

@@ -14,8 +14,8 @@ import pytest
 from twoproc import Probe, Rig, control_key_file, diagnose, finish, kill_spawned, vvdyno, HUB_STALE_MS
 from vvdyno_rt.bus.codec import Codec
 from vvdyno_rt.bus.config import CanConfig
-from vvdyno_rt.monitor import ListenOnlyBus, Monitor, sparkline
-from vvdyno_rt.supervisor import State
+from vvdyno_rt.runtime.monitor import ListenOnlyBus, Monitor, sparkline
+from vvdyno_rt.runtime.supervisor import State
 
 RUNNING = int(State.RUNNING)
 

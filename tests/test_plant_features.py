@@ -12,11 +12,11 @@ import can
 import numpy as np
 import pytest
 
-from vvdyno_rt import sim
+from vvdyno_rt.offline import sim
 from vvdyno_rt.bus.codec import Codec, RxState
 from vvdyno_rt.bus.config import CanConfig
 from vvdyno_rt.config import Config, ConfigError, PlantConfig, load_config, load_plant
-from vvdyno_rt.emulator import Emulator
+from vvdyno_rt.plant.emulator import Emulator
 from vvdyno_rt.plant.model import Plant
 from vvdyno_rt.plant.shaft import CompliantShaft
 from vvdyno_rt.units import PSI_PA

@@ -66,9 +66,9 @@ def test_replay_stays_bit_exact_across_loop_gaps_and_late_ticks():
     the same decision from the command pattern alone (one enable-off command between enabled ones)."""
     import copy
 
-    from test_rt_loop import Bench
+    from test_daemon import Bench
 
-    from vvdyno_rt.replay import replay
+    from vvdyno_rt.offline.replay import replay
 
     log: list = []  # can.Message, is_rx set
 
@@ -97,9 +97,9 @@ def test_replay_of_noise_aware_is_bit_exact_across_held_cell_samples(monkeypatch
     replay must know which ticks had no new cell frame, as the daemon did (every 7th frame withheld here)."""
     import copy
 
-    from test_rt_loop import Bench
+    from test_daemon import Bench
 
-    from vvdyno_rt.replay import replay
+    from vvdyno_rt.offline.replay import replay
 
     log: list = []
 
@@ -122,8 +122,8 @@ def test_replay_of_noise_aware_is_bit_exact_across_held_cell_samples(monkeypatch
     res = replay(b.cfg, log)
     assert res.running_ticks > 1400 and res.bit_exact and res.payload_exact, res.as_dict()
     # and it is the held samples that needed it: a replay told every tick had a new frame diverges
-    import vvdyno_rt.replay as R
-    from vvdyno_rt.tick import Reading
+    import vvdyno_rt.offline.replay as R
+    from vvdyno_rt.runtime.tick import Reading
 
     class EveryTickNew(Reading):
         cell_new = property(lambda self: True, lambda self, v: None)

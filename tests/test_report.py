@@ -7,10 +7,12 @@ import sys
 import numpy as np
 import pytest
 
-from vvdyno_rt import metrics, report, sim
+from vvdyno_rt.reports import metrics, report
+
+from vvdyno_rt.offline import sim
 from vvdyno_rt.cli import main
 from vvdyno_rt.config import Config, PlantConfig
-from vvdyno_rt.rundb import SAMPLE_COLUMNS, RunDB, read_meta, read_samples
+from vvdyno_rt.telemetry.rundb import SAMPLE_COLUMNS, RunDB, read_meta, read_samples
 from vvdyno_rt.units import MPH_MPS
 
 PNG = b"\x89PNG\r\n\x1a\n"
@@ -105,7 +107,7 @@ def test_report_bad_inputs(tmp_path, capsys):
 
 def test_matplotlib_is_optional(monkeypatch, sim_db, tmp_path):
     # the core (and the CLI parser) never imports matplotlib
-    code = ("import sys, vvdyno_rt.cli as c, vvdyno_rt.sim, vvdyno_rt.verify, vvdyno_rt.export; c.build_parser(); "
+    code = ("import sys, vvdyno_rt.cli as c, vvdyno_rt.offline.sim, vvdyno_rt.procedures.verify, vvdyno_rt.reports.export; c.build_parser(); "
             "print('matplotlib' in sys.modules)")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip()
     assert out == "False"

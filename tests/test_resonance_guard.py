@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from scipy import signal
 
-from vvdyno_rt import sim
+from vvdyno_rt.offline import sim
 from vvdyno_rt.config import Config, ConfigError, PlantConfig, load, load_config
 from vvdyno_rt.control.core import Controller
 from vvdyno_rt.control.ringing import BandPass, ResonanceGuard

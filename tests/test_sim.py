@@ -8,9 +8,9 @@ from pathlib import Path
 
 import pytest
 
-from vvdyno_rt import sim
+from vvdyno_rt.offline import sim
 from vvdyno_rt.config import Config, PlantConfig, load_config
-from vvdyno_rt.rundb import SAMPLE_COLUMNS, read_meta
+from vvdyno_rt.telemetry.rundb import SAMPLE_COLUMNS, read_meta
 
 ROOT = Path(__file__).resolve().parents[1]
 REQUIRED = ["speed_track_rms_rpm", "speed_track_max_rpm", "torque_err_true_fullband_std_nm", "torque_err_true_bands_nm",

@@ -5,7 +5,7 @@ import math
 import pytest
 
 from vvdyno_rt.config import SupervisorConfig
-from vvdyno_rt.supervisor import Fault, State, Supervisor
+from vvdyno_rt.runtime.supervisor import Fault, State, Supervisor
 
 DT = 1e-3
 OK = dict(sensor_age_s=0.001, w=100.0, t_meas=20.0)
@@ -386,7 +386,7 @@ def test_offline_oscillation_metric_is_the_supervisors_statistic():
     cell_oscillation_max_nm crosses the limit exactly where the fault trips."""
     import numpy as np
 
-    from vvdyno_rt import metrics
+    from vvdyno_rt.reports import metrics
     from vvdyno_rt.config import Config
 
     rng = np.random.default_rng(2)

@@ -121,7 +121,7 @@ def test_watchdog_ping_survives_an_overrun_on_the_due_tick():
     from vvdyno_rt.bus.codec import Codec
     from vvdyno_rt.bus.config import CanConfig
     from vvdyno_rt.config import Config
-    from vvdyno_rt.daemon import Daemon
+    from vvdyno_rt.runtime.daemon import Daemon
 
     class Dog:
         def __init__(self):

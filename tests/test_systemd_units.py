@@ -1,5 +1,5 @@
 """The shipped units under real systemd: systemd 252 booted as PID 1 in the QEMU guest (tests/harness), the
-units installed as the README says (unchanged: /opt/vvdyno-rt/bin/vvdyno-rt is a link to this checkout's
+units installed as docs/loop.md says (unchanged: /opt/vvdyno-rt/bin/vvdyno-rt is a link to this checkout's
 console script), a bench config in /etc/vvdyno-rt/ (vcan0, the guest's 100 Hz tuning, autostart), and the
 emulator standing in for the rig. Each test is one behaviour of the units themselves:
 
@@ -164,7 +164,7 @@ def plant_config() -> dict:
 
 @pytest.fixture(scope="module")
 def installed():
-    """Install as the README says: the units into /etc/systemd/system, the config into /etc/vvdyno-rt."""
+    """Install as docs/loop.md says: the units into /etc/systemd/system, the config into /etc/vvdyno-rt."""
     # the console script as pip would write it, for this interpreter and this checkout (an editable install
     # may point at another clone)
     INSTALL_EXE.parent.mkdir(parents=True, exist_ok=True)

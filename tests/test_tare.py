@@ -8,12 +8,12 @@ import random
 
 import pytest
 
-from vvdyno_rt import sim
+from vvdyno_rt.offline import sim
 from vvdyno_rt.config import Config, PlantConfig, SupervisorConfig
 from vvdyno_rt.control.core import Controller
-from vvdyno_rt.replay import RecordedSupervisor
-from vvdyno_rt.supervisor import Fault, State, Supervisor
-from vvdyno_rt.tick import Reading, Tick
+from vvdyno_rt.offline.replay import RecordedSupervisor
+from vvdyno_rt.runtime.supervisor import Fault, State, Supervisor
+from vvdyno_rt.runtime.tick import Reading, Tick
 
 DT = 1e-3
 
@@ -121,7 +121,7 @@ def test_replay_reads_the_zero_from_the_run_and_survives_a_database_without_one(
     import sqlite3
 
     from vvdyno_rt.cli.replay import _tare_offset
-    from vvdyno_rt.rundb import RunDB
+    from vvdyno_rt.telemetry.rundb import RunDB
 
     db = tmp_path / "run.sqlite"
     with RunDB(db) as r:

@@ -15,7 +15,7 @@ import pytest
 
 can = pytest.importorskip("can")
 
-from vvdyno_rt.rundb import SAMPLE_COLUMNS, read_events, read_meta, read_samples  # noqa: E402
+from vvdyno_rt.telemetry.rundb import SAMPLE_COLUMNS, read_events, read_meta, read_samples  # noqa: E402
 from vvdyno_rt.telemetry.logger import LoggerProcess, run_logger  # noqa: E402
 from vvdyno_rt.telemetry.ring import EventRing, SampleRing  # noqa: E402
 
@@ -149,7 +149,7 @@ _DYING_PRODUCER = """
 import os, signal, sys, time
 from pathlib import Path
 from vvdyno_rt.telemetry.logger import LoggerProcess
-from vvdyno_rt.rundb import SAMPLE_COLUMNS
+from vvdyno_rt.telemetry.rundb import SAMPLE_COLUMNS
 db = Path(sys.argv[1])
 lp = LoggerProcess(db, {"mode": "crash-test"})
 lp.start()

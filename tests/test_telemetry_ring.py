@@ -17,7 +17,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from vvdyno_rt.rundb import SAMPLE_COLUMNS
+from vvdyno_rt.telemetry.rundb import SAMPLE_COLUMNS
 from vvdyno_rt.telemetry.ring import (
     FLAG_ERROR,
     FLAG_EXTENDED,

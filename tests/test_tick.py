@@ -8,10 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from vvdyno_rt import sim
+from vvdyno_rt.offline import sim
 from vvdyno_rt.config import Config, PlantConfig, load_config
 from vvdyno_rt.flags import FLAG_NO_NEW_CELL, Fault, State
-from vvdyno_rt.rundb import read_events, read_samples
+from vvdyno_rt.telemetry.rundb import read_events, read_samples
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -14,9 +14,9 @@ import numpy as np
 import pytest
 
 from twoproc import HUB_STALE_MS, IN_GUEST, Probe, Rig, control_key_file, diagnose, finish, kill_spawned, vvdyno
-from vvdyno_rt.rundb import read_truth
-from vvdyno_rt.rundb import read_events, read_meta, read_samples
-from vvdyno_rt.supervisor import State
+from vvdyno_rt.telemetry.rundb import read_truth
+from vvdyno_rt.telemetry.rundb import read_events, read_meta, read_samples
+from vvdyno_rt.runtime.supervisor import State
 
 FAULT = int(State.FAULT)
 RUNNING = int(State.RUNNING)
@@ -110,10 +110,10 @@ def _closed_loop_then_sigterm(rig, tmp_path, lockstep, files=()):
     # load-dependent (the demo measures the 0.1 %): 5 %, a pathology bound -- 1.4 % was seen over the hub (CI run 16)
     assert summary["overruns"] <= 0.05 * summary["ticks"] + 5, summary
     # tracking metrics against the offline sim of the same cycle (truth merged by the monotonic clock)
-    from vvdyno_rt import metrics as M
+    from vvdyno_rt.reports import metrics as M
     from vvdyno_rt.config import PlantConfig, load_config
-    from vvdyno_rt.rundb import merge_truth
-    from vvdyno_rt.sim import run as sim_run
+    from vvdyno_rt.telemetry.rundb import merge_truth
+    from vvdyno_rt.offline.sim import run as sim_run
     from vvdyno_rt.cycles import load_cycle
 
     meta = read_meta(db)
@@ -367,7 +367,7 @@ def test_a_killed_logger_is_the_telemetry_fault_and_a_nonzero_exit(hub_rig, tmp_
     'stopped: SIGTERM'. Now: TELEMETRY fault (code 11 on the bus), safe command, exit 3, meta says so."""
     import os
 
-    from vvdyno_rt.supervisor import Fault
+    from vvdyno_rt.runtime.supervisor import Fault
 
     probe, emu, dmn, db, truth = start_pair(hub_rig, tmp_path, daemon_args=["--autostart"])
     try:
@@ -395,7 +395,7 @@ def test_sigstop_of_the_daemon_then_the_first_command_is_the_safe_one(hub_rig, t
     """The review's repro: kill -STOP; sleep 0.2; kill -CONT -> the first DynoCommand after SIGCONT was
     U = -1, enable 1. Now: the first command after the gap is the safe one, and a gap of max_stall_periods
     (200 on the hub rig) is the OVERRUN fault; a 20 ms gap comes back to RUNNING with a bumpless restart."""
-    from vvdyno_rt.supervisor import Fault
+    from vvdyno_rt.runtime.supervisor import Fault
 
     probe, emu, dmn, db, truth = start_pair(hub_rig, tmp_path, daemon_args=["--autostart"])
     try:
@@ -435,7 +435,7 @@ def test_a_full_disk_is_the_telemetry_fault_not_silent_loss(hub_rig, tmp_path):
     with 28 % of the ticks. Now: the TELEMETRY fault, the safe command, exit 3."""
     import subprocess
 
-    from vvdyno_rt.supervisor import Fault
+    from vvdyno_rt.runtime.supervisor import Fault
 
     small = tmp_path / "small"
     small.mkdir()

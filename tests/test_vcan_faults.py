@@ -21,7 +21,7 @@ import pytest
 from twoproc import IN_GUEST, Probe, Rig, control_key_file, diagnose, finish, kill_spawned, vvdyno
 from vvdyno_rt.bus.codec import Codec, default_dbc_path
 from vvdyno_rt.bus.config import CanConfig
-from vvdyno_rt.supervisor import State
+from vvdyno_rt.runtime.supervisor import State
 
 pytestmark = pytest.mark.vcan
 FAULT, RUNNING = int(State.FAULT), int(State.RUNNING)
@@ -250,7 +250,7 @@ def test_interop_and_faults_on_vcan(rig, tmp_path, capsys):
     print(f"overruns: {summary['overruns']} of {summary['ticks']} ticks")
     if not IN_GUEST:
         assert summary["overruns"] <= max(5, 0.01 * summary["ticks"]), summary
-    from vvdyno_rt.rundb import read_events, read_meta
+    from vvdyno_rt.telemetry.rundb import read_events, read_meta
 
     t0 = int(read_meta(tmp_path / "run.sqlite")["t0_monotonic_ns"]) * 1e-9
     bus_faults = [e[0] + t0 for e in read_events(tmp_path / "run.sqlite") if e[2] == "fault" and e[3].get("fault") == "BUS"]

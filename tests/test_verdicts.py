@@ -61,7 +61,7 @@ def test_demo_fault_is_the_last_line_and_exit_3_and_leaves_no_files(tmp_path):
     last = r.stdout.strip().splitlines()[-1]
     assert last.startswith("demo: FAULT OVERSPEED (code 3) at t = "), r.stdout
     t_fault = float(last.split("at t = ")[1].split(" s")[0])
-    from vvdyno_rt.rundb import read_events
+    from vvdyno_rt.telemetry.rundb import read_events
 
     ev = [e for e in read_events(db) if e[2] == "fault"]
     assert ev and ev[0][3]["fault"] == "OVERSPEED" and abs(ev[0][0] - t_fault) < 1e-3
@@ -92,6 +92,6 @@ def test_demo_stopped_by_sigint_says_so(tmp_path):
     m = json.loads(out)
     assert m["verdict"].startswith("stopped by SIGINT at t = ") and m["fault"] == "NONE", m
     assert err.strip().splitlines()[-1] == f"demo: {m['verdict']}"
-    from vvdyno_rt.rundb import read_samples
+    from vvdyno_rt.telemetry.rundb import read_samples
 
     assert read_samples(db)["u"][-1] == 0.0  # the daemon was stopped the safe way (SIGTERM), not killed

@@ -9,11 +9,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from vvdyno_rt import verify
+from vvdyno_rt.procedures import verify
 from vvdyno_rt.cli import main
 from vvdyno_rt.config import Config, PlantConfig, load_config, si_to_lbf
 from vvdyno_rt.control.vehicle import RoadLoad
-from vvdyno_rt.rundb import read_meta, read_samples
+from vvdyno_rt.telemetry.rundb import read_meta, read_samples
 
 ROOT = Path(__file__).resolve().parents[1]
 PICKUP = ROOT / "config/vehicles/pickup.yaml"

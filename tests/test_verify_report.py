@@ -7,7 +7,7 @@ import sqlite3
 import numpy as np
 import pytest
 
-from vvdyno_rt import report, verify_report
+from vvdyno_rt.reports import report, verify_report
 from vvdyno_rt.cli import main
 
 pytest.importorskip("matplotlib", reason="the report needs matplotlib (the report extra)")

@@ -47,7 +47,7 @@ LOW_RATE_TUNING = ["controller.feedback.omega_n_rad_s=40", "controller.feedforwa
 # 30-60 ms late now and then and, on a busy host, for many ticks in a row, and its realtime plant then skips
 # steps (the controller's feedback winds against a plant that stood still): the gap rule at 10 periods
 # (100 ms), 100 consecutive overruns and 10 s of saturation, so that the guest's speed does not fault a test
-# about something else (those faults themselves are tested on the host: tests/test_rt_loop.py,
+# about something else (those faults themselves are tested on the host: tests/test_daemon.py,
 # test_supervisor.py, test_twoproc.py)
 LOW_RATE_LIMITS = ["supervisor.gap_safe_periods=10", "supervisor.max_consecutive_overruns=100",
                    "supervisor.saturation_hold_s=10"]
@@ -55,7 +55,7 @@ LOW_RATE_LIMITS = ["supervisor.gap_safe_periods=10", "supervisor.max_consecutive
 
 # This VM now and then stalls a process for 50-100 ms (steal time): on the hub, where no test is about a
 # stall, the one-stall OVERRUN fault (50 periods by default) is set to 200 periods so such a stall does not
-# fault a test about something else (tests/test_rt_loop.py and test_supervisor.py test the fault itself)
+# fault a test about something else (tests/test_daemon.py and test_supervisor.py test the fault itself)
 HUB_STALL = ["supervisor.max_stall_periods=200"]
 
 
@@ -154,7 +154,7 @@ def finish(proc: subprocess.Popen, sig: int | None = signal.SIGTERM, timeout: fl
 def diagnose(tmp_path: Path, probe: "Probe | None" = None, db: Path | None = None) -> str:
     """What a failing assertion about the daemon shows: its state and fault on the bus, the supervisor's
     events (run database, else the daemon's own JSON log lines), and the tails of both processes' logs."""
-    from vvdyno_rt.supervisor import Fault, State
+    from vvdyno_rt.runtime.supervisor import Fault, State
 
     out = []
     if probe is not None:
@@ -166,7 +166,7 @@ def diagnose(tmp_path: Path, probe: "Probe | None" = None, db: Path | None = Non
     evs: list[str] = []
     if db.exists():
         try:
-            from vvdyno_rt.rundb import read_events
+            from vvdyno_rt.telemetry.rundb import read_events
 
             evs = [f"  t={e[0]:.3f} {e[1]} {e[2]} {e[3]}" for e in read_events(db)][-15:]
         except Exception as e:  # noqa: BLE001 - the logger may be mid-write
@@ -186,7 +186,7 @@ def diagnose(tmp_path: Path, probe: "Probe | None" = None, db: Path | None = Non
         try:
             import numpy as np
 
-            from vvdyno_rt.rundb import read_samples
+            from vvdyno_rt.telemetry.rundb import read_samples
 
             sm = read_samples(db)
             t = sm["t_s"]

@@ -11,7 +11,7 @@ path and what was expected; the CLI turns it into exit status 2 before anything 
 
 from __future__ import annotations
 
-from . import errors as _errors
+from vvdyno_rt import errors as _errors
 
 import math
 import re
@@ -23,8 +23,8 @@ import yaml
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError, ValidationInfo, model_validator
 from pydantic_core import PydanticCustomError
 
-from .bus.config import CanConfig
-from .units import LBF_N, MPH_MPS, PSI_PA
+from vvdyno_rt.bus.config import CanConfig
+from vvdyno_rt.units import LBF_N, MPH_MPS, PSI_PA
 
 # Numbers are strict: a YAML int is fine for a float field (``mass_kg: 1500``), but a bool (``true``) or a
 # string (``'1500'``) is never turned into a number. Every quantity has an engineering range in its Field, so
@@ -531,7 +531,7 @@ def _cross_violations(cfg: Config, acknowledged: bool = False) -> list[tuple[str
     if not can_cfg.e2e:
         out.append(("can.e2e", "e2e", "E2E protection is off"))
     else:
-        from .bus.config import OWN_MESSAGES
+        from vvdyno_rt.bus.config import OWN_MESSAGES
 
         own = sorted(set(can_cfg.e2e_exempt) & set(OWN_MESSAGES))
         if own:
@@ -1067,7 +1067,7 @@ def codec_problem(cfg: Config) -> tuple[str, str] | None:
     unknown message or signal in can.signals, an unknown can.e2e_exempt / can.data_ids entry), else None."""
     import re
 
-    from .bus.codec import Codec
+    from vvdyno_rt.bus.codec import Codec
 
     try:
         Codec(cfg.can)

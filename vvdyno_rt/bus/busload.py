@@ -102,7 +102,7 @@ def bus_load(messages: Iterable, bitrate: int, *, warn_fraction: float = 0.5,
 
 def bus_load_from_dbc(path: str | Path | None, bitrate: int, **kwargs) -> BusLoad:
     """Load of every message in a DBC (ours when ``path`` is None)."""
-    from .codec import load_dbc
+    from vvdyno_rt.bus.codec import load_dbc
 
     return bus_load(load_dbc(path).messages, bitrate, **kwargs)
 
@@ -110,7 +110,7 @@ def bus_load_from_dbc(path: str | Path | None, bitrate: int, **kwargs) -> BusLoa
 def bus_load_for_config(cfg=None) -> BusLoad:
     """Load of what a configured system puts on the bus: our catalogue plus the mapped
     torque-cell message(s) (instead of our TorqueCell when a foreign cell is mapped)."""
-    from .codec import Codec
+    from vvdyno_rt.bus.codec import Codec
 
     codec = Codec(cfg)
     # rx_messages() holds our TorqueCell only when it is the mapped cell message

@@ -32,9 +32,9 @@ import can
 import cantools
 from cantools.autosar.end_to_end import compute_profile2_crc
 
-from . import e2e
-from .config import OWN_MESSAGES, CanConfig, read_control_key
-from ..units import RPM_RAD_S
+from vvdyno_rt.bus import e2e
+from vvdyno_rt.bus.config import OWN_MESSAGES, CanConfig, read_control_key
+from vvdyno_rt.units import RPM_RAD_S
 
 __all__ = [
     "Codec",

@@ -19,7 +19,7 @@ from collections.abc import Iterable
 
 import can
 
-from .config import CanConfig
+from vvdyno_rt.bus.config import CanConfig
 
 __all__ = ["open_bus", "close_bus", "BusOpenError", "can_filters_for"]
 
@@ -39,7 +39,7 @@ def can_filters_for(ids: Iterable[tuple[int, bool]]) -> list[dict]:
 
 
 def _rx_ids_from_config(cfg: CanConfig) -> tuple[tuple[int, bool], ...]:
-    from .codec import Codec  # local: the codec loads DBCs
+    from vvdyno_rt.bus.codec import Codec  # local: the codec loads DBCs
 
     return Codec(cfg).rx_ids
 

@@ -95,7 +95,7 @@ class CanHub:
             self._log = open(self.log_path, "w+b")  # noqa: SIM115 - closed in stop()
         else:
             self._log = tempfile.TemporaryFile()  # noqa: SIM115
-        from ..procs import child_env
+        from vvdyno_rt.runtime.procs import child_env
 
         env = child_env()
         cmd = [sys.executable, "-m", "vvdyno_rt.bus.hub", "--channel", self.channel, "--host", self.host,

@@ -14,8 +14,8 @@ def build_parser(only: str | None = None) -> tuple[argparse.ArgumentParser, dict
     """The parser; with ``only``, just that subcommand's module is imported (the others get a bare entry):
     each module pulls in its own stack (scipy, matplotlib, the verification procedures), ~0.5 s on a PC and
     10-20 s in the CI guest for a daemon start or an ExecStopPost that needs none of it."""
-    from .. import __version__
-    from .common import ShortErrorParser
+    from vvdyno_rt import __version__
+    from vvdyno_rt.cli.common import ShortErrorParser
 
     parser = ShortErrorParser(prog="vvdyno-rt", description="Virtual-vehicle controller for a hydrostatic dynamometer (DSCC2014-6290).")
     parser.add_argument("--version", action="version", version=f"vvdyno-rt {__version__}")
@@ -50,7 +50,7 @@ def _keep_asammdf_out(argv: list[str]) -> None:
 
 def main(argv: list[str] | None = None) -> int:
     _keep_asammdf_out(sys.argv[1:] if argv is None else argv)  # before anything imports can
-    from ..errors import ConfigError, DesignError, InputError
+    from vvdyno_rt.errors import ConfigError, DesignError, InputError
 
     words = sys.argv[1:] if argv is None else argv
     cmd = next((a for a in words if not a.startswith("-")), None)

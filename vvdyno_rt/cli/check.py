@@ -10,14 +10,14 @@ from __future__ import annotations
 
 import sys
 
-from ..bus.busload import bus_load_for_config
-from ..bus.codec import Codec
-from ..config import unsafe_settings
-from ..control.from_config import design as design_of
-from ..identify import model_vs_rig, model_vs_rig_warning
-from ..rt import rtsetup
-from .common import add_config_options, load_controller, positive_float, print_json
-from .common_bus import add_bus_options, bus_overrides
+from vvdyno_rt.bus.busload import bus_load_for_config
+from vvdyno_rt.bus.codec import Codec
+from vvdyno_rt.config import unsafe_settings
+from vvdyno_rt.control.from_config import design as design_of
+from vvdyno_rt.procedures.identify import model_vs_rig, model_vs_rig_warning
+from vvdyno_rt.runtime import rtsetup
+from vvdyno_rt.cli.common import add_config_options, load_controller, positive_float, print_json
+from vvdyno_rt.cli.common_bus import add_bus_options, bus_overrides
 
 HELP = "validate config + DBC, bus load, feedback stability and the RT privileges this machine grants"
 
@@ -122,8 +122,8 @@ def listen_to_bus(cfg, codec: Codec, listen_s: float, warnings: list[str], failu
     and DynoStatus at their DBC rates with clean E2E; another controller's DynoCommand is a warning."""
     import time
 
-    from ..bus.factory import BusOpenError, open_bus
-    from ..monitor import ListenOnlyBus, Monitor
+    from vvdyno_rt.bus.factory import BusOpenError, open_bus
+    from vvdyno_rt.runtime.monitor import ListenOnlyBus, Monitor
 
     label = f"{cfg.can.interface}:{cfg.can.channel}"
     try:

@@ -7,8 +7,8 @@ from __future__ import annotations
 
 import sys
 
-from .common import add_config_options, check_writable_path, load_both, positive_int, print_json, seed_int
-from .progress import Progress, enabled as progress_enabled
+from vvdyno_rt.cli.common import add_config_options, check_writable_path, load_both, positive_int, print_json, seed_int
+from vvdyno_rt.cli.progress import Progress, enabled as progress_enabled
 
 HELP = "identify, tare, design and verify a rig on the emulator; a commissioning report"
 
@@ -22,7 +22,7 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
-    from .. import commission as com
+    from vvdyno_rt.procedures import commission as com
 
     cfg, pc = load_both(args)
     check_writable_path(args.out, "--out", kind="dir")

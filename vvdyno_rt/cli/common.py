@@ -2,15 +2,15 @@
 
 from __future__ import annotations
 
-from .. import errors as _errors
+from vvdyno_rt import errors as _errors
 
 import argparse
 import json
 import math
 import sys
 
-from ..config import Config, ConfigError, PlantConfig, load_config, load_plant
-from ..metrics import json_safe
+from vvdyno_rt.config import Config, ConfigError, PlantConfig, load_config, load_plant
+from vvdyno_rt.reports.metrics import json_safe
 
 
 def add_config_options(p: argparse.ArgumentParser, plant: bool = False) -> None:
@@ -67,7 +67,7 @@ def new_db_ok(path, command: str) -> bool:
     """False (and the reason on stderr) when `path` is an existing run database: one run per file."""
     from pathlib import Path
 
-    from ..rundb import RunDBExists, check_new
+    from vvdyno_rt.telemetry.rundb import RunDBExists, check_new
 
     if Path(str(path)).is_dir():
         raise InputError(f"--db {path}: is a directory; expected a file path")
@@ -200,7 +200,7 @@ def check_writable_path(path, option: str, kind: str = "file", need_bytes: int |
 
 def check_design(cfg: Config) -> None:
     """The controller design as the daemon computes it (DesignError -> exit 2), before anything is opened."""
-    from ..control.core import Controller
+    from vvdyno_rt.control.core import Controller
 
     Controller.from_config(cfg)
 

@@ -28,8 +28,8 @@ def open_codec_and_bus(cfg, command: str):
     """(codec, bus) for a validated config, or (None, None) after printing why the bus could not be opened."""
     import sys
 
-    from ..bus.codec import Codec
-    from ..bus.factory import BusOpenError, open_bus
+    from vvdyno_rt.bus.codec import Codec
+    from vvdyno_rt.bus.factory import BusOpenError, open_bus
 
     codec = Codec(cfg.can)
     try:
@@ -59,11 +59,11 @@ class ProcessRunner:
     def __enter__(self):  # noqa: ANN204
         if not self.args.interface:
             return None
-        from ..verify_bus import BusRunner
+        from vvdyno_rt.procedures.bus_runner import BusRunner
 
         chan = self.args.channel
         if self.args.interface == "remote" and not chan:
-            from ..bus.hub import CanHub
+            from vvdyno_rt.bus.hub import CanHub
 
             self.hub = CanHub(self.hub_name, rt_priority=60)
             chan = self.hub.start()

@@ -15,19 +15,19 @@ from pathlib import Path
 
 import numpy as np
 
-from .. import metrics as M
-from ..config import load_config
+from vvdyno_rt.reports import metrics as M
+from vvdyno_rt.config import load_config
 
-from ..fidelity import road_fidelity
+from vvdyno_rt.reports.fidelity import road_fidelity
 
-from ..procs import spawn, stop
-from ..flags import State
-from ..rundb import merge_truth, read_events, read_meta, read_samples, read_truth, settle, store_plant_truth
-from ..sim import default_db_path
-from .common import add_config_options, load_both, print_json, print_table, new_db_ok
-from .common import check_design, check_writable_path, positive_float, rundb_need_bytes
-from .common_bus import vcan0_exists
-from .progress import Progress, enabled as progress_enabled
+from vvdyno_rt.runtime.procs import spawn, stop
+from vvdyno_rt.flags import State
+from vvdyno_rt.telemetry.rundb import merge_truth, read_events, read_meta, read_samples, read_truth, settle, store_plant_truth
+from vvdyno_rt.offline.sim import default_db_path
+from vvdyno_rt.cli.common import add_config_options, load_both, print_json, print_table, new_db_ok
+from vvdyno_rt.cli.common import check_design, check_writable_path, positive_float, rundb_need_bytes
+from vvdyno_rt.cli.common_bus import vcan0_exists
+from vvdyno_rt.cli.progress import Progress, enabled as progress_enabled
 
 HELP = "emulator + daemon as two processes on the default bus, in real time (no CAN hardware needed)"
 
@@ -73,7 +73,7 @@ def run(args) -> int:
         if vcan0_exists():
             iface, chan = "socketcan", "vcan0"
         else:
-            from ..bus.hub import CanHub
+            from vvdyno_rt.bus.hub import CanHub
 
             hub = CanHub("vvdyno-demo", log_path=work / "hub.log", rt_priority=60)
             chan = hub.start()
@@ -89,7 +89,7 @@ def run(args) -> int:
     plant_opts = [a for f in getattr(args, "plant", []) for a in ("--plant", f)]
     cyc = ["--cycle", args.cycle] if args.cycle else []
     t_start = time.time()
-    from ..monitor import publish_bus, unpublish_bus
+    from vvdyno_rt.runtime.monitor import publish_bus, unpublish_bus
 
     published = publish_bus(iface, chan, str(db), args.duration)  # `vvdyno-rt monitor` finds this bus
     print(f"demo: bus {iface}:{chan}, {args.duration:g} s; watch it with `vvdyno-rt monitor`"
@@ -132,7 +132,7 @@ def run(args) -> int:
 
         truth_rows = read_truth(truth)
         store_plant_truth(db, truth_rows, float(cfg.loop.dt_s))  # the emulator steps at the loop's period
-        from ..rundb import RunDB
+        from vvdyno_rt.telemetry.rundb import RunDB
 
         drv = pc.driver
         cycle_label = f"{Path(args.cycle or drv.cycle).stem.upper()} × {drv.speed_scale:g} (min {drv.min_speed_mps:g} m/s)"

@@ -6,12 +6,12 @@ from __future__ import annotations
 
 import sys
 
-from ..control.design import noise_gains, tf_str
-from ..control.from_config import actuator as actuator_params
-from ..control.from_config import design as design_of
-from ..control.from_config import observer as observer_params
-from ..control.kalman import build_observer
-from .common import add_config_options, load_controller, print_json
+from vvdyno_rt.control.design import noise_gains, tf_str
+from vvdyno_rt.control.from_config import actuator as actuator_params
+from vvdyno_rt.control.from_config import design as design_of
+from vvdyno_rt.control.from_config import observer as observer_params
+from vvdyno_rt.control.kalman import build_observer
+from vvdyno_rt.cli.common import add_config_options, load_controller, print_json
 
 HELP = "show the synthesized feedback (continuous and discrete), margins and closed-loop poles"
 
@@ -90,7 +90,7 @@ def run(args) -> int:
         print(f"feedforward    K {k:.4g} N·m/U, a {a:.4g} rad/s, b {b:.4g} N·m·s/rad, lambda {cfg.controller.feedforward.lambda_rad_s:g} rad/s")
         if cfg.controller.feedforward.k_source == "rig":
             print("               (controller.feedforward.k_source: rig -- the rig's physics, K = eta dP D_max / 2 pi)")
-        else:  # why K here is not the README's / verify's 116.8 on the paper rig
+        else:  # why K here is not docs/measurements.md's / verify's 116.8 on the paper rig
             print(f"               (k_source: model -- from the feedback model, K = k J_shaft / a = {cfg.controller.feedback.model.k:g}"
                   f" x {cfg.rig.j_shaft_kgm2:g} / {a:.4g}; the rig's physics gives K = eta dP D_max / 2 pi = "
                   f"{cfg.rig.k_nm_per_u:.4g} N·m/U, which verify and the emulator use; k_source: rig takes that one)")

@@ -9,11 +9,11 @@ import json
 import signal
 import sys
 
-from ..bus.factory import close_bus
-from ..emulator import Emulator, default_cycle
-from .common import (add_config_options, check_writable_path, load_both, nonneg_float, positive_float, print_json,
+from vvdyno_rt.bus.factory import close_bus
+from vvdyno_rt.plant.emulator import Emulator, default_cycle
+from vvdyno_rt.cli.common import (add_config_options, check_writable_path, load_both, nonneg_float, positive_float, print_json,
                      rt_priority, seed_int)
-from .common_bus import add_bus_options, bus_overrides, open_codec_and_bus
+from vvdyno_rt.cli.common_bus import add_bus_options, bus_overrides, open_codec_and_bus
 
 HELP = "run the plant emulator on the CAN bus (stands in for the dyno hardware)"
 
@@ -48,7 +48,7 @@ def run(args) -> int:
     profile = None
     try:
         if args.profile is not None:
-            from ..verify import Profile
+            from vvdyno_rt.procedures.verify import Profile
 
             profile = Profile.from_json(args.profile)
         if args.hold and args.mode != "realtime":
@@ -59,7 +59,7 @@ def run(args) -> int:
         print(f"vvdyno-rt emulate: --profile / --initial-speed: {e}", file=sys.stderr)
         return 2
     if args.initial_speed is not None:
-        from ..verify import const_cycle
+        from vvdyno_rt.procedures.verify import const_cycle
 
         cycle = const_cycle(args.initial_speed, max(args.duration or 0.0, 1.0) + 3600.0)
     else:
@@ -72,7 +72,7 @@ def run(args) -> int:
     if args.truth_dir:
         check_writable_path(args.truth_dir, "--truth-dir", kind="dir")
     if args.truth_dir:
-        from ..sim import default_db_path
+        from vvdyno_rt.offline.sim import default_db_path
 
         args.truth = str(default_db_path("truth", args.truth_dir))
     codec, bus = open_codec_and_bus(cfg, "emulate")
@@ -82,7 +82,7 @@ def run(args) -> int:
                    lockstep_timeout_s=args.lockstep_timeout, t_veh_profile=profile, hold=args.hold)
     rt = None
     if args.rt_priority > 0:
-        from ..rt import rtsetup
+        from vvdyno_rt.runtime import rtsetup
 
         rt = rtsetup.apply(priority=args.rt_priority, cpus=None, lock_memory=False, dma_latency=False, gc_freeze=True)
     signal.signal(signal.SIGTERM, emu.request_stop)

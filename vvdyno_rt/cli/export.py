@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import sys
 
-from .common import check_readable_file, check_writable_path, print_json
+from vvdyno_rt.cli.common import check_readable_file, check_writable_path, print_json
 
 HELP = "export a run database to CSV or MF4"
 
@@ -23,7 +23,7 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
-    from .. import export
+    from vvdyno_rt.reports import export
 
     check_readable_file(args.db, "RUN.sqlite")
     check_writable_path(args.out or export.default_out(args.db, args.to), "--out" if args.out else "--out (default)")

@@ -27,7 +27,7 @@ def run(args) -> int:
     db = runs[-1]
     result = os.environ.get("SERVICE_RESULT", "unknown")
     how = " ".join(x for x in (os.environ.get("EXIT_CODE"), os.environ.get("EXIT_STATUS")) if x)
-    from ..rundb import RunDB, read_meta
+    from vvdyno_rt.telemetry.rundb import RunDB, read_meta
 
     _release(db)
     try:

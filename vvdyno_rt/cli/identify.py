@@ -17,10 +17,10 @@ from __future__ import annotations
 import math
 import sys
 
-from .. import identify as ident
-from .common import add_config_options, check_writable_path, load_both, nonneg_float, nonneg_int, positive_float
-from .common import print_json, seed_int
-from .common_bus import ProcessRunner, runner_options_error
+from vvdyno_rt.procedures import identify as ident
+from vvdyno_rt.cli.common import add_config_options, check_writable_path, load_both, nonneg_float, nonneg_int, positive_float
+from vvdyno_rt.cli.common import print_json, seed_int
+from vvdyno_rt.cli.common_bus import ProcessRunner, runner_options_error
 
 _OPTION = {"max_rpm": "--max-rpm", "amplitude_u": "--amplitude", "passive_s": "--passive-s", "vehicle_s": "--vehicle-s",
            "vehicle_torque_nm": "--vehicle-torque"}

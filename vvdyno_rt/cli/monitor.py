@@ -14,8 +14,8 @@ import math
 import sys
 import time
 
-from .common import add_config_options, load_controller, positive_float, print_json
-from .common_bus import add_bus_options, bus_overrides, vcan0_exists
+from vvdyno_rt.cli.common import add_config_options, load_controller, positive_float, print_json
+from vvdyno_rt.cli.common_bus import add_bus_options, bus_overrides, vcan0_exists
 
 HELP = "live view of a running cell, listen-only on its bus (--once --json: one snapshot)"
 
@@ -37,7 +37,7 @@ def add_arguments(p) -> None:
 
 def _pick_bus(args, cfg) -> tuple[str, str, str, str | None]:
     """(interface, channel, where it came from, run database or None)."""
-    from ..monitor import find_published_bus
+    from vvdyno_rt.runtime.monitor import find_published_bus
 
     if args.interface:
         return cfg.can.interface, cfg.can.channel, "--interface", args.db
@@ -48,14 +48,14 @@ def _pick_bus(args, cfg) -> tuple[str, str, str, str | None]:
         return demo["interface"], demo["channel"], f"running demo (pid {demo['pid']})", args.db or demo.get("db")
     if vcan0_exists():
         return "socketcan", "vcan0", "vcan0", args.db
-    from ..errors import InputError
+    from vvdyno_rt.errors import InputError
 
     raise InputError("no bus to monitor: give --interface and --channel (e.g. --interface socketcan --channel can0); "
                      "no running demo and no vcan0 found")
 
 
 def run(args) -> int:
-    from ..errors import InputError
+    from vvdyno_rt.errors import InputError
 
     # --interface/--channel validated as the config's can: fields (a remote relay must be on loopback)
     args.sets = list(args.sets) + bus_overrides(args)
@@ -64,9 +64,9 @@ def run(args) -> int:
     if iface == "virtual" and source == "--interface":
         raise InputError("--interface virtual: python-can's virtual bus lives inside one process; a monitor in "
                          "another process would see nothing (use socketcan, remote or a hardware interface)")
-    from ..bus.codec import Codec
-    from ..bus.factory import BusOpenError, open_bus
-    from ..monitor import ListenOnlyBus, Monitor, RunDbTail
+    from vvdyno_rt.bus.codec import Codec
+    from vvdyno_rt.bus.factory import BusOpenError, open_bus
+    from vvdyno_rt.runtime.monitor import ListenOnlyBus, Monitor, RunDbTail
 
     codec = Codec(cfg.can)
     try:
@@ -194,7 +194,7 @@ def render(snap: dict):
     from rich.table import Table
     from rich.text import Text
 
-    from ..monitor import sparkline
+    from vvdyno_rt.runtime.monitor import sparkline
 
     c, v = snap["controller"], snap["values"]
     state = c["state"] or "no ControllerStatus"

@@ -14,10 +14,10 @@ import sys
 
 import yaml
 
-from ..config import Config, ConfigError, load
-from ..replay import LogTruncated, read_log, replay
-from ..rundb import read_events, read_meta
-from .common import add_config_options, print_json, print_table, split_sets
+from vvdyno_rt.config import Config, ConfigError, load
+from vvdyno_rt.offline.replay import LogTruncated, read_log, replay
+from vvdyno_rt.telemetry.rundb import read_events, read_meta
+from vvdyno_rt.cli.common import add_config_options, print_json, print_table, split_sets
 
 HELP = "replay a recorded raw CAN log through the controller; compare with the recorded DynoCommands"
 

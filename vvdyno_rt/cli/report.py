@@ -7,8 +7,8 @@ from __future__ import annotations
 import os
 import sys
 
-from .common import check_readable_file, check_writable_path, print_json
-from .progress import Progress, enabled as progress_enabled
+from vvdyno_rt.cli.common import check_readable_file, check_writable_path, print_json
+from vvdyno_rt.cli.progress import Progress, enabled as progress_enabled
 
 HELP = "figures, metrics.json and report.md for a run database"
 
@@ -20,7 +20,7 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
-    from .. import report
+    from vvdyno_rt.reports import report
 
     check_readable_file(args.db, "RUN.sqlite")
     check_writable_path(args.out or report.default_out(args.db), "--out" if args.out else "--out (default)", kind="dir")

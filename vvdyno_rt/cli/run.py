@@ -10,18 +10,18 @@ import signal
 import sqlite3
 import sys
 
-from .. import __version__
-from ..bus.factory import close_bus
-from ..config import dump_yaml, unsafe_settings
-from ..logs import setup as log_setup
-from ..rt import rtsetup
-from ..daemon import Daemon
-from ..rt.sdnotify import SdNotifier
-from ..rundb import RunDB
-from ..sim import default_db_path
-from .common import add_config_options, load_controller, new_db_ok, print_json
-from .common import check_design, check_run_paths, positive_float
-from .common_bus import add_bus_options, bus_overrides, open_codec_and_bus
+from vvdyno_rt import __version__
+from vvdyno_rt.bus.factory import close_bus
+from vvdyno_rt.config import dump_yaml, unsafe_settings
+from vvdyno_rt.logs import setup as log_setup
+from vvdyno_rt.runtime import rtsetup
+from vvdyno_rt.runtime.daemon import Daemon
+from vvdyno_rt.runtime.sdnotify import SdNotifier
+from vvdyno_rt.telemetry.rundb import RunDB
+from vvdyno_rt.offline.sim import default_db_path
+from vvdyno_rt.cli.common import add_config_options, load_controller, new_db_ok, print_json
+from vvdyno_rt.cli.common import check_design, check_run_paths, positive_float
+from vvdyno_rt.cli.common_bus import add_bus_options, bus_overrides, open_codec_and_bus
 
 HELP = "run the real-time controller daemon on the CAN bus"
 EXIT_FAULT = 3  # the run ended with a latched fault (its name in the journal's stop line and in meta.outcome)
@@ -77,7 +77,7 @@ def run(args) -> int:
     check_run_paths(args, db_path, cfg.loop.rate_hz)  # InputError -> exit 2, nothing opened
     logger = None
     if db_path:
-        from ..telemetry.logger import LoggerProcess
+        from vvdyno_rt.telemetry.logger import LoggerProcess
 
         meta = {"config_yaml": dump_yaml(cfg), "plant_yaml": "", "version": __version__,
                 "started_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(), "mode": "daemon",
@@ -169,7 +169,7 @@ def run(args) -> int:
     log.info("stop", reason=daemon.stop_reason, ticks=summary.get("ticks"), overruns=summary.get("overruns"),
              final_state=summary.get("final_state"), fault=fault, outcome=outcome, verdict=verdict)
     if db_path and daemon is not None:
-        from ..rundb import settle
+        from vvdyno_rt.telemetry.rundb import settle
 
         settle(db_path)  # the logger has closed it: one file, no -wal/-shm beside it
     if args.json:
@@ -184,7 +184,7 @@ def _excitation(cfg, path: str, segment: int):
     what is wrong with the file or the segment (exit 2: nothing opened)."""
     import json
 
-    from .. import identify as ident
+    from vvdyno_rt.procedures import identify as ident
 
     try:
         with open(path, encoding="utf-8") as f:

@@ -5,11 +5,11 @@ from __future__ import annotations
 
 import sys
 
-from .. import sim
-from ..cycles import load_cycle
-from .common import (add_config_options, check_writable_path, load_both, new_db_ok, positive_float, print_json,
+from vvdyno_rt.offline import sim
+from vvdyno_rt.cycles import load_cycle
+from vvdyno_rt.cli.common import (add_config_options, check_writable_path, load_both, new_db_ok, positive_float, print_json,
                      print_table, seed_int)
-from .progress import Progress, enabled as progress_enabled
+from vvdyno_rt.cli.progress import Progress, enabled as progress_enabled
 
 HELP = "offline closed-loop simulation (controller + emulator, no bus)"
 

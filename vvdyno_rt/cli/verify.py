@@ -21,12 +21,14 @@ import math
 import shutil
 import sys
 
-from .. import sim, verify
-from ..units import MPH_MPS
-from .common import add_config_options, load_both, print_json, new_db_ok
-from .common import check_writable_path, positive_float, positive_int, seed_int, unit_fraction
-from .common_bus import ProcessRunner, runner_options_error
-from .progress import Progress, enabled as progress_enabled
+from vvdyno_rt.offline import sim
+
+from vvdyno_rt.procedures import verify
+from vvdyno_rt.units import MPH_MPS
+from vvdyno_rt.cli.common import add_config_options, load_both, print_json, new_db_ok
+from vvdyno_rt.cli.common import check_writable_path, positive_float, positive_int, seed_int, unit_fraction
+from vvdyno_rt.cli.common_bus import ProcessRunner, runner_options_error
+from vvdyno_rt.cli.progress import Progress, enabled as progress_enabled
 
 HELP = "verification procedures after 40 CFR 1066 (inertia, coastdown, response) on the emulator"
 

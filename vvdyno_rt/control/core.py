@@ -16,19 +16,19 @@ from __future__ import annotations
 import math
 from typing import NamedTuple
 
-from ..flags import (FLAG_NONFINITE, FLAG_RATE_LIMITED, FLAG_RECOVERING, FLAG_RESONANCE_FALLBACK,  # noqa: F401
+from vvdyno_rt.flags import (FLAG_NONFINITE, FLAG_RATE_LIMITED, FLAG_RECOVERING, FLAG_RESONANCE_FALLBACK,  # noqa: F401
                      FLAG_SAT_HIGH, FLAG_SAT_LOW, SATURATED)
-from .adaptive import AdaptiveGain
-from .design import DesignError, FeedbackDesign, synthesize
-from .feedback import Feedback
-from .feedforward import ActuatorInversion, Feedforward, ModelInversion
-from .interval_speed import IntervalSpeed
-from .kalman import build_observer, speed_filter_gain
-from .observer import TorqueObserver
-from .params import ControllerParams
-from .recovery import SaturationRecovery
-from .ringing import ResonanceGuard
-from .vehicle import VirtualVehicle
+from vvdyno_rt.control.adaptive import AdaptiveGain
+from vvdyno_rt.control.design import DesignError, FeedbackDesign, synthesize
+from vvdyno_rt.control.feedback import Feedback
+from vvdyno_rt.control.feedforward import ActuatorInversion, Feedforward, ModelInversion
+from vvdyno_rt.control.interval_speed import IntervalSpeed
+from vvdyno_rt.control.kalman import build_observer, speed_filter_gain
+from vvdyno_rt.control.observer import TorqueObserver
+from vvdyno_rt.control.params import ControllerParams
+from vvdyno_rt.control.recovery import SaturationRecovery
+from vvdyno_rt.control.ringing import ResonanceGuard
+from vvdyno_rt.control.vehicle import VirtualVehicle
 
 
 class Step(NamedTuple):
@@ -109,7 +109,7 @@ class Controller:
 
     @classmethod
     def from_config(cls, cfg, design: FeedbackDesign | None = None) -> Controller:  # noqa: ANN001 - a Config
-        from .from_config import controller
+        from vvdyno_rt.control.from_config import controller
 
         return cls(controller(cfg), design)
 

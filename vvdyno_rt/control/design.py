@@ -21,15 +21,15 @@ Structures (DESIGN §2):
 
 from __future__ import annotations
 
-from .. import errors as _errors
+from vvdyno_rt import errors as _errors
 
 import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from .linalg import expm
+from vvdyno_rt.control.linalg import expm
 
-from .params import FeedbackParams
+from vvdyno_rt.control.params import FeedbackParams
 
 
 DesignError = _errors.DesignError  # defined in vvdyno_rt/errors.py (the CLI catches it from there)
@@ -352,8 +352,8 @@ def noise_gains(cfg, des: FeedbackDesign, observer, *, f_lo_hz: float = 10.0, de
     (a first-order lag at lambda) and (b) the feedback: encoder -> speed low-pass -> C -> swashplate -> K; both
     closed by the speed loop's sensitivity S = 1 / (1 + L). Times J_veh / J_shaft: the torque the vehicle's side of
     the shaft would need on the road for the motion it makes (the eq. 5 error it causes above the loop's bandwidth)."""
-    from ..units import RPM_RAD_S
-    from .from_config import actuator as actuator_params
+    from vvdyno_rt.units import RPM_RAD_S
+    from vvdyno_rt.control.from_config import actuator as actuator_params
 
     dt = des.dt
     sens = cfg.controller.sensors

@@ -10,7 +10,7 @@ clamp let it wind up the other way whenever the feedforward held U at a limit: a
 
 from __future__ import annotations
 
-from .design import FeedbackDesign, boost_tf
+from vvdyno_rt.control.design import FeedbackDesign, boost_tf
 
 
 class Feedback:

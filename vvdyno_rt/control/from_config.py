@@ -8,9 +8,9 @@ from __future__ import annotations
 
 import math
 
-from ..config import CoastdownRoadLoad, Config, VehicleConfig
-from ..units import G
-from .params import (ControllerParams, FeedbackParams, FeedforwardParams, IntervalSpeedParams, LimitsParams, NoiseModel,
+from vvdyno_rt.config import CoastdownRoadLoad, Config, VehicleConfig
+from vvdyno_rt.units import G
+from vvdyno_rt.control.params import (ControllerParams, FeedbackParams, FeedforwardParams, IntervalSpeedParams, LimitsParams, NoiseModel,
                      ObserverParams, ResonanceGuardParams, RoadLoadParams, VehicleParams)
 
 
@@ -47,7 +47,7 @@ def actuator(cfg: Config) -> tuple[float, float, float]:
 def observer(cfg: Config) -> ObserverParams:
     """The observer's parameters: eq. 14's pole-placed one, or the noise-aware Kalman filters (kalman.py) designed
     against the stated sensor noise (controller.sensors.*) and the powertrain's bandwidth."""
-    from ..units import RPM_RAD_S
+    from vvdyno_rt.units import RPM_RAD_S
 
     o, s = cfg.controller.observer, cfg.controller.sensors
     model = NoiseModel(s.torque_noise_std_nm, s.torque_resolution_nm, s.speed_noise_std_rpm * RPM_RAD_S,
@@ -101,7 +101,7 @@ def controller(cfg: Config) -> ControllerParams:
 
 
 def speed_interval(cfg: Config) -> IntervalSpeedParams | None:
-    from ..units import RPM_RAD_S
+    from vvdyno_rt.units import RPM_RAD_S
 
     s = cfg.controller.sensors
     if s.speed_estimator != "interval":
@@ -123,6 +123,6 @@ def resonance_guard(cfg: Config) -> ResonanceGuardParams | None:
 
 def design(cfg: Config, *, delay_samples: int = 1):  # noqa: ANN201 - a control.design.FeedbackDesign
     """The feedback design of a Config (control/design.py synthesize on its feedback parameters)."""
-    from .design import synthesize
+    from vvdyno_rt.control.design import synthesize
 
     return synthesize(feedback(cfg), cfg.loop.dt_s, delay_samples=delay_samples)

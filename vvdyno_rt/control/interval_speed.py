@@ -28,8 +28,8 @@ from __future__ import annotations
 
 import math
 
-from .feedforward import k_at_pressure
-from .params import IntervalSpeedParams  # noqa: F401 - its parameters (a plain dataclass)
+from vvdyno_rt.control.feedforward import k_at_pressure
+from vvdyno_rt.control.params import IntervalSpeedParams  # noqa: F401 - its parameters (a plain dataclass)
 
 
 class IntervalSpeed:

@@ -21,8 +21,8 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-from .linalg import expm
-from .params import NoiseModel, ObserverParams  # noqa: F401 - the observer's parameters (plain dataclasses)
+from vvdyno_rt.control.linalg import expm
+from vvdyno_rt.control.params import NoiseModel, ObserverParams  # noqa: F401 - the observer's parameters (plain dataclasses)
 
 
 def model_matrices(j_trans: float, m: NoiseModel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -191,7 +191,7 @@ def build_observer(p: ObserverParams):
     if p.kind == "kalman":
         obs = NoiseAwareObserver(p.j_trans, p.model, p.dt, p.ff_noise_weight, p.ff_gate_nm)
     else:
-        from .observer import TorqueObserver
+        from vvdyno_rt.control.observer import TorqueObserver
 
         obs = TorqueObserver(p.j_trans, p.pole_rad_s, p.dt, p.order)
     obs.set_speed_filter(p.speed_filter_rad_s, p.dt)

@@ -11,7 +11,7 @@ Inputs u = (T_meas, w); the step returns the estimate after the update (held-inp
 from __future__ import annotations
 
 import numpy as np
-from .linalg import expm
+from vvdyno_rt.control.linalg import expm
 
 
 def observer_matrices(j_trans: float, pole: float, order: int = 2) -> tuple[np.ndarray, np.ndarray]:
@@ -64,7 +64,7 @@ class TorqueObserver:
         self._kw = 1.0
 
     def set_speed_filter(self, rad_s: float | None, dt: float) -> None:
-        from .kalman import speed_filter_gain
+        from vvdyno_rt.control.kalman import speed_filter_gain
 
         self._kw = speed_filter_gain(rad_s, dt)
 

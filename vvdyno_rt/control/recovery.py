@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import math
 
-from ..flags import FLAG_SAT_HIGH, SATURATED
+from vvdyno_rt.flags import FLAG_SAT_HIGH, SATURATED
 
 
 class SaturationRecovery:

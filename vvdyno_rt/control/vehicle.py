@@ -14,7 +14,7 @@ import math
 
 import numpy as np
 
-from .params import RoadLoadParams, VehicleParams
+from vvdyno_rt.control.params import RoadLoadParams, VehicleParams
 
 
 class RoadLoad:
@@ -30,7 +30,7 @@ class RoadLoad:
 
     @classmethod
     def from_config(cls, veh) -> RoadLoad:  # noqa: ANN001 - a vvdyno_rt.config.VehicleConfig
-        from .from_config import road_load
+        from vvdyno_rt.control.from_config import road_load
 
         return cls(road_load(veh))
 

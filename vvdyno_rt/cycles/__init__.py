@@ -13,8 +13,8 @@ from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 
-from ..config import ConfigError, _short
-from ..units import MPH_MPS
+from vvdyno_rt.config import ConfigError, _short
+from vvdyno_rt.units import MPH_MPS
 
 SHIPPED = {"udds": "udds.csv", "hwfet": "hwfet.csv", "us06": "us06.csv", "wltc3": "wltc3.csv"}
 _UNITS = {"speed_mps": 1.0, "speed_mph": MPH_MPS, "speed_kmh": 1 / 3.6}

@@ -11,8 +11,8 @@ from __future__ import annotations
 
 import math
 
-from ..config import PlantActuator, PlantPressure, PlantShaft
-from ..units import PSI_PA
+from vvdyno_rt.config import PlantActuator, PlantPressure, PlantShaft
+from vvdyno_rt.units import PSI_PA
 
 
 class Actuator:

@@ -3,8 +3,8 @@ asks the powertrain for torque, looking `preview_s` ahead on the trace as a driv
 
 from __future__ import annotations
 
-from ..config import PlantDriver
-from ..cycles import Cycle
+from vvdyno_rt.config import PlantDriver
+from vvdyno_rt.cycles import Cycle
 
 
 class Driver:

@@ -20,14 +20,14 @@ from __future__ import annotations
 
 import random
 
-from ..config import PlantConfig, VehicleConfig
-from ..cycles import Cycle, load_cycle
-from ..units import PSI_PA
-from .actuator import Actuator
-from .driver import Driver
-from .powertrain import Powertrain
-from .shaft import CompliantShaft, Shaft
-from .torque_cell import TorqueCell
+from vvdyno_rt.config import PlantConfig, VehicleConfig
+from vvdyno_rt.cycles import Cycle, load_cycle
+from vvdyno_rt.units import PSI_PA
+from vvdyno_rt.plant.actuator import Actuator
+from vvdyno_rt.plant.driver import Driver
+from vvdyno_rt.plant.powertrain import Powertrain
+from vvdyno_rt.plant.shaft import CompliantShaft, Shaft
+from vvdyno_rt.plant.torque_cell import TorqueCell
 
 
 class Plant:

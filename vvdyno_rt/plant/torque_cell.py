@@ -6,8 +6,8 @@ from __future__ import annotations
 import random
 from collections import deque
 
-from ..config import PlantTorqueCell
-from ..units import RPM_RAD_S
+from vvdyno_rt.config import PlantTorqueCell
+from vvdyno_rt.units import RPM_RAD_S
 
 
 class TorqueCell:

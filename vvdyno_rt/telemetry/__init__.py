@@ -4,7 +4,7 @@
 ``python -m vvdyno_rt.telemetry.logger`` does not import its own module twice.
 """
 
-from .ring import FLAG_ERROR, FLAG_EXTENDED, FLAG_REMOTE, FLAG_RX, EventRing, FrameRing, RingError, SampleRing
+from vvdyno_rt.telemetry.ring import FLAG_ERROR, FLAG_EXTENDED, FLAG_REMOTE, FLAG_RX, EventRing, FrameRing, RingError, SampleRing
 
 __all__ = [
     "FLAG_ERROR",
@@ -22,7 +22,7 @@ __all__ = [
 
 def __getattr__(name: str):
     if name in ("LoggerProcess", "run_logger"):
-        from . import logger
+        from vvdyno_rt.telemetry import logger
 
         return getattr(logger, name)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

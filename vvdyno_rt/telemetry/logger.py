@@ -3,7 +3,7 @@
 The RT process never waits on the disk: it only copies records into shared-memory rings
 (:mod:`vvdyno_rt.telemetry.ring`). This separate OS process (``python -m vvdyno_rt.telemetry.logger``,
 started by :class:`LoggerProcess`) polls the rings, writes ``samples``/``events`` into
-:class:`~vvdyno_rt.rundb.RunDB` in batches (``executemany``, commit every ~200 ms), writes frames
+:class:`~vvdyno_rt.telemetry.rundb.RunDB` in batches (``executemany``, commit every ~200 ms), writes frames
 through python-can's writers (``can.Logger(path)`` picks BLF/ASC/... by suffix), and at the end
 records ``ring_overflows`` and ``logger_stats`` in ``meta``.
 
@@ -38,8 +38,8 @@ import sys
 import time
 from collections.abc import Callable, Mapping, Sequence
 
-from ..rundb import SAMPLE_COLUMNS, RunDB
-from .ring import EventRing, FrameRing, SampleRing
+from vvdyno_rt.telemetry.rundb import SAMPLE_COLUMNS, RunDB
+from vvdyno_rt.telemetry.ring import EventRing, FrameRing, SampleRing
 
 __all__ = ["LoggerProcess", "run_logger"]
 
@@ -313,7 +313,7 @@ class LoggerProcess:
             "cpus": self._child_cpus(),
             "nice": self.nice,
         }
-        from ..procs import child_env
+        from vvdyno_rt.runtime.procs import child_env
 
         env = child_env()  # only the RT process talks to systemd
         for k in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):  # no idle BLAS pools

@@ -22,16 +22,18 @@ from pathlib import Path
 
 import numpy as np
 
-from . import __version__, metrics
-from .config import Config, PlantConfig, dump_yaml
-from .control.core import Controller
-from .cycles import Cycle, load_cycle
-from .flags import State
-from .plant.driver import ProfileDriver
-from .plant.model import Plant
-from .rundb import SAMPLE_COLUMNS, RunDB
-from .supervisor import Supervisor
-from .tick import Reading, Tick
+from vvdyno_rt import __version__
+
+from vvdyno_rt.reports import metrics
+from vvdyno_rt.config import Config, PlantConfig, dump_yaml
+from vvdyno_rt.control.core import Controller
+from vvdyno_rt.cycles import Cycle, load_cycle
+from vvdyno_rt.flags import State
+from vvdyno_rt.plant.driver import ProfileDriver
+from vvdyno_rt.plant.model import Plant
+from vvdyno_rt.telemetry.rundb import SAMPLE_COLUMNS, RunDB
+from vvdyno_rt.runtime.supervisor import Supervisor
+from vvdyno_rt.runtime.tick import Reading, Tick
 
 # rows flushed (to arrays, and the db) every 2048 ticks: the kept rows and their floats (~1 MB) stay in cache
 # (measured on full UDDS: 113-122x vs 108-115x with 20000)

@@ -15,9 +15,9 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol
 
-from .control.core import Controller, Step
-from .flags import FLAG_NO_NEW_CELL, FLAG_OVERRUN, FLAG_RESONANCE_FALLBACK, SATURATED, State
-from .rundb import Sample
+from vvdyno_rt.control.core import Controller, Step
+from vvdyno_rt.flags import FLAG_NO_NEW_CELL, FLAG_OVERRUN, FLAG_RESONANCE_FALLBACK, SATURATED, State
+from vvdyno_rt.telemetry.rundb import Sample
 
 _NAN = math.nan
 _new = tuple.__new__  # Sample(...) without the generated __new__'s frame: the sim builds one per tick

@@ -24,10 +24,10 @@ from typing import Any
 
 import can
 
-from .bus.codec import (KIND_CELL, KIND_CONTROL_REQUEST, KIND_CONTROLLER_STATUS, KIND_DYNO_COMMAND,
+from vvdyno_rt.bus.codec import (KIND_CELL, KIND_CONTROL_REQUEST, KIND_CONTROLLER_STATUS, KIND_DYNO_COMMAND,
                         KIND_DYNO_STATUS, REJECT_CATEGORIES, Codec, RxChecker)
-from .supervisor import Fault, State
-from .units import PSI_PA, RPM_RAD_S
+from vvdyno_rt.runtime.supervisor import Fault, State
+from vvdyno_rt.units import PSI_PA, RPM_RAD_S
 
 __all__ = ["ListenOnlyBus", "Monitor", "RunDbTail", "sparkline", "publish_bus", "unpublish_bus", "find_published_bus"]
 
@@ -53,7 +53,7 @@ class ListenOnlyBus:
         raise PermissionError("vvdyno-rt monitor is listen-only: it never sends a frame")
 
     def shutdown(self) -> None:
-        from .bus.factory import close_bus
+        from vvdyno_rt.bus.factory import close_bus
 
         close_bus(self._bus)
 
@@ -284,7 +284,7 @@ class RunDbTail:
     def poll(self) -> None:
         import sqlite3
 
-        from .flags import FLAG_OVERRUN
+        from vvdyno_rt.flags import FLAG_OVERRUN
 
         if not self.path.exists():
             self.error = "not created yet"

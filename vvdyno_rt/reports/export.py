@@ -19,9 +19,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .flags import State, describe_flags
-from .rundb import SAMPLE_COLUMNS, read_events, read_meta, read_samples
-from .units import MPH_MPS, PSI_PA, RPM_RAD_S
+from vvdyno_rt.flags import State, describe_flags
+from vvdyno_rt.telemetry.rundb import SAMPLE_COLUMNS, read_events, read_meta, read_samples
+from vvdyno_rt.units import MPH_MPS, PSI_PA, RPM_RAD_S
 
 INT_COLUMNS = ("tick", "state", "flags")
 _SUFFIX_UNITS = (("_rad_s", "rad/s"), ("_mps", "m/s"), ("_nm", "N*m"), ("_pa", "Pa"), ("_us", "us"), ("_s", "s"))

@@ -28,11 +28,13 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from . import identify as ident
-from . import sim, verify, verify_report
-from .config import Config, PlantConfig, dump_yaml, load
-from .control.from_config import design as design_of
-from .units import RPM_RAD_S
+from vvdyno_rt.procedures import identify as ident
+from vvdyno_rt.offline import sim
+from vvdyno_rt.procedures import verify
+from vvdyno_rt.reports import verify_report
+from vvdyno_rt.config import Config, PlantConfig, dump_yaml, load
+from vvdyno_rt.control.from_config import design as design_of
+from vvdyno_rt.units import RPM_RAD_S
 
 MIN_PHASE_MARGIN_DEG = 45.0
 MIN_GAIN_MARGIN_DB = 6.0

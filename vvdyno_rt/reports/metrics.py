@@ -31,11 +31,11 @@ import math
 
 import numpy as np
 
-from .config import Config
-from .control.vehicle import RoadLoad
-from .control.vehicle import road_speed as _road_speed
-from .flags import FLAG_RESONANCE_FALLBACK, SATURATED
-from .units import MPH_MPS, RPM_RAD_S
+from vvdyno_rt.config import Config
+from vvdyno_rt.control.vehicle import RoadLoad
+from vvdyno_rt.control.vehicle import road_speed as _road_speed
+from vvdyno_rt.flags import FLAG_RESONANCE_FALLBACK, SATURATED
+from vvdyno_rt.units import MPH_MPS, RPM_RAD_S
 
 
 def _lowpass(x: np.ndarray, fc: float, fs: float) -> np.ndarray:
@@ -86,8 +86,8 @@ def cell_oscillation(cfg: Config, t_meas: np.ndarray, dt: float) -> np.ndarray:
     """The supervisor's OSCILLATION statistic (control/ringing.py RingMeter) over a cell torque trace: RMS [N*m]."""
     from scipy import signal  # offline only
 
-    from .control.ringing import highpass2
-    from .supervisor import OSCILLATION_CLIP
+    from vvdyno_rt.control.ringing import highpass2
+    from vvdyno_rt.runtime.supervisor import OSCILLATION_CLIP
 
     sv = cfg.supervisor
     x = np.asarray(t_meas, float)

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from vvdyno_rt.rt import rtsetup
+from vvdyno_rt.runtime import rtsetup
 
 ROOT = Path(__file__).resolve().parents[1]
 STEPS = {"timer_slack", "cpu_affinity", "sched_fifo", "gc_freeze", "mlockall", "cpu_dma_latency", "switch_interval",
@@ -43,7 +43,7 @@ def _check_report(rep: dict) -> None:
 def test_apply_all_steps_in_child():
     code = (
         "import json, os, gc, sys\n"
-        "from vvdyno_rt.rt import rtsetup\n"
+        "from vvdyno_rt.runtime import rtsetup\n"
         "cpu = max(os.sched_getaffinity(0))\n"
         "s = rtsetup.apply(priority=10, cpus=[cpu], switch_interval_s=0.001, thread_stack_bytes=256 * 1024)\n"
         "d = s.report.as_dict()\n"
@@ -72,7 +72,7 @@ def test_refusals_are_reported_not_raised():
     # import everything first: after setuid the interpreter may not read its own stdlib under /root
     code = (
         "import json, os\n"
-        "from vvdyno_rt.rt import rtsetup\n"
+        "from vvdyno_rt.runtime import rtsetup\n"
         "os.setgroups([]); os.setgid(65534); os.setuid(65534)\n"
         "s = rtsetup.apply(priority=50)\n"
         "print(json.dumps(s.report.as_dict()))\n"
@@ -88,7 +88,7 @@ def test_refusals_are_reported_not_raised():
 
 def test_skipped_steps():
     code = (
-        "import json\nfrom vvdyno_rt.rt import rtsetup\n"
+        "import json\nfrom vvdyno_rt.runtime import rtsetup\n"
         "s = rtsetup.apply(priority=None, cpus=None, lock_memory=False, timer_slack_ns=None,"
         " gc_freeze=False, dma_latency=False)\n"
         "print(json.dumps(s.report.as_dict()))\n"
@@ -99,7 +99,7 @@ def test_skipped_steps():
 
 def test_cli_json():
     cp = subprocess.run(
-        [sys.executable, "-m", "vvdyno_rt.rt.rtsetup", "--json", "--no-dma-latency", "--no-mlock"],
+        [sys.executable, "-m", "vvdyno_rt.runtime.rtsetup", "--json", "--no-dma-latency", "--no-mlock"],
         capture_output=True, text=True, env=_env(), timeout=30,
     )  # fmt: skip
     assert cp.returncode == 0, cp.stderr

@@ -9,8 +9,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from vvdyno_rt.rt import clock
-from vvdyno_rt.rt.clock import HAVE_CLOCK_NANOSLEEP, PeriodicSchedule, monotonic_ns, sleep_until_ns
+from vvdyno_rt.runtime import clock
+from vvdyno_rt.runtime.clock import HAVE_CLOCK_NANOSLEEP, PeriodicSchedule, monotonic_ns, sleep_until_ns
 
 P = 1_000_000  # 1 ms
 

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .units import RPM_RAD_S
+from vvdyno_rt.units import RPM_RAD_S
 
 def road_fidelity(cfg, truth: dict, dt_s: float, t_mono_from_ns: float | None = None,
                   t_mono_to_ns: float | None = None, skip_s: float = 1.0) -> dict:
@@ -23,7 +23,7 @@ def road_fidelity(cfg, truth: dict, dt_s: float, t_mono_from_ns: float | None = 
     the road model integrated step by step on the plant's clock from the true shaft speed at the window's start.
     ``skip_s`` of start-up are left out of the statistics, as in metrics.compute. Returns rms/max rpm, the plant
     time and error arrays (``t_plant_s`` from the window's first step) and the plant steps missing in the truth."""
-    from .control.vehicle import RoadLoad, road_speed
+    from vvdyno_rt.control.vehicle import RoadLoad, road_speed
 
     k, tm = truth["k"], truth["t_mono_ns"]
     sel = np.ones(len(k), dtype=bool)

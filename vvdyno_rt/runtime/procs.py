@@ -13,7 +13,7 @@ import sys
 from pathlib import Path
 
 
-_PACKAGE_ROOT = str(Path(__file__).resolve().parents[1])
+_PACKAGE_ROOT = str(Path(__file__).resolve().parents[2])  # the folder that holds vvdyno_rt/
 
 
 def child_env(**extra: str) -> dict[str, str]:

@@ -19,12 +19,12 @@ from pathlib import Path
 
 import can
 
-from .bus.codec import Codec, RxState
-from .config import Config, ConfigError
-from .control.core import Controller
-from .flags import State
-from .supervisor import StartRule
-from .tick import Reading, Tick
+from vvdyno_rt.bus.codec import Codec, RxState
+from vvdyno_rt.config import Config, ConfigError
+from vvdyno_rt.control.core import Controller
+from vvdyno_rt.flags import State
+from vvdyno_rt.runtime.supervisor import StartRule
+from vvdyno_rt.runtime.tick import Reading, Tick
 
 
 @dataclass

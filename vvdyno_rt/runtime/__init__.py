@@ -1,11 +1,11 @@
 """Real-time primitives: deadline clock and fixed-rate schedule, best-effort RT setup, systemd notify.
 
 ``clock`` and ``sdnotify`` are imported eagerly (light, stdlib only); ``rtsetup`` on first access
-(it is also run as ``python -m vvdyno_rt.rt.rtsetup`` by ``probe()``).
+(it is also run as ``python -m vvdyno_rt.runtime.rtsetup`` by ``probe()``).
 """
 
-from .clock import HAVE_CLOCK_NANOSLEEP, PeriodicSchedule, monotonic_ns, sleep_until_ns
-from .sdnotify import SdNotifier
+from vvdyno_rt.runtime.clock import HAVE_CLOCK_NANOSLEEP, PeriodicSchedule, monotonic_ns, sleep_until_ns
+from vvdyno_rt.runtime.sdnotify import SdNotifier
 
 __all__ = ["HAVE_CLOCK_NANOSLEEP", "PeriodicSchedule", "SdNotifier", "monotonic_ns", "rtsetup", "sleep_until_ns"]
 

@@ -9,9 +9,9 @@ import pytest
 from vvdyno_rt.bus.codec import Codec
 from vvdyno_rt.bus.config import CanConfig
 from vvdyno_rt.config import Config
-from vvdyno_rt.rt.clock import PeriodicSchedule
-from vvdyno_rt.daemon import Daemon
-from vvdyno_rt.supervisor import Fault, State
+from vvdyno_rt.runtime.clock import PeriodicSchedule
+from vvdyno_rt.runtime.daemon import Daemon
+from vvdyno_rt.runtime.supervisor import Fault, State
 
 PERIOD = 1_000_000
 

@@ -34,11 +34,11 @@ from typing import Annotated, Literal
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from .config import Config, PlantConfig
-from .control.core import Step
-from .flags import FLAG_NO_NEW_CELL
-from .units import RPM_RAD_S
-from .verify import Profile
+from vvdyno_rt.config import Config, PlantConfig
+from vvdyno_rt.control.core import Step
+from vvdyno_rt.flags import FLAG_NO_NEW_CELL
+from vvdyno_rt.units import RPM_RAD_S
+from vvdyno_rt.procedures.verify import Profile
 
 
 class IdentifyError(ValueError):
@@ -278,8 +278,8 @@ LEAD_S = 0.1  # offline: WAIT_SENSORS -> READY -> RUNNING takes a dozen ticks be
 def offline_segment(cfg: Config, pc: PlantConfig, p: Plan, i: int) -> dict[str, np.ndarray]:
     """Segment i through sim.run with the Excitation as the tick's controller (the supervisor's limits and faults
     apply); the samples from the first RUNNING tick on."""
-    from . import sim
-    from .verify import const_cycle
+    from vvdyno_rt.offline import sim
+    from vvdyno_rt.procedures.verify import const_cycle
 
     seg = p.segments[i]
     exc = Excitation(cfg, p, seg)

@@ -23,11 +23,11 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from . import metrics as M
-from .config import Config, PlantConfig
-from .flags import State
-from .rundb import read_events, read_meta, read_samples
-from .units import MPH_MPS, PSI_PA, RPM_RAD_S
+from vvdyno_rt.reports import metrics as M
+from vvdyno_rt.config import Config, PlantConfig
+from vvdyno_rt.flags import State
+from vvdyno_rt.telemetry.rundb import read_events, read_meta, read_samples
+from vvdyno_rt.units import MPH_MPS, PSI_PA, RPM_RAD_S
 
 STATE_RUNNING = int(State.RUNNING)
 TRUTH = ("w_true_rad_s", "t_veh_true_nm", "t_dyno_true_nm")
@@ -165,8 +165,8 @@ def plant_road_fidelity(run: Run) -> dict | None:
     database holds the emulator's steps (a demo); None otherwise. Cached on the run."""
     if "_rf" in run.__dict__:
         return run.__dict__["_rf"]
-    from .fidelity import road_fidelity
-    from .rundb import read_plant_truth
+    from vvdyno_rt.reports.fidelity import road_fidelity
+    from vvdyno_rt.telemetry.rundb import read_plant_truth
 
     rf = None
     try:
@@ -564,7 +564,7 @@ def default_out(db: str | Path) -> Path:
 def make(db: str | Path, out: str | Path | None = None, progress=None) -> dict:
     """Write figures, metrics.json and report.md into `out` (default <db dir>/<stem>-report/). A verify run
     database gets the procedure's own report (verify_report: each segment on its own, against its tolerance)."""
-    from . import verify_report
+    from vvdyno_rt.reports import verify_report
 
     try:
         meta = read_meta(db)

@@ -34,14 +34,16 @@ from pathlib import Path
 
 import numpy as np
 
-from . import __version__, sim
-from .config import Config, PlantConfig, dump_yaml
-from .control.from_config import actuator as actuator_params
-from .control.vehicle import RoadLoad
-from .cycles import Cycle
-from .flags import SATURATED
-from .rundb import SAMPLE_COLUMNS, RunDB
-from .units import MPH_MPS, RPM_RAD_S
+from vvdyno_rt import __version__
+
+from vvdyno_rt.offline import sim
+from vvdyno_rt.config import Config, PlantConfig, dump_yaml
+from vvdyno_rt.control.from_config import actuator as actuator_params
+from vvdyno_rt.control.vehicle import RoadLoad
+from vvdyno_rt.cycles import Cycle
+from vvdyno_rt.flags import SATURATED
+from vvdyno_rt.telemetry.rundb import SAMPLE_COLUMNS, RunDB
+from vvdyno_rt.units import MPH_MPS, RPM_RAD_S
 
 # tolerances: (regulation, goal)
 INERTIA_TOL_PCT = (1.0, 0.25)  # §1066.265: +-1.0 % of the expected acceleration

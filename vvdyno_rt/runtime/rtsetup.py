@@ -6,7 +6,7 @@ SCHED_FIFO anyway) and returns an :class:`RTSetup` that owns the ``/dev/cpu_dma_
 keep it referenced for the life of the process (closing it drops the PM-QoS request).
 
 ``probe()`` reports what this machine *would* grant, without changing the current process: it runs
-``apply()`` in a short-lived child (``python -m vvdyno_rt.rt.rtsetup --json``) and adds static facts
+``apply()`` in a short-lived child (``python -m vvdyno_rt.runtime.rtsetup --json``) and adds static facts
 (euid, capabilities, RLIMIT_RTPRIO / RLIMIT_MEMLOCK, RT throttling, cgroup, PREEMPT_RT).
 
 Step status: ``granted`` | ``refused`` (with errno text) | ``skipped`` (not requested) |
@@ -393,7 +393,7 @@ def probe(
 
     Returns ``{"facts": {...}, "steps": {step: {status, detail, errno, value}}, "error": str|None}``.
     The current process is not changed (the child briefly holds /dev/cpu_dma_latency)."""
-    args = [sys.executable, "-m", "vvdyno_rt.rt.rtsetup", "--json"]
+    args = [sys.executable, "-m", "vvdyno_rt.runtime.rtsetup", "--json"]
     if priority is not None:
         args += ["--priority", str(int(priority))]
     if cpus is not None:

@@ -9,7 +9,7 @@ import time
 
 import pytest
 
-from vvdyno_rt.rt.sdnotify import SdNotifier, parse_notify_address, watchdog_interval_s
+from vvdyno_rt.runtime.sdnotify import SdNotifier, parse_notify_address, watchdog_interval_s
 
 
 @pytest.fixture(params=["path", "abstract"])

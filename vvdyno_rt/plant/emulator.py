@@ -29,12 +29,12 @@ from pathlib import Path
 
 import can
 
-from .bus.codec import Codec, DrainStats, RxState, drain
-from .config import Config, PlantConfig
-from .cycles import Cycle, load_cycle
-from .plant.model import Plant
-from .rt.clock import PeriodicSchedule
-from .rundb import TruthWriter, merge_truth, read_truth  # noqa: F401 - merge/read re-exported for tools
+from vvdyno_rt.bus.codec import Codec, DrainStats, RxState, drain
+from vvdyno_rt.config import Config, PlantConfig
+from vvdyno_rt.cycles import Cycle, load_cycle
+from vvdyno_rt.plant.model import Plant
+from vvdyno_rt.runtime.clock import PeriodicSchedule
+from vvdyno_rt.telemetry.rundb import TruthWriter, merge_truth, read_truth  # noqa: F401 - merge/read re-exported for tools
 
 CATCH_UP_MAX_STEPS = 1000  # a stall of the emulator up to 1 s is stepped through on waking (~10 ms of CPU)
 
@@ -64,7 +64,7 @@ class Emulator:
         self.dt = cfg.loop.dt_s
         self.plant = Plant(plant_cfg, cfg.vehicle, self.dt, cycle)
         if t_veh_profile is not None:  # a verification procedure's vehicle torque instead of the driver
-            from .plant.driver import ProfileDriver
+            from vvdyno_rt.plant.driver import ProfileDriver
 
             self.plant.driver = ProfileDriver(t_veh_profile, self.plant.driver)
         # hold: the plant stands still (publishing its measurements) until the first enabled DynoCommand, so a

@@ -21,12 +21,12 @@ STOPPING      shutdown: safe command, nothing leaves it.
 from __future__ import annotations
 
 import math
-from .config import SupervisorConfig
-from .control.ringing import RingMeter
-from .flags import Fault, State
+from vvdyno_rt.config import SupervisorConfig
+from vvdyno_rt.control.ringing import RingMeter
+from vvdyno_rt.flags import Fault, State
 
 _RUNNING = State.RUNNING
-from .units import RPM_RAD_S
+from vvdyno_rt.units import RPM_RAD_S
 
 
 class StartRule:
@@ -214,12 +214,12 @@ class Supervisor:
 
     # ------------------------------------------------------------------ the tick
     def update(self, now: float, **inputs) -> State:
-        """One tick with the inputs as keywords (tests, tools): see :class:`vvdyno_rt.tick.Reading` for them."""
-        from .tick import Reading
+        """One tick with the inputs as keywords (tests, tools): see :class:`vvdyno_rt.runtime.tick.Reading` for them."""
+        from vvdyno_rt.runtime.tick import Reading
 
         return self.step(now, Reading(**inputs))
 
-    def step(self, now: float, r) -> State:  # noqa: ANN001 - a vvdyno_rt.tick.Reading (duck-typed)
+    def step(self, now: float, r) -> State:  # noqa: ANN001 - a vvdyno_rt.runtime.tick.Reading (duck-typed)
         """One tick. ``r.enable`` is the newest accepted ControlRequest's enable bit and ``r.enable_seq`` the count
         of accepted ControlRequests: the enable is fresh for enable_timeout_ms after the request that carried it
         (without ``enable_seq`` every tick's ``enable`` counts as a new request). ``r.control_refused``: (requests

@@ -17,12 +17,12 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import Config, PlantConfig, dump_yaml
-from .rundb import merge_truth, read_truth
-from .procs import last_json_line, spawn, stop
-from .rundb import read_events, read_meta, read_samples
-from .flags import FLAG_NO_NEW_CELL, State
-from .verify import Profile, VerifyError
+from vvdyno_rt.config import Config, PlantConfig, dump_yaml
+from vvdyno_rt.telemetry.rundb import merge_truth, read_truth
+from vvdyno_rt.runtime.procs import last_json_line, spawn, stop
+from vvdyno_rt.telemetry.rundb import read_events, read_meta, read_samples
+from vvdyno_rt.flags import FLAG_NO_NEW_CELL, State
+from vvdyno_rt.procedures.verify import Profile, VerifyError
 
 IDENTIFY_TAIL_S = 1.0  # the emulator runs this much past an identify segment: the daemon has all of it RUNNING
 HUB_STALE_MS = 50.0  # the loopback hub is a websocket relay: its delivery jitter reaches ms (as in demo)
@@ -125,7 +125,7 @@ class BusRunner:
         measured and commanded) from its first RUNNING tick on, one per tick: a tick the daemon skipped (a late
         wake-up) repeats the one before it, flagged as a held cell sample, with the command the drive then applied
         (the last one for the emulated drive's command_timeout_ms, then U = 0). A fault is an IdentifyError."""
-        from . import identify as ident
+        from vvdyno_rt.procedures import identify as ident
 
         seg = plan.segments[i]
         try:

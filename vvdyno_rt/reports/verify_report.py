@@ -19,9 +19,9 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-from .config import Config
-from .rundb import read_meta, read_samples
-from .units import MPH_MPS
+from vvdyno_rt.config import Config
+from vvdyno_rt.telemetry.rundb import read_meta, read_samples
+from vvdyno_rt.units import MPH_MPS
 
 
 class VerifyReportError(Exception):
