@@ -23,7 +23,10 @@ import can  # noqa: E402
 import cantools  # noqa: E402
 from cantools.autosar.end_to_end import check_profile2_crc, compute_profile2_crc  # noqa: E402
 
-from vvdyno_rt.bus.codec import Codec, RxState, _clamp, drain  # noqa: E402
+from vvdyno_rt.bus.codec import Codec  # noqa: E402
+from vvdyno_rt.bus.tx import clamp as _clamp  # noqa: E402
+
+from vvdyno_rt.bus.rx import RxState, drain
 
 
 def _table_crc8_autosar():

@@ -54,7 +54,7 @@ def test_overrides_and_config():
 
 
 def test_duplicates_counted_once():
-    from vvdyno_rt.bus.codec import load_dbc
+    from vvdyno_rt.bus.catalogue import load_dbc
 
     msgs = load_dbc(None).messages
     assert bus_load(msgs + msgs, 1_000_000).total_worst == pytest.approx(0.297)

@@ -13,20 +13,10 @@ from vvdyno_rt.bus import e2e
 def e2e_ok(payload, data_ids) -> bool:
     """Byte 0 is the Profile 2 CRC of the payload (the test's own check, independent of the codec's checker)."""
     return len(payload) >= 2 and e2e.compute_crc(payload, data_ids) == payload[0]
-from vvdyno_rt.bus.codec import (
-    BAR_TO_PA,
-    KIND_CELL,
-    KIND_CONTROL_REQUEST,
-    KIND_CONTROLLER_STATUS,
-    KIND_DYNO_COMMAND,
-    KIND_DYNO_STATUS,
-    RPM_TO_RAD_S,
-    Codec,
-    ControlClient,
-    DrainStats,
-    RxState,
-    drain,
-)
+from vvdyno_rt.bus.catalogue import BAR_TO_PA, KIND_CELL, KIND_CONTROL_REQUEST, KIND_CONTROLLER_STATUS, KIND_DYNO_COMMAND, KIND_DYNO_STATUS, RPM_TO_RAD_S
+from vvdyno_rt.bus.codec import Codec
+from vvdyno_rt.bus.auth import ControlClient
+from vvdyno_rt.bus.rx import DrainStats, RxState, drain
 from vvdyno_rt.bus.config import CanConfig
 
 RPM = RPM_TO_RAD_S

@@ -5,7 +5,7 @@ import math
 import pytest
 
 from vvdyno_rt.bus import e2e
-from vvdyno_rt.bus.codec import CONTROLLER_STATES, default_dbc_path, load_dbc
+from vvdyno_rt.bus.catalogue import CONTROLLER_STATES, default_dbc_path, load_dbc
 
 
 @pytest.fixture(scope="module")

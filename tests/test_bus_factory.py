@@ -4,7 +4,9 @@ import can
 import pytest
 from pydantic import ValidationError
 
-from vvdyno_rt.bus.codec import Codec, RxState, drain
+from vvdyno_rt.bus.codec import Codec
+
+from vvdyno_rt.bus.rx import RxState, drain
 from vvdyno_rt.bus.config import CanConfig
 from vvdyno_rt.bus.factory import BusOpenError, can_filters_for, close_bus, open_bus
 

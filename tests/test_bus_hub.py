@@ -9,7 +9,11 @@ from pathlib import Path
 import can
 import pytest
 
-from vvdyno_rt.bus.codec import KIND_CELL, KIND_CONTROL_REQUEST, KIND_DYNO_COMMAND, Codec, drain
+from vvdyno_rt.bus.catalogue import KIND_CELL, KIND_CONTROL_REQUEST, KIND_DYNO_COMMAND
+
+from vvdyno_rt.bus.codec import Codec
+
+from vvdyno_rt.bus.rx import drain
 from vvdyno_rt.bus.config import CanConfig
 from vvdyno_rt.bus.factory import close_bus, open_bus
 from vvdyno_rt.bus.hub import CanHub, can_hub
@@ -19,7 +23,9 @@ REPO = Path(__file__).resolve().parents[1]
 
 CHILD = r'''
 import json, sys, time
-from vvdyno_rt.bus.codec import Codec, drain, KIND_DYNO_COMMAND, KIND_CELL
+from vvdyno_rt.bus.codec import Codec
+from vvdyno_rt.bus.rx import drain
+from vvdyno_rt.bus.catalogue import KIND_DYNO_COMMAND, KIND_CELL
 from vvdyno_rt.bus.config import CanConfig
 from vvdyno_rt.bus.factory import open_bus, close_bus
 url, n = sys.argv[1], int(sys.argv[2])

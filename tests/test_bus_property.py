@@ -14,7 +14,9 @@ import can
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from vvdyno_rt.bus.codec import REJECT_CATEGORIES, Codec
+from vvdyno_rt.bus.catalogue import REJECT_CATEGORIES
+
+from vvdyno_rt.bus.codec import Codec
 
 FRAMES_PER_EXAMPLE = 1000
 MAX_EXAMPLES = 110  # 110 x 1000 = 1.1e5 frames

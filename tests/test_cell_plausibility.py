@@ -11,7 +11,9 @@ import math
 import can
 import pytest
 
-from vvdyno_rt.bus.codec import Codec, RxState
+from vvdyno_rt.bus.codec import Codec
+
+from vvdyno_rt.bus.rx import RxState
 from vvdyno_rt.bus.config import CanConfig
 from vvdyno_rt.config import Config, SupervisorConfig
 from vvdyno_rt.runtime.daemon import Daemon
@@ -126,7 +128,7 @@ def test_plant_emulator_cell_never_implausible():
     from vvdyno_rt.config import PlantConfig
     from vvdyno_rt.plant.model import Plant
     from vvdyno_rt.offline.sim import ProfileDriver
-    from vvdyno_rt.procedures.verify import Profile
+    from vvdyno_rt.procedures.runner import Profile
 
     cfg = Config()
     for tau, profile in ((0.1, None), (1e-6, Profile("step", 20.0, step=100.0, t_on=0.5, t_off=1.0))):

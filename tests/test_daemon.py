@@ -195,7 +195,7 @@ def test_control_requests_authenticated_and_alive_on_the_daemon(control_key):
     public) used to take READY -> RUNNING, forever. Now it is refused and counted; an authenticated enable
     starts it; a replayed one is refused; an enable not refreshed for enable_timeout_ms drops RUNNING to READY
     with the safe command."""
-    from vvdyno_rt.bus.codec import ControlClient
+    from vvdyno_rt.bus.auth import ControlClient
 
     key_file, key = control_key
     cfg = Config(can=CanConfig(interface="virtual", channel="auth", rate_check_factor=None, control_key_file=key_file),

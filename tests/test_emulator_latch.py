@@ -5,7 +5,9 @@ clock injected (the emulator's receive path `_newest_command` and `_publish`, as
 import can
 import pytest
 
-from vvdyno_rt.bus.codec import Codec, RxState
+from vvdyno_rt.bus.codec import Codec
+
+from vvdyno_rt.bus.rx import RxState
 from vvdyno_rt.bus.config import CanConfig
 from vvdyno_rt.config import Config, PlantConfig
 from vvdyno_rt.plant.emulator import DS_FAULT_COMMAND_CONFLICT, Emulator

@@ -280,7 +280,7 @@ def test_plan_json_round_trip_and_malformed_plans_name_the_field():
 
 
 def test_vehicle_torque_profile_is_the_same_steps_through_json():
-    from vvdyno_rt.procedures.verify import Profile
+    from vvdyno_rt.procedures.runner import Profile
 
     prof = ident.vehicle_torque(20.0, 12.0, 3)
     back = Profile.from_json(prof.to_json())

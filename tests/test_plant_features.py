@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 
 from vvdyno_rt.offline import sim
-from vvdyno_rt.bus.codec import Codec, RxState
+from vvdyno_rt.bus.codec import Codec
+from vvdyno_rt.bus.rx import RxState
 from vvdyno_rt.bus.config import CanConfig
 from vvdyno_rt.config import Config, ConfigError, PlantConfig, load_config, load_plant
 from vvdyno_rt.plant.emulator import Emulator

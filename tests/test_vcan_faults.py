@@ -19,7 +19,8 @@ import cantools
 import pytest
 
 from twoproc import IN_GUEST, Probe, Rig, control_key_file, diagnose, finish, kill_spawned, vvdyno
-from vvdyno_rt.bus.codec import Codec, default_dbc_path
+from vvdyno_rt.bus.codec import Codec
+from vvdyno_rt.bus.catalogue import default_dbc_path
 from vvdyno_rt.bus.config import CanConfig
 from vvdyno_rt.runtime.supervisor import State
 

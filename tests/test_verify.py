@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from vvdyno_rt.procedures import verify
+from vvdyno_rt.procedures import runner, verify
 from vvdyno_rt.cli import main
 from vvdyno_rt.config import Config, PlantConfig, load_config, si_to_lbf
 from vvdyno_rt.control.vehicle import RoadLoad
@@ -228,7 +228,7 @@ def test_cli_verify_bad_input_exit_2(capsys):
     assert "needs --channel" in capsys.readouterr().err
     assert main(["verify", "inertia", "--rates", "1,x", "--no-db"]) == 2
     assert main(["verify", "response", "--rates", "-1", "--no-db"]) == 2
-    with pytest.raises(verify.VerifyError, match="final-value window"):
+    with pytest.raises(runner.VerifyError, match="final-value window"):
         verify.response(Config(), PlantConfig(), rates=[0.5], hold_s=1.5)
     assert main(["verify", "coastdown", "--set", "vehicle.mass_kg=-5", "--no-db"]) == 2
     with pytest.raises(SystemExit) as e:
@@ -240,10 +240,10 @@ def test_cli_verify_bad_input_exit_2(capsys):
 # over the bus: the daemon and the emulator as processes
 # --------------------------------------------------------------------------------------------------
 def test_profile_json_round_trip_and_bad_profile_exit_2(capsys):
-    p = verify.Profile("step", 16.7, step=25.0, t_on=2.0, t_off=4.0)
-    assert verify.Profile.from_json(p.to_json()) == p
+    p = runner.Profile("step", 16.7, step=25.0, t_on=2.0, t_off=4.0)
+    assert runner.Profile.from_json(p.to_json()) == p
     assert p(1.999) == 16.7 and p(2.0) == pytest.approx(41.7) and p(4.0) == 16.7
-    r = verify.Profile("ramp", 10.0, ramp_s=1.0)
+    r = runner.Profile("ramp", 10.0, ramp_s=1.0)
     assert r(0.0) == 0.0 and r(0.5) == pytest.approx(5.0) and r(2.0) == 10.0
     assert main(["emulate", "--interface", "virtual", "--channel", "x", "--profile", '{"kind": "spline"}']) == 2
     assert "kind const, ramp, step or table" in capsys.readouterr().err

@@ -15,7 +15,9 @@ from pathlib import Path
 
 import can
 
-from vvdyno_rt.bus.codec import Codec, ControlClient
+from vvdyno_rt.bus.codec import Codec
+
+from vvdyno_rt.bus.auth import ControlClient
 from vvdyno_rt.bus.config import CanConfig, read_control_key, write_control_key
 
 IN_GUEST = os.environ.get("VVDYNO_IN_GUEST") == "1"

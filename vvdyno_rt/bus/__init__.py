@@ -1,4 +1,6 @@
-"""CAN I/O: DBC codec with AUTOSAR E2E Profile 2, bus factory, RX drain, bus load, loopback hub.
+"""CAN I/O: the message catalogue (catalogue.py), transmit (tx.py) and receive (rx.py) with AUTOSAR E2E Profile 2
+(e2e.py), the ControlRequest's authentication (auth.py), the codec over them (codec.py), the bus factory, bus
+load and the loopback hub.
 
 The names below are imported lazily (PEP 562), so `vvdyno_rt.bus.config` (the pydantic model the main
 config embeds) does not pull cantools and python-can into every process that only reads a config.
@@ -10,11 +12,10 @@ import importlib
 
 _WHERE = {
     **{n: "busload" for n in ("BusLoad", "MessageLoad", "bus_load", "bus_load_for_config", "bus_load_from_dbc", "frame_bits")},
-    **{n: "codec" for n in (
-        "CONTROLLER_STATES", "KIND_CELL", "KIND_CONTROL_REQUEST", "KIND_CONTROLLER_STATUS", "KIND_DYNO_COMMAND",
-        "KIND_DYNO_STATUS", "REJECT_CATEGORIES", "CellRx", "Codec", "ControllerStatusRx", "ControlRequestRx",
-        "DrainStats", "DynoCommandRx", "DynoStatusRx", "RxChecker", "RxFrame", "RxState", "RxStats", "TxStats",
-        "default_dbc_path", "drain", "load_dbc")},
+    **{n: "catalogue" for n in ("CONTROLLER_STATES", "KIND_CELL", "KIND_CONTROL_REQUEST", "KIND_CONTROLLER_STATUS", "KIND_DYNO_COMMAND", "KIND_DYNO_STATUS", "REJECT_CATEGORIES", "CellRx", "ControllerStatusRx", "ControlRequestRx", "DynoCommandRx", "DynoStatusRx", "RxFrame", "default_dbc_path", "load_dbc",)},
+    **{n: "codec" for n in ("Codec",)},
+    **{n: "rx" for n in ("DrainStats", "RxChecker", "RxState", "RxStats", "drain",)},
+    **{n: "tx" for n in ("TxStats",)},
     **{n: "config" for n in ("CanConfig", "CellSignals", "SpeedSignalMap", "TorqueSignalMap")},
     **{n: "factory" for n in ("BusOpenError", "close_bus", "open_bus")},
     **{n: "hub" for n in ("CanHub", "HubError", "can_hub")},

@@ -102,7 +102,7 @@ def bus_load(messages: Iterable, bitrate: int, *, warn_fraction: float = 0.5,
 
 def bus_load_from_dbc(path: str | Path | None, bitrate: int, **kwargs) -> BusLoad:
     """Load of every message in a DBC (ours when ``path`` is None)."""
-    from vvdyno_rt.bus.codec import load_dbc
+    from vvdyno_rt.bus.catalogue import load_dbc
 
     return bus_load(load_dbc(path).messages, bitrate, **kwargs)
 

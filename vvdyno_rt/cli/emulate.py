@@ -48,7 +48,7 @@ def run(args) -> int:
     profile = None
     try:
         if args.profile is not None:
-            from vvdyno_rt.procedures.verify import Profile
+            from vvdyno_rt.procedures.runner import Profile
 
             profile = Profile.from_json(args.profile)
         if args.hold and args.mode != "realtime":
@@ -59,7 +59,7 @@ def run(args) -> int:
         print(f"vvdyno-rt emulate: --profile / --initial-speed: {e}", file=sys.stderr)
         return 2
     if args.initial_speed is not None:
-        from vvdyno_rt.procedures.verify import const_cycle
+        from vvdyno_rt.procedures.runner import const_cycle
 
         cycle = const_cycle(args.initial_speed, max(args.duration or 0.0, 1.0) + 3600.0)
     else:

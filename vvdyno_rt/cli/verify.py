@@ -24,6 +24,7 @@ import sys
 from vvdyno_rt.offline import sim
 
 from vvdyno_rt.procedures import verify
+from vvdyno_rt.procedures.runner import OFFLINE, Recorder, VerifyError
 from vvdyno_rt.units import MPH_MPS
 from vvdyno_rt.cli.common import add_config_options, load_both, print_json, new_db_ok
 from vvdyno_rt.cli.common import check_writable_path, positive_float, positive_int, seed_int, unit_fraction
@@ -97,13 +98,13 @@ def run(args) -> int:
         return 2
     if db:
         check_writable_path(db, "--db" if args.db else "--db (default)")
-    rec = verify.Recorder(db, args.kind, cfg, pc)
+    rec = Recorder(db, args.kind, cfg, pc)
     seed = args.seed
-    runner = verify.OFFLINE
+    runner = OFFLINE
     stack = contextlib.ExitStack()
     try:
         # with --interface each segment through the daemon and the emulator as processes on that bus
-        runner = stack.enter_context(ProcessRunner(args, "vvdyno-verify")) or verify.OFFLINE
+        runner = stack.enter_context(ProcessRunner(args, "vvdyno-verify")) or OFFLINE
         bar = stack.enter_context(Progress(None, f"verify {args.kind}", progress_enabled(args), unit="segments"))
         if bar.on:
             runner = _Counted(runner, bar)
@@ -117,15 +118,15 @@ def run(args) -> int:
         else:
             res = verify.response(cfg, pc, rates=rates, v0_mph=args.speed or 30.0, seed=seed, margin=args.margin,
                                   recorder=rec, runner=runner)
-    except verify.VerifyError as e:
+    except VerifyError as e:
         rec.finish({"pass": False, "error": str(e)})
         print(f"{me}: {e}", file=sys.stderr)
-        return 2 if getattr(runner, "inner", runner) is verify.OFFLINE else 1
+        return 2 if getattr(runner, "inner", runner) is OFFLINE else 1
     finally:
         stack.close()
     runner = getattr(runner, "inner", runner)
     res["runner"] = runner.name
-    if runner is not verify.OFFLINE:
+    if runner is not OFFLINE:
         res["bus"] = f"{runner.interface}:{runner.channel}"
         res["bus_segments"] = runner.segments
         # the segments' samples are in the verify run database; the per-segment files (configs, the daemon's

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 
-from vvdyno_rt.config import ConfigError, _short
+from vvdyno_rt.config.loader import ConfigError, short_value
 from vvdyno_rt.units import MPH_MPS
 
 SHIPPED = {"udds": "udds.csv", "hwfet": "hwfet.csv", "us06": "us06.csv", "wltc3": "wltc3.csv"}
@@ -87,7 +87,7 @@ def read_csv(path: str | Path) -> tuple[list[float], list[float]]:
     try:
         ts, vs = _rows(p, reader)
     except csv.Error as e:
-        raise ConfigError(f"{p}:{reader.line_num}: malformed CSV: {_short(str(e))}") from None
+        raise ConfigError(f"{p}:{reader.line_num}: malformed CSV: {short_value(str(e))}") from None
     if len(ts) < 2:
         raise ConfigError(f"{p}: a cycle needs at least 2 rows, got {len(ts)}")
     return ts, vs
@@ -100,7 +100,7 @@ def _rows(p: Path, reader) -> tuple[list[float], list[float]]:
     header = [h.strip() for h in header]
     if len(header) < 2 or header[0] != "time_s" or header[1] not in _UNITS:
         raise ConfigError(f"{p}:1: expected header `time_s,speed_mps` (or speed_mph / speed_kmh), "
-                          f"got {_short(','.join(header))!r}")
+                          f"got {short_value(','.join(header))!r}")
     factor = _UNITS[header[1]]
     ts: list[float] = []
     vs: list[float] = []
@@ -113,7 +113,7 @@ def _rows(p: Path, reader) -> tuple[list[float], list[float]]:
         try:
             t, v = float(row[0]), float(row[1])
         except ValueError:
-            raise ConfigError(f"{p}:{line}: expected numbers, got {_short(row[0])!r}, {_short(row[1])!r}") from None
+            raise ConfigError(f"{p}:{line}: expected numbers, got {short_value(row[0])!r}, {short_value(row[1])!r}") from None
         if not (math.isfinite(t) and math.isfinite(v)):
             raise ConfigError(f"{p}:{line}: time and speed must be finite")
         if v < 0:

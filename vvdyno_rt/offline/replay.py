@@ -19,7 +19,9 @@ from pathlib import Path
 
 import can
 
-from vvdyno_rt.bus.codec import Codec, RxState
+from vvdyno_rt.bus.codec import Codec
+
+from vvdyno_rt.bus.rx import RxState
 from vvdyno_rt.config import Config, ConfigError
 from vvdyno_rt.control.core import Controller
 from vvdyno_rt.flags import State

@@ -29,12 +29,14 @@ from pathlib import Path
 
 import can
 
-from vvdyno_rt.bus.codec import Codec, DrainStats, RxState, drain
+from vvdyno_rt.bus.codec import Codec
+
+from vvdyno_rt.bus.rx import DrainStats, RxState, drain
 from vvdyno_rt.config import Config, PlantConfig
 from vvdyno_rt.cycles import Cycle, load_cycle
 from vvdyno_rt.plant.model import Plant
 from vvdyno_rt.runtime.clock import PeriodicSchedule
-from vvdyno_rt.telemetry.rundb import TruthWriter, merge_truth, read_truth  # noqa: F401 - merge/read re-exported for tools
+from vvdyno_rt.telemetry.rundb import TruthWriter
 
 CATCH_UP_MAX_STEPS = 1000  # a stall of the emulator up to 1 s is stepped through on waking (~10 ms of CPU)
 

@@ -22,7 +22,7 @@ from vvdyno_rt.telemetry.rundb import merge_truth, read_truth
 from vvdyno_rt.runtime.procs import last_json_line, spawn, stop
 from vvdyno_rt.telemetry.rundb import read_events, read_meta, read_samples
 from vvdyno_rt.flags import FLAG_NO_NEW_CELL, State
-from vvdyno_rt.procedures.verify import Profile, VerifyError
+from vvdyno_rt.procedures.runner import Profile, VerifyError
 
 IDENTIFY_TAIL_S = 1.0  # the emulator runs this much past an identify segment: the daemon has all of it RUNNING
 HUB_STALE_MS = 50.0  # the loopback hub is a websocket relay: its delivery jitter reaches ms (as in demo)

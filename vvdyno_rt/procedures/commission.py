@@ -30,7 +30,7 @@ import yaml
 
 from vvdyno_rt.procedures import identify as ident
 from vvdyno_rt.offline import sim
-from vvdyno_rt.procedures import verify
+from vvdyno_rt.procedures import runner, verify
 from vvdyno_rt.reports import verify_report
 from vvdyno_rt.config import Config, PlantConfig, dump_yaml, load
 from vvdyno_rt.control.from_config import design as design_of
@@ -151,7 +151,7 @@ def commission(cfg: Config, pc: PlantConfig, out_dir: str | Path, *, inertia_run
         db = out / f"verify-{kind}.sqlite"
         if db.exists():
             db.unlink()
-        rec = verify.Recorder(db, kind, cfg_id, pc)
+        rec = runner.Recorder(db, kind, cfg_id, pc)
         try:
             if kind == "inertia":
                 res = verify.inertia(cfg_id, pc, runs=inertia_runs, seed0=seed, recorder=rec)
@@ -159,7 +159,7 @@ def commission(cfg: Config, pc: PlantConfig, out_dir: str | Path, *, inertia_run
                 res = verify.coastdown(cfg_id, pc, seed0=seed, recorder=rec)
             else:
                 res = verify.response(cfg_id, pc, seed=seed, recorder=rec)
-        except verify.VerifyError as e:
+        except runner.VerifyError as e:
             rec.finish({"pass": False, "error": str(e)})
             steps.append({"step": f"verify {kind}", "pass": False, "criterion": _CRITERIA[kind], "error": str(e)})
             continue

@@ -38,7 +38,7 @@ from vvdyno_rt.config import Config, PlantConfig
 from vvdyno_rt.control.core import Step
 from vvdyno_rt.flags import FLAG_NO_NEW_CELL
 from vvdyno_rt.units import RPM_RAD_S
-from vvdyno_rt.procedures.verify import Profile
+from vvdyno_rt.procedures.runner import Profile
 
 
 class IdentifyError(ValueError):
@@ -252,7 +252,7 @@ class Excitation:
 
 def vehicle_torque(level: float, duration_s: float, seed: int) -> Profile:
     """T_veh(t) of a vehicle segment: steps between +-level, +-level/2, each held a random 0.3-1.5 s (the vehicle
-    in gear, any torque). As data (verify.Profile "table"), so the emulator process over the bus applies the same."""
+    in gear, any torque). As data (runner.Profile "table"), so the emulator process over the bus applies the same."""
     rng = np.random.default_rng(seed + 1000)
     t, ts, vs = 0.0, [], []
     while t < duration_s + 2.0:
@@ -279,7 +279,7 @@ def offline_segment(cfg: Config, pc: PlantConfig, p: Plan, i: int) -> dict[str, 
     """Segment i through sim.run with the Excitation as the tick's controller (the supervisor's limits and faults
     apply); the samples from the first RUNNING tick on."""
     from vvdyno_rt.offline import sim
-    from vvdyno_rt.procedures.verify import const_cycle
+    from vvdyno_rt.procedures.runner import const_cycle
 
     seg = p.segments[i]
     exc = Excitation(cfg, p, seg)

@@ -18,10 +18,12 @@ from dataclasses import dataclass, field
 import can
 import numpy as np
 
-from vvdyno_rt.bus.codec import Codec, DrainStats, RxState, drain
+from vvdyno_rt.bus.codec import Codec
+
+from vvdyno_rt.bus.rx import DrainStats, RxState, drain
 from vvdyno_rt.config import Config
 from vvdyno_rt.control.core import Controller
-from vvdyno_rt.flags import FLAG_BUS_ERROR, FLAG_NO_NEW_CELL, FLAG_OVERRUN, State  # noqa: F401 - re-exported for tools
+from vvdyno_rt.flags import FLAG_BUS_ERROR, State
 from vvdyno_rt.runtime.clock import PeriodicSchedule
 from vvdyno_rt.runtime.supervisor import Supervisor, cell_step_limits
 from vvdyno_rt.runtime.tick import Reading, Tick

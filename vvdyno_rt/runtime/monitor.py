@@ -24,8 +24,11 @@ from typing import Any
 
 import can
 
-from vvdyno_rt.bus.codec import (KIND_CELL, KIND_CONTROL_REQUEST, KIND_CONTROLLER_STATUS, KIND_DYNO_COMMAND,
-                        KIND_DYNO_STATUS, REJECT_CATEGORIES, Codec, RxChecker)
+from vvdyno_rt.bus.catalogue import KIND_CELL, KIND_CONTROL_REQUEST, KIND_CONTROLLER_STATUS, KIND_DYNO_COMMAND, KIND_DYNO_STATUS
+
+from vvdyno_rt.bus.codec import Codec
+
+from vvdyno_rt.bus.rx import RxChecker
 from vvdyno_rt.runtime.supervisor import Fault, State
 from vvdyno_rt.units import PSI_PA, RPM_RAD_S
 
