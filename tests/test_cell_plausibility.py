@@ -243,7 +243,7 @@ class _Rig:
             pass
         self.now += PERIOD
         s = self.d.tick(self.now)
-        self.t_meas.append(self.d._t_meas)
+        self.t_meas.append(self.d.reading.t_meas)  # the cell torque this tick ran on
         return s
 
     def close(self):

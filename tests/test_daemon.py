@@ -117,7 +117,7 @@ def test_a_gap_shorter_than_gap_safe_periods_carries_on(bench):
 
 @pytest.mark.parametrize("periods, state", [(20, State.READY), (60, State.FAULT)])
 def test_a_stop_after_the_wake_up_is_a_gap_by_the_clock(bench, periods, state):
-    """CI run of 2026-12-16: a SIGSTOP that lands after the schedule's wake-up and before the tick reads the clock
+    """Seen in CI on 2026-12-16: a SIGSTOP that lands after the schedule's wake-up and before the tick reads the clock
     leaves skipped = 0 although 20 ms passed, and that tick sent a RUNNING command (U -0.13, enable 1). In timer
     mode (run() sets the late-send limit) the gap is what the clock says since the last tick: the safe command,
     and a stop past max_stall_periods is the OVERRUN fault, as a stop inside the sleep is."""
@@ -181,7 +181,7 @@ def test_telemetry_loss_is_the_telemetry_fault_with_the_safe_command(how):
         cmd = b.command()
         assert cmd["DC_U"] == 0.0 and cmd["DC_Enable"] == 0
         # and the automation system sees why: ControllerStatus carries code 11
-        b.d._send = lambda m, _s=b.d._send: (setattr(b, "last_status", m) if m.arbitration_id == 0x030 else None, _s(m))[1]
+        b.d.io.send = lambda m, _s=b.d.io.send: (setattr(b, "last_status", m) if m.arbitration_id == 0x030 else None, _s(m))[1]
         for _ in range(b.cfg.loop.status_every_n + 1):
             b.tick()
         st = b.codec.messages["ControllerStatus"].decode(b.last_status.data, decode_choices=False)

@@ -115,7 +115,7 @@ def test_replay_of_noise_aware_is_bit_exact_across_held_cell_samples(monkeypatch
             b.w = round((100.0 + 0.004 * k) / 0.0104719755) * 0.0104719755  # a ramp through the 0.1 rpm steps
             b.t = b.d.ctl.vehicle.road.torque(b.w) + 3.0
             b.tick(cell=k % 7 != 3)
-        held = b.d.stats.ticks_without_cell
+        held = b.d.io.ticks_without_cell
         assert held >= 150, held
     finally:
         b.close()

@@ -1,13 +1,15 @@
-"""The daemon: the tick (tick.py) at a fixed rate on CAN (DESIGN §5) -- the bus is its source and sink.
+"""The daemon: the tick (runtime/tick.py) at a fixed rate on CAN (docs/loop.md#the-tick) -- the bus is its source
+and sink, through BusIO (runtime/busio.py) as the sim's plant is through PlantIO.
 
 Each tick:  wait for the deadline (timer) or the next TorqueCell frame (frame trigger)
-            -> read: drain RX without blocking (newest of each message kept, every frame checked and counted)
-               into the tick's Reading (sensor age, E2E counts, overruns, enable, dyno status ...)
+            -> read: BusIO.read (the bus into the tick's Reading), then what the loop knows itself (its gaps and
+               overruns, the supervisor's stop, the telemetry's health)
             -> Tick.update: supervise -> step the controller (RUNNING only) -> the command
-            -> write: send DynoCommand; push the tick's Sample to telemetry; every N ticks ControllerStatus,
+            -> write: BusIO.write_command; push the tick's Sample to telemetry; every N ticks ControllerStatus,
                events, systemd READY / watchdog.
 One thread; nothing here touches the disk (the logger process does) or logs per tick.
-Overruns are counted by the schedule (rt/clock.py) and never caught up in a burst.
+Overruns are counted by the schedule (runtime/clock.py) and never caught up in a burst. Start-up and shutdown
+around the loop (the logger, the bus, RT setup, the run's outcome) are runtime/lifecycle.py's.
 """
 
 from __future__ import annotations
@@ -19,11 +21,11 @@ import can
 import numpy as np
 
 from vvdyno_rt.bus.codec import Codec
-
-from vvdyno_rt.bus.rx import DrainStats, RxState, drain
+from vvdyno_rt.bus.rx import RxState
 from vvdyno_rt.config import Config
 from vvdyno_rt.control.core import Controller
 from vvdyno_rt.flags import FLAG_BUS_ERROR, State
+from vvdyno_rt.runtime.busio import BUS_ERRORS, BusIO
 from vvdyno_rt.runtime.clock import PeriodicSchedule
 from vvdyno_rt.runtime.supervisor import Supervisor, cell_step_limits
 from vvdyno_rt.runtime.tick import Reading, Tick
@@ -32,11 +34,7 @@ from vvdyno_rt.runtime.tick import Reading, Tick
 @dataclass
 class LoopStats:
     ticks: int = 0
-    cells: int = 0
-    ticks_without_cell: int = 0
-    bus_errors: int = 0
     telemetry_drops: int = 0
-    last_bus_error: str = ""
     lateness_us: list[float] = field(default_factory=list, repr=False)
     compute_us: list[float] = field(default_factory=list, repr=False)
 
@@ -68,7 +66,7 @@ class Daemon:
         push_event=None,  # callable(t_s, level, event, detail) -> bool
         log_event=None,  # callable(t_s, level, event, detail): the supervisor's events to the journal (rare)
         telemetry_alive=None,  # callable() -> bool, e.g. LoggerProcess.is_alive; polled every status period
-        notifier=None,  # rt.sdnotify.SdNotifier or None
+        notifier=None,  # runtime.sdnotify.SdNotifier or None
         autostart: bool | None = None,
         trigger: str | None = None,
         max_lateness_samples: int = 2_000_000,
@@ -90,9 +88,9 @@ class Daemon:
         self.core = Tick(self.ctl, self.sup, cfg.controller.limits.safe_u)
         self.reading = Reading()
         self.rx = RxState(codec, cell_step_limits(sup_cfg, cfg.rig.j_shaft_kgm2, cfg.rig.k_nm_per_u, self.dt))
-        self.drain_stats = DrainStats()
+        self.io = BusIO(bus, codec, self.rx, dp_nominal_pa=cfg.rig.dp_nominal_pa,
+                        drain_max_frames=cfg.can.drain_max_frames, push_frame=push_frame)
         self.push_sample = push_sample
-        self.push_frame = push_frame
         self.push_event = push_event
         self.log_event = log_event
         self.telemetry_alive = telemetry_alive
@@ -116,28 +114,13 @@ class Daemon:
         if self.log_event is not None:
             self.log_event(t, level, event, detail)
 
-    def _send(self, msg: can.Message) -> bool:
-        try:
-            self.bus.send(msg)
-        except (can.CanError, OSError, ValueError) as e:
-            self.stats.bus_errors += 1
-            self.stats.last_bus_error = f"{type(e).__name__}: {e}"
-            return False
-        if self.push_frame is not None:
-            self.push_frame(msg, False)
-        return True
-
     # ------------------------------------------------------------------ one tick (clock injected)
     def start(self, t0_ns: int) -> None:
         """Reset the per-run state; t0_ns is the run's time zero (CLOCK_MONOTONIC on the rig)."""
         self.t0_ns = t0_ns
-        self._w = self._t_meas = 0.0
-        self._last_cell_ns = -(1 << 62)
         self._tick = -1
         self._prev_wake = t0_ns
         self._last_status_ns = 0
-        self._cell_seq_seen = 0
-        self._bus_error_this_tick = False
         self._telemetry_ok = True
         self._telemetry_detail: dict | None = None
         # systemd watchdog: a ping every WatchdogSec / 2, sent only from a healthy tick; a due ping that meets an
@@ -148,85 +131,38 @@ class Daemon:
         n = self.notifier
         if n is not None and n.watchdog_interval_s():
             self._watchdog_ns = max(int(self.dt * 1e9), int(n.watchdog_interval_s() / 2 * 1e9))
-        handler = self.rx
-        if self.push_frame is not None:
-            pf, rx = self.push_frame, self.rx
-
-            def handler(msg, _rx=rx, _pf=pf):  # noqa: ANN001 - the raw log sees every received frame
-                _pf(msg, True)
-                _rx(msg)
-        self.handler = handler
 
     def tick(self, now: int, skipped: int = 0, late_ns: int = 0, consecutive_overruns: int = 0) -> State:
         """Read -> update -> write for one period that started at `now` (ns). Pure of clocks: time comes in
         (but for the late-send check and the compute time, which run() enables)."""
         cfg = self.cfg
-        sup, rx, codec, stats, core = self.sup, self.rx, self.codec, self.stats, self.core
+        sup, io, stats, core = self.sup, self.io, self.stats, self.core
         self._tick += 1 + skipped
         tick = self._tick
         t_s = (now - self.t0_ns) * 1e-9
-        bus_ok = True
-        # ------------------------------------------------------------ read (the bus into the Reading)
-        try:
-            drain(self.bus, self.handler, cfg.can.drain_max_frames, stats=self.drain_stats)
-        except (can.CanError, OSError, ValueError) as e:
-            bus_ok = False
-            stats.bus_errors += 1
-            stats.last_bus_error = f"{type(e).__name__}: {e}"
-        r = self.reading
-        if rx.cell_seq != self._cell_seq_seen:
-            self._cell_seq_seen = rx.cell_seq
-            r.w, r.t_meas = rx.cell
-            self._last_cell_ns = now
-            stats.cells += 1
-            r.cell_new = True
-        else:
-            stats.ticks_without_cell += 1
-            r.cell_new = False
-        ds = rx.dyno_status
-        r.dp = ds.dp_pa if ds is not None else cfg.rig.dp_nominal_pa
-        cr = rx.control_request
+        # ------------------------------------------------------------ read (the bus, then the loop's own facts)
+        r = io.read(now, self.reading)
+        bus_ok = io.drain_ok  # the watchdog is pinged only from a tick whose bus read went through
         if self.stop_requested and sup.state != State.STOPPING:
             sup.stop(t_s, self.stop_reason or "stop")
-        e2e_total = 0
-        for chk in codec.checkers.values():
-            st_ = chk.stats
-            e2e_total += st_.bad_crc + st_.repeated_counter + st_.second_sender + st_.bad_dlc
-        r.sensor_age_s = (now - self._last_cell_ns) * 1e-9
-        r.e2e_errors_total = e2e_total
-        r.bus_ok = bus_ok and not self._bus_error_this_tick
         r.consecutive_overruns = consecutive_overruns
         if self._gap_by_clock:
             # timer mode: the gap is what the clock says since the last tick, also when the loop stopped between
             # the schedule's wake-up and this tick's clock read (a SIGSTOP there left skipped = 0 while 20 ms
-            # passed: CI run of 2026-12-16 sent a RUNNING command after the gap)
+            # passed: seen in CI on 2026-12-16, it sent a RUNNING command after the gap)
             gap = (now - self._prev_wake) // self.period_ns - 1
             r.stalled_periods = gap if gap > skipped else skipped
         else:
             r.stalled_periods = skipped
-        r.dyno_fault_bits = ds.fault_bits if ds is not None else 0
-        r.foreign_commands = rx.dyno_command_seq  # we never receive our own: any is a second controller
-        r.enable = bool(cr.enable) if cr is not None else False
-        r.enable_seq = rx.control_request_seq  # the enable expires unless refreshed (enable_timeout_ms)
-        r.reset = rx.take_reset()
         r.telemetry_ok = self._telemetry_ok
         r.telemetry_detail = self._telemetry_detail
-        r.cell_status_bad = rx.cell_status_bad
-        r.cell_status_bits = rx.cell_status_bits
-        r.cell_step_bad = rx.cell_step_bad
-        r.cell_sequence_bad = rx.cell_sequence_errors()
-        r.control_refused = rx.control_refused  # authentication / freshness refusals: events only
-        self._bus_error_this_tick = False
         # ------------------------------------------------------------ update (the same tick as sim and replay)
         self._wake_ns = now
         u = core.update(t_s, r, self._late_ms if self._late_send_ns else None)
         state, running = core.state, core.running
         # ------------------------------------------------------------ write
-        extra = 0
-        cmd = codec.encode_dyno_command(u, running)
-        if not self._send(cmd):
-            extra = FLAG_BUS_ERROR
-            self._bus_error_this_tick = True
+        cmd, sent = io.write_command(u, running)
+        extra = 0 if sent else FLAG_BUS_ERROR
         self.last_command = cmd
         if tick % cfg.loop.status_every_n == 0 or (not running and now - self._last_status_ns > 10_000_000):
             self._last_status_ns = now
@@ -234,7 +170,7 @@ class Daemon:
                 self._telemetry_ok = False
                 self._telemetry_detail = {"reason": "logger process died"}
             last = self.ctl.last
-            self._send(codec.encode_controller_status(last.w_v, last.t_veh_hat, int(state), int(sup.fault)))
+            io.write_status(last.w_v, last.t_veh_hat, int(state), int(sup.fault))
             for ev in sup.drain_events():
                 self._event(*ev)
             # READY=1 once the cell was fresh (WAIT_SENSORS left): also when a fault came right after, so systemd
@@ -275,7 +211,6 @@ class Daemon:
     # ------------------------------------------------------------------ the loop
     def run(self, duration_s: float | None = None) -> dict:
         cfg = self.cfg
-        bus, stats = self.bus, self.stats
         sched = PeriodicSchedule(self.period_ns, int(cfg.loop.spin_us * 1000))
         clock = time.monotonic_ns
         t0 = clock()
@@ -287,7 +222,7 @@ class Daemon:
         if not frame_trigger:  # the torque cell is the clock in frame mode: its gaps are staleness
             self._late_send_ns = cfg.supervisor.gap_safe_periods * self.period_ns
             self._gap_by_clock = True
-        handler = self.handler
+        io = self.io
         tick = self.tick
         while True:
             if frame_trigger:  # the torque cell is the clock: step on each new complete pair (or on staleness)
@@ -298,15 +233,9 @@ class Daemon:
                     if left <= 0.0 or self.stop_requested:
                         break
                     try:
-                        msg = bus.recv(left)
-                    except (can.CanError, OSError, ValueError) as e:
-                        msg = None
-                        stats.bus_errors += 1
-                        stats.last_bus_error = f"{type(e).__name__}: {e}"
-                        self._bus_error_this_tick = True
+                        io.recv_into_state(left)
+                    except BUS_ERRORS:
                         time.sleep(self.dt)
-                    if msg is not None:
-                        handler(msg)
                 now = clock()
                 state = tick(now)
             else:
@@ -324,8 +253,7 @@ class Daemon:
         sup = self.sup
         if sup.state != State.STOPPING:
             sup.stop((time.monotonic_ns() - self.t0_ns) * 1e-9, self.stop_reason or "stop")
-        last = self.codec.encode_dyno_command(sup.command(self.cfg.controller.limits.safe_u), False)
-        self._send(last)
+        last, _ = self.io.write_command(sup.command(self.cfg.controller.limits.safe_u), False)
         self.last_command = last
         for ev in sup.drain_events():
             self._event(*ev)
@@ -335,16 +263,16 @@ class Daemon:
         st = self.stats
         out = {
             "ticks": st.ticks,
-            "cells": st.cells,
-            "ticks_without_cell": st.ticks_without_cell,
-            "bus_errors": st.bus_errors,
-            "last_bus_error": st.last_bus_error,
+            "cells": self.io.cells,
+            "ticks_without_cell": self.io.ticks_without_cell,
+            "bus_errors": self.io.errors,
+            "last_bus_error": self.io.last_error,
             "telemetry_drops": st.telemetry_drops,
             "final_state": self.sup.state.name,
             "fault": self.sup.fault.name,
             "tare": self.sup.tare_summary(),
             "rx": self.codec.rx_stats().as_dict(),
-            "drain": self.drain_stats.as_dict(),
+            "drain": self.io.drain_stats.as_dict(),
             **st.timing(),
         }
         if sched is not None:
