@@ -11,7 +11,7 @@ import time
 import can
 import pytest
 
-from twoproc import Probe, Rig, control_key_file, diagnose, finish, kill_spawned, vvdyno, HUB_STALE_MS
+from twoproc import Probe, Rig, control_key_file, diagnose, finish, kill_spawned, pair, HUB_STALE_MS
 from vvdyno_rt.bus.codec import Codec
 from vvdyno_rt.bus.config import CanConfig
 from vvdyno_rt.runtime.monitor import ListenOnlyBus, Monitor, sparkline
@@ -145,10 +145,10 @@ def test_monitor_once_json_against_a_running_pair_and_sends_nothing(tmp_path):
               extra=["supervisor.max_stall_periods=200"])
     probe = Probe(rig)
     try:
-        emu = vvdyno("emulate", *rig.sets(), *rig.bus_args(), "--cycle", "udds", "--json", log=tmp_path / "emulator.log")
         db = tmp_path / "run.sqlite"
-        dmn = vvdyno("run", *rig.sets(), *rig.bus_args(), "--autostart", "--db", str(db), "--json",
-                     log=tmp_path / "daemon.log")
+        pr = pair(tmp_path, ["emulate", *rig.sets(), *rig.bus_args(), "--cycle", "udds", "--json"],
+                  ["run", *rig.sets(), *rig.bus_args(), "--autostart", "--db", str(db), "--json"])
+        emu, dmn = pr.emulator, pr.daemon
         assert probe.wait_state(RUNNING, 60), diagnose(tmp_path, probe)
         n_before = len(probe.frames)
         r = _monitor("--once", "--json", "--interface", "remote", "--channel", url, "--window", "1", "--db", str(db), "--set",

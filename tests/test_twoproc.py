@@ -13,7 +13,7 @@ import can
 import numpy as np
 import pytest
 
-from twoproc import HUB_STALE_MS, IN_GUEST, Probe, Rig, control_key_file, diagnose, finish, kill_spawned, vvdyno
+from twoproc import HUB_STALE_MS, IN_GUEST, Probe, Rig, control_key_file, diagnose, finish, kill_spawned, pair, vvdyno
 from vvdyno_rt.telemetry.rundb import read_truth
 from vvdyno_rt.telemetry.rundb import read_events, read_meta, read_samples
 from vvdyno_rt.runtime.supervisor import State
@@ -69,11 +69,10 @@ def start_pair(rig: Rig, tmp_path, *, daemon_args=(), emu_args=(), cycle="us06",
             sets += ["--set", "supervisor.stale_ms=1000"]
         emu_args = ["--mode", "lockstep", "--lockstep-timeout", "1.0", *emu_args]
         daemon_args = ["--trigger", "frame", *daemon_args]
-    emu = vvdyno("emulate", *sets, *rig.bus_args(), "--cycle", cycle, "--truth", str(truth), "--json", *emu_args,
-                 log=tmp_path / "emulator.log")
     db = tmp_path / "run.sqlite"
-    dmn = vvdyno("run", *sets, *rig.bus_args(), "--db", str(db), "--json", *daemon_args, log=tmp_path / "daemon.log")
-    return probe, emu, dmn, db, truth
+    pr = pair(tmp_path, ["emulate", *sets, *rig.bus_args(), "--cycle", cycle, "--truth", str(truth), "--json", *emu_args],
+              ["run", *sets, *rig.bus_args(), "--db", str(db), "--json", *daemon_args])
+    return probe, pr.emulator, pr.daemon, db, truth
 
 
 def _closed_loop_then_sigterm(rig, tmp_path, lockstep, files=()):
@@ -107,7 +106,7 @@ def _closed_loop_then_sigterm(rig, tmp_path, lockstep, files=()):
     missing = int(ticks[-1] + 1 - len(ticks))
     assert missing == (0 if lockstep else summary["schedule_missed_deadlines"])
     # a pathology check only (timing is measured by the demo and bench/, not asserted on a shared machine)
-    # load-dependent (the demo measures the 0.1 %): 5 %, a pathology bound -- 1.4 % was seen over the hub (CI run 16)
+    # load-dependent (the demo measures the 0.1 %): 5 %, a pathology bound -- 1.4 % was seen over the hub (seen in CI)
     assert summary["overruns"] <= 0.05 * summary["ticks"] + 5, summary
     # tracking metrics against the offline sim of the same cycle (truth merged by the monotonic clock)
     from vvdyno_rt.reports import metrics as M
@@ -151,7 +150,7 @@ def test_closed_loop_and_sigterm_last_command_safe(rig, tmp_path, record_propert
     for k in ("speed_track_rms_rpm", "torque_err_true_lowpass_std_nm"):  # the guest's figures reach the CI log
         record_property(k, round(m[k], 4))
         record_property("sim_" + k, round(ref[k], 4))
-    if lockstep:  # the guest's 100 Hz pair: the margin it passed CI runs 17-39 with
+    if lockstep:  # the guest's 100 Hz pair: the margin CI has passed with
         _tracks_the_sim(m, ref, k=2.0, speed_rpm=0.1, torque_nm=0.5)
         return
     # In real time the pair adds a floor the sim has not, and it is the machine's: over the hub (a websocket
@@ -294,7 +293,7 @@ def test_sigkill_daemon_emulator_goes_to_zero_within_timeout(rig, tmp_path):
     u = tr["u_applied"]
     after = t > t_last_cmd
     # it was really being driven (in the 3 s before the kill: the hub relay delivers in bursts, and a burst or a
-    # late tick can hold the drive at U = 0 for the last 0.2 s -- CI run 16)
+    # late tick can hold the drive at U = 0 for the last 0.2 s -- seen in CI)
     assert np.any(u[~after][-3000:] != 0.0)
     # the drive's own timeout: 10 ms (+ one period of the emulator + arrival jitter on the probe's clock)
     i0 = int(np.argmax(after & (u == 0.0)))
@@ -326,7 +325,7 @@ def test_bad_frames_are_counted_never_crash(hub_rig, tmp_path):
         finish(emu)
     finally:
         probe.close()
-    # a latched fault at the end is exit status 3 (run.EXIT_FAULT)
+    # a latched fault at the end is exit status 3 (runtime/lifecycle.py EXIT_FAULT)
     assert rc == (0 if summary["fault"] == "NONE" else 3), (rc, summary["fault"], diagnose(tmp_path, probe))
     rx = summary["rx"]
     assert rx["bad_crc"] >= 5 and rx["bad_dlc"] >= 5, rx
@@ -442,10 +441,10 @@ def test_a_full_disk_is_the_telemetry_fault_not_silent_loss(hub_rig, tmp_path):
     subprocess.run(["mount", "-t", "tmpfs", "-o", "size=64m", "tmpfs", str(small)], check=True)
     try:
         probe = Probe(hub_rig)
-        emu = vvdyno("emulate", *hub_rig.sets(), *hub_rig.bus_args(), "--cycle", "us06", log=tmp_path / "emulator.log")
         # the start-up check wants 50 MB free without a --duration: 64 MiB, filled once RUNNING
-        dmn = vvdyno("run", *hub_rig.sets(), *hub_rig.bus_args(), "--autostart", "--db", str(small / "run.sqlite"),
-                     "--json", log=tmp_path / "daemon.log")
+        pr = pair(tmp_path, ["emulate", *hub_rig.sets(), *hub_rig.bus_args(), "--cycle", "us06"],
+                  ["run", *hub_rig.sets(), *hub_rig.bus_args(), "--autostart", "--db", str(small / "run.sqlite"), "--json"])
+        emu, dmn = pr.emulator, pr.daemon
         try:
             assert probe.wait_state(RUNNING, 60 * SLOW), diagnose(tmp_path, probe)
             with open(small / "filler", "wb") as f:  # fill the rest of the disk

@@ -18,7 +18,7 @@ import can
 import cantools
 import pytest
 
-from twoproc import IN_GUEST, Probe, Rig, control_key_file, diagnose, finish, kill_spawned, vvdyno
+from twoproc import IN_GUEST, Probe, Rig, control_key_file, diagnose, finish, kill_spawned, pair
 from vvdyno_rt.bus.codec import Codec
 from vvdyno_rt.bus.catalogue import default_dbc_path
 from vvdyno_rt.bus.config import CanConfig
@@ -39,7 +39,7 @@ def rig(vcan_channel, tmp_path):
     rate = 100.0 if IN_GUEST else 1000.0
     # staleness limit: 4 periods natively (safe within 5 periods of the last frame); in the QEMU guest (TCG,
     # its vCPUs are host threads) process starts stall the loop for tens of ms, and with a CPU hog on the 2-core
-    # host the guest's emulator and daemon both starve for 100-230 ms during the flood of step 5 (CI run of
+    # host the guest's emulator and daemon both starve for 100-230 ms during the flood of step 5 (seen in CI on
     # 2026-12-16: a 224 ms gap faulted STALE_SENSOR under 200 ms): 50 periods (500 ms) there. What is tested
     # is that a silent cell faults and a flood does not; how fast is reported (times) and measured in bench/
     stale_ms = (50.0 if IN_GUEST else 4.0) * 1000.0 / rate
@@ -144,10 +144,9 @@ def test_interop_and_faults_on_vcan(rig, tmp_path, capsys):
     times: dict[str, float | None] = {}
     try:
         truth = tmp_path / "truth.sqlite"
-        emu = vvdyno("emulate", *rig.sets(), *rig.bus_args(), "--cycle", "udds", "--truth", str(truth),
-                     log=tmp_path / "emulator.log")
-        dmn = vvdyno("run", *rig.sets(), *rig.bus_args(), "--db", str(tmp_path / "run.sqlite"), "--json",
-                     log=tmp_path / "daemon.log")
+        pr = pair(tmp_path, ["emulate", *rig.sets(), *rig.bus_args(), "--cycle", "udds", "--truth", str(truth)],
+                  ["run", *rig.sets(), *rig.bus_args(), "--db", str(tmp_path / "run.sqlite"), "--json"])
+        emu, dmn = pr.emulator, pr.daemon
         assert probe.wait_state(int(State.READY), 5 * ev) or probe.controller_state() is not None
         reset_to_running(probe, ev, tmp_path)  # enable via ControlRequest (no --autostart here)
         time.sleep(1.0 * slow)
@@ -216,7 +215,7 @@ def test_interop_and_faults_on_vcan(rig, tmp_path, capsys):
         # nominal TorqueCell rate; in the TCG guest at 2x: each frame's decode costs the emulated CPU ~20x, and at
         # 10x (1000 frames/s at 100 Hz) a loaded host left the guest's daemon 11 ticks/s, its socket dropping
         # cell frames (CELL_IMPLAUSIBLE by sequence -- the right reaction to lost frames, but the CPU's speed
-        # tested, not the function; CI run 13). The loop's own timing under a flood is bench/'s business.
+        # tested, not the function; seen in CI). The loop's own timing under a flood is bench/'s business.
         factor = 2.0 if IN_GUEST else 10.0
         gap_ms = max(0.1, 1000.0 / rig.rate_hz / factor)
         n_flood = int(2.0 * rig.rate_hz * factor)

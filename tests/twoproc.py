@@ -15,6 +15,8 @@ from pathlib import Path
 
 import can
 
+from vvdyno_rt.runtime.procs import ProcessPair
+
 from vvdyno_rt.bus.codec import Codec
 
 from vvdyno_rt.bus.auth import ControlClient
@@ -121,6 +123,14 @@ def vvdyno(*argv: str, log: Path) -> subprocess.Popen:
                          stderr=open(log, "wb"), stdin=subprocess.DEVNULL, env=env)  # noqa: SIM115
     _SPAWNED.append(p)
     return p
+
+
+def pair(workdir: Path, emulator_argv: list[str], daemon_argv: list[str], *, daemon_after_s: float = 0.0) -> ProcessPair:
+    """The emulator and the daemon started through the product's ProcessPair (runtime/procs.py), as demo and the bus
+    procedures start them, each process registered for the teardown (kill_spawned); logs workdir/emulator.log and
+    workdir/daemon.log."""
+    return ProcessPair(workdir, emulator_argv, daemon_argv, daemon_after_s=daemon_after_s,
+                       spawner=lambda argv, log: vvdyno(*argv, log=log)).start()
 
 
 def kill_spawned() -> None:

@@ -20,7 +20,7 @@ from vvdyno_rt.config import load_config
 
 from vvdyno_rt.reports.fidelity import road_fidelity
 
-from vvdyno_rt.runtime.procs import spawn, stop
+from vvdyno_rt.runtime.procs import ProcessPair
 from vvdyno_rt.flags import State
 from vvdyno_rt.telemetry.rundb import merge_truth, read_events, read_meta, read_samples, read_truth, settle, store_plant_truth
 from vvdyno_rt.offline.sim import default_db_path
@@ -97,31 +97,27 @@ def run(args) -> int:
     stop_sig: list[str] = []  # SIGINT / SIGTERM to the demo: both processes stopped cleanly, then the verdict
     old_handlers = {sg: signal.signal(sg, lambda n, _f: stop_sig.append(signal.Signals(n).name))
                     for sg in (signal.SIGINT, signal.SIGTERM)}
-    emu = spawn(["emulate", *common, *plant_opts, *bus, *cyc, "--mode", args.mode, "--truth", str(truth), "--json"],
-                 work / "emulator.log")
-    daemon = None
+    run_argv = ["run", *common, *bus, "--autostart", "--db", str(db), "--json", "--duration", str(args.duration)]
+    if args.raw_log:
+        run_argv += ["--raw-log", args.raw_log]
+    pair = ProcessPair(work, ["emulate", *common, *plant_opts, *bus, *cyc, "--mode", args.mode, "--truth", str(truth),
+                              "--json"], run_argv, daemon_after_s=0.5)
     rc = 1
     t_sig = None
     try:
-        time.sleep(0.5)
-        run_argv = ["run", *common, *bus, "--autostart", "--db", str(db), "--json", "--duration", str(args.duration)]
-        if args.raw_log:
-            run_argv += ["--raw-log", args.raw_log]
-        daemon = spawn(run_argv, work / "daemon.log")
+        pair.start()
         # the daemon runs its loop for the duration and stops by itself (same path as SIGTERM); then the
         # emulator gets SIGTERM. A daemon that does not finish in time is stopped with SIGTERM.
         t_run = time.monotonic()
-        deadline = t_run + args.duration + 60.0
         with Progress(args.duration, "demo", progress_enabled(args)) as bar:
-            while time.monotonic() < deadline and daemon.poll() is None and emu.poll() is None and not stop_sig:
-                time.sleep(0.05)
-                bar.update(time.monotonic() - t_run, f"{iface}:{chan}")
+            pair.wait(args.duration + 60.0, stop_when=lambda: bool(stop_sig),
+                      every=lambda: bar.update(time.monotonic() - t_run, f"{iface}:{chan}"))
         if stop_sig:
             t_sig = time.monotonic() - t_run
-        d_rc, d_out = stop(daemon, 20.0)
-        e_rc, e_out = stop(emu, 10.0)
+        pair.stop("daemon", daemon_timeout_s=20.0, emulator_timeout_s=10.0)
+        d_rc, d_out, e_rc, e_out = pair.daemon_rc, pair.daemon_out, pair.emulator_rc, pair.emulator_out
         if d_rc not in (0, 3) or e_rc != 0:  # 3: the run ended with a latched fault (reported below)
-            tail = (work / "daemon.log").read_text(errors="replace")[-3000:] + (work / "emulator.log").read_text(errors="replace")[-2000:]
+            tail = pair.log_tail("daemon", 3000) + pair.log_tail("emulator", 2000)
             print(f"vvdyno-rt demo: daemon exit {d_rc}, emulator exit {e_rc}\n{tail}", file=sys.stderr)
             return 1
         summary = json.loads(d_out.strip().splitlines()[-1])
@@ -140,7 +136,7 @@ def run(args) -> int:
             rdb.set_meta("cycle", cycle_label)
         rc = 0 if summary.get("fault", "NONE") == "NONE" else 3
     finally:
-        for p in (daemon, emu):
+        for p in (pair.daemon, pair.emulator):
             if p is not None and p.poll() is None:
                 p.kill()
         if hub is not None:
@@ -166,7 +162,7 @@ def run(args) -> int:
     t_run_s = sr["t_s"]
     win = (float(t_run_s[0]), float(t_run_s[-1])) if len(t_run_s) else (None, None)
     rticks = sr["tick"].astype(np.int64)
-    # road fidelity on the plant's clock (vvdyno_rt/fidelity.py): the same number `report` computes
+    # road fidelity on the plant's clock (vvdyno_rt/reports/fidelity.py): the same number `report` computes
     if win[0] is not None:
         t0n = int(meta["t0_monotonic_ns"])
         rf = road_fidelity(run_cfg, truth_rows, float(cfg.loop.dt_s), t0n + win[0] * 1e9, t0n + win[1] * 1e9)

@@ -12,14 +12,13 @@ CLOCK_MONOTONIC, and the procedure measures those samples exactly as it measures
 from __future__ import annotations
 
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
 
 from vvdyno_rt.config import Config, PlantConfig, dump_yaml
 from vvdyno_rt.telemetry.rundb import merge_truth, read_truth
-from vvdyno_rt.runtime.procs import last_json_line, spawn, stop
+from vvdyno_rt.runtime.procs import ProcessPair, last_json_line
 from vvdyno_rt.telemetry.rundb import read_events, read_meta, read_samples
 from vvdyno_rt.flags import FLAG_NO_NEW_CELL, State
 from vvdyno_rt.procedures.runner import Profile, VerifyError
@@ -58,30 +57,22 @@ class BusRunner:
         extra = [str(d / a[1:]) if a.startswith("@") else a for a in daemon_args or []]  # "@name": a file in d
         common = ["-c", str(d / "config.yaml"), "--interface", self.interface, "--channel", self.channel]
         truth, db = d / "truth.sqlite", d / "run.sqlite"
-        emu = spawn(["emulate", *common, "--plant", str(d / "plant.yaml"), "--profile", profile.to_json(),
-                     "--initial-speed", repr(v0_mps), "--hold", "--duration", repr(duration_s),
-                     "--truth", str(truth), "--json"], d / "emulator.log")
-        dmn = None
-        try:
-            dmn = spawn(["run", *common, "--autostart", *extra, "--db", str(db), "--json"], d / "daemon.log")
-            deadline = time.monotonic() + self.startup_timeout_s + duration_s
-            while time.monotonic() < deadline and emu.poll() is None and dmn.poll() is None:
-                time.sleep(0.05)
-            if emu.poll() is None:
+        pair = ProcessPair(d, ["emulate", *common, "--plant", str(d / "plant.yaml"), "--profile", profile.to_json(),
+                               "--initial-speed", repr(v0_mps), "--hold", "--duration", repr(duration_s),
+                               "--truth", str(truth), "--json"],
+                           ["run", *common, "--autostart", *extra, "--db", str(db), "--json"])
+        with pair:  # an exception (Ctrl-C) here: the daemon first, with its safe stop, then the emulator
+            ended = pair.wait(self.startup_timeout_s + duration_s)
+            if pair.emulator.poll() is None:
                 why = "timed out"
-                if dmn.poll() is not None:  # its own last word (a bad database path, a full disk, the bus) says why
-                    lines = (d / "daemon.log").read_text(errors="replace").strip().splitlines()
-                    why = f"the daemon exited ({dmn.returncode}: {lines[-1][-300:] if lines else 'no log'})"
+                if ended == "daemon":  # its own last word (a bad database path, a full disk, the bus) says why
+                    why = f"the daemon exited ({pair.daemon.returncode}: {pair.last_log_line('daemon')})"
                 raise VerifyError(f"over the bus, segment {self.n} ({mode}): {why} before the emulator finished; "
                                   f"logs in {d}")
-            e_rc, e_out = stop(emu, 10.0)
-            d_rc, d_out = stop(dmn, 30.0)
-        finally:  # an exception (Ctrl-C) here: the daemon first, with its safe stop, then the emulator
-            for p in (dmn, emu):
-                if p is not None and p.poll() is None:
-                    stop(p, 10.0)
+            pair.stop("emulator", emulator_timeout_s=10.0, daemon_timeout_s=30.0)
+        e_rc, e_out, d_rc, d_out = pair.emulator_rc, pair.emulator_out, pair.daemon_rc, pair.daemon_out
         # the daemon is stopped after the emulator: its stale-sensor fault then is expected, and a run that ends
-        # in a latched fault exits 3 (run.EXIT_FAULT); a fault while the plant ran is judged below
+        # in a latched fault exits 3 (runtime/lifecycle.py EXIT_FAULT); a fault while the plant ran is judged below
         if e_rc != 0 or d_rc not in (0, 3):
             raise VerifyError(f"over the bus, segment {self.n}: emulator exit {e_rc}, daemon exit {d_rc}; logs in {d}")
         d_sum, e_sum = last_json_line(d_out), last_json_line(e_out)

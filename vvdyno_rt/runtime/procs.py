@@ -1,7 +1,8 @@
 """Child processes, in one place: the environment every child of ours gets (child_env: not the systemd service,
 this package importable), and for the orchestrating commands (demo, verify over the bus) `python -m vvdyno_rt
-...` with stderr to a log file, stdout captured (their --json summary), and a SIGTERM-then-kill stop. The
-logger process (telemetry/logger.py) and the loopback hub (bus/hub.py) start through child_env too."""
+...` with stderr to a log file, stdout captured (their --json summary), and a SIGTERM-then-kill stop; ProcessPair,
+the emulator and a daemon started and stopped together. The logger process (telemetry/logger.py) and the loopback
+hub (bus/hub.py) start through child_env too."""
 
 from __future__ import annotations
 
@@ -61,3 +62,93 @@ def stop(proc: subprocess.Popen, timeout: float = 10.0) -> tuple[int, str]:
 def last_json_line(text: str) -> dict:
     lines = [ln for ln in text.strip().splitlines() if ln.startswith("{")]
     return json.loads(lines[-1]) if lines else {}
+
+
+class ProcessPair:
+    """The plant emulator and a daemon as two child processes (`vvdyno-rt emulate ...`, `vvdyno-rt run ...`), the
+    one way this package and its tests start and stop the pair (demo, the bus procedures, the two-process tests).
+
+    start(): the emulator first, then (after `daemon_after_s`) the daemon, stderr to `workdir`/emulator.log and
+    daemon.log, stdout captured (their --json summaries). wait(): until one of them exits, `deadline_s` passes or
+    `stop_when()` is true. stop(first): SIGTERM to `first` ("daemon": its safe stop, then the emulator; "emulator":
+    the plant's end, then the daemon), each waited for and killed past its timeout; the exit codes and stdouts are
+    kept. Leaving the `with` block (an exception, Ctrl-C) stops whatever still runs, the daemon first."""
+
+    def __init__(self, workdir: Path, emulator_argv: list[str], daemon_argv: list[str], *,
+                 daemon_after_s: float = 0.0, spawner=None):
+        self.workdir = Path(workdir)
+        self.emulator_argv, self.daemon_argv = list(emulator_argv), list(daemon_argv)
+        self.daemon_after_s = daemon_after_s
+        self._spawn = spawner or spawn
+        self.emulator: subprocess.Popen | None = None
+        self.daemon: subprocess.Popen | None = None
+        self.emulator_rc: int | None = None
+        self.daemon_rc: int | None = None
+        self.emulator_out = self.daemon_out = ""
+
+    @property
+    def emulator_log(self) -> Path:
+        return self.workdir / "emulator.log"
+
+    @property
+    def daemon_log(self) -> Path:
+        return self.workdir / "daemon.log"
+
+    def start(self) -> ProcessPair:
+        import time
+
+        self.emulator = self._spawn(self.emulator_argv, self.emulator_log)
+        if self.daemon_after_s > 0:
+            time.sleep(self.daemon_after_s)
+        self.daemon = self._spawn(self.daemon_argv, self.daemon_log)
+        return self
+
+    def __enter__(self) -> ProcessPair:
+        return self.start()
+
+    def __exit__(self, *exc) -> None:  # noqa: ANN002
+        for p in (self.daemon, self.emulator):
+            if p is not None and p.poll() is None:
+                stop(p, 10.0)
+
+    def running(self) -> bool:
+        return all(p is not None and p.poll() is None for p in (self.emulator, self.daemon))
+
+    def wait(self, deadline_s: float, *, stop_when=None, every=None, poll_s: float = 0.05) -> str:
+        """Wait while both run: "emulator" / "daemon" (that one exited first), "timeout", or "stop" (stop_when()
+        said so). every(): called each poll (a progress bar)."""
+        import time
+
+        deadline = time.monotonic() + deadline_s
+        while True:
+            if self.emulator.poll() is not None:
+                return "emulator"
+            if self.daemon.poll() is not None:
+                return "daemon"
+            if stop_when is not None and stop_when():
+                return "stop"
+            if time.monotonic() >= deadline:
+                return "timeout"
+            time.sleep(poll_s)
+            if every is not None:
+                every()
+
+    def stop(self, first: str = "daemon", *, daemon_timeout_s: float = 20.0, emulator_timeout_s: float = 10.0) -> None:
+        order = (("daemon", daemon_timeout_s), ("emulator", emulator_timeout_s))
+        if first == "emulator":
+            order = order[::-1]
+        for name, timeout in order:
+            rc, out = stop(getattr(self, name), timeout)
+            setattr(self, f"{name}_rc", rc)
+            setattr(self, f"{name}_out", out)
+
+    def log_tail(self, name: str, chars: int = 3000) -> str:
+        path = self.daemon_log if name == "daemon" else self.emulator_log
+        try:
+            return path.read_text(errors="replace")[-chars:]
+        except OSError:
+            return ""
+
+    def last_log_line(self, name: str) -> str:
+        lines = self.log_tail(name, 20000).strip().splitlines()
+        return lines[-1][-300:] if lines else "no log"
