@@ -161,7 +161,7 @@ def trace_check(run: Run, tol_mph: float = 2.0, tol_s: float = 1.0) -> dict:
 
 
 def plant_road_fidelity(run: Run) -> dict | None:
-    """Road fidelity on the plant's own clock over the RUNNING window (vvdyno_rt/fidelity.py), when the run
+    """Road fidelity on the plant's own clock over the RUNNING window (vvdyno_rt/reports/fidelity.py), when the run
     database holds the emulator's steps (a demo); None otherwise. Cached on the run."""
     if "_rf" in run.__dict__:
         return run.__dict__["_rf"]
@@ -341,19 +341,35 @@ def _save(fig, path: Path, time_axes: bool = True) -> None:
         cb(path.name)
 
 
-def figures(run: Run, out: Path, m: dict) -> list[dict]:
-    """Write the PNGs; returns [{file, title, caption}] in report order (skipped ones with a note)."""
-    plt = _plt()
-    cfg, s = run.cfg, run.s
-    t = s["t_s"] - s["t_s"][0]
-    w, w_v = s["w_rad_s"], s["w_v_rad_s"]
-    rpm = 1.0 / RPM_RAD_S
-    ratio = cfg.vehicle.ratio_m_per_rad
-    figs: list[dict] = []
-    title_run = f"{run.path.name} ({run.meta.get('mode', '?')}, {cfg.vehicle.name})"
-    _MARKS[:] = _event_marks(run, float(s["t_s"][0]))
+@dataclass
+class _Figs:
+    """What every figure of a run report reads: the run, the metrics, the signals in plotting units, and the
+    eq. 5 torque pair (desired and the dyno's, from the measured signals, low-passed) with the filter's edges."""
 
-    # fig. 8: speeds
+    run: Run
+    out: Path
+    m: dict
+    plt: object
+    cfg: object
+    s: dict
+    t: np.ndarray
+    w: np.ndarray
+    w_v: np.ndarray
+    rpm: float
+    ratio: float
+    title_run: str
+    fc: float
+    fs: float
+    t_des: np.ndarray
+    t_dyno: np.ndarray
+    edge: np.ndarray
+    te: np.ndarray
+
+
+def _fig_speed(c: _Figs) -> dict:
+    """Speed tracking (paper fig. 8)."""
+    run, out, plt, s, t = c.run, c.out, c.plt, c.s, c.t
+    w, w_v, rpm, ratio, title_run = c.w, c.w_v, c.rpm, c.ratio, c.title_run
     fig, ax = plt.subplots(figsize=(11, 5))
     if run.has_cycle:
         tt, yc = _dec(t, s["v_cycle_mps"] / ratio * rpm)
@@ -364,21 +380,15 @@ def figures(run: Run, out: Path, m: dict) -> list[dict]:
     ax.set(xlabel="time [s]", ylabel="speed [rpm]", title=f"Speed tracking (paper fig. 8) - {title_run}")
     ax.legend(loc="best")
     _save(fig, out / "fig08_speed.png")
-    figs.append({"file": "fig08_speed.png", "title": "Speed tracking (fig. 8)",
-                 "caption": "Shaft speed w and the virtual vehicle's speed w_v (rpm, at the dyno shaft) over time; "
-                            "the lines should lie on top of each other (the cycle speed is dashed grey)."})
+    return {"file": "fig08_speed.png", "title": "Speed tracking (fig. 8)",
+            "caption": "Shaft speed w and the virtual vehicle's speed w_v (rpm, at the dyno shaft) over time; "
+                       "the lines should lie on top of each other (the cycle speed is dashed grey)."}
 
-    # fig. 9: dyno torque vs desired torque (eq. 5)
-    fc, fs = cfg.metrics.derivative_cutoff_hz, 1.0 / run.dt
-    t_des, dw = M.torque_desired(cfg, w, run.dt)
-    sens = cfg.controller.sensors
-    t_meas = s["t_meas_nm"] * sens.torque_sign - sens.torque_offset_nm
-    t_dyno = cfg.rig.j_dyno_kgm2 * dw - M._lowpass(t_meas, fc, fs)
-    # the zero-phase filter's edges (first 1 s as in metrics.compute, last 0.25 s) are not drawn
-    edge = np.ones(len(t), dtype=bool)
-    edge[: min(int(1.0 / run.dt), len(t) // 2)] = False
-    edge[max(len(t) - int(0.25 / run.dt), len(t) // 2):] = False
-    te = t[edge]
+
+def _fig_torque(c: _Figs) -> dict:
+    """Dyno torque vs desired torque, eq. 5 (paper fig. 9)."""
+    run, out, plt, s, fc = c.run, c.out, c.plt, c.s, c.fc
+    fs, t_des, t_dyno, edge, te = c.fs, c.t_des, c.t_dyno, c.edge, c.te
     fig, ax = plt.subplots(figsize=(11, 5))
     tt, a1, a2 = _dec(te, t_des[edge], t_dyno[edge])
     ax.plot(tt, a1, color="C3", lw=1.6, label="desired T_des (eq. 5, from the measured speed)")
@@ -389,12 +399,16 @@ def figures(run: Run, out: Path, m: dict) -> list[dict]:
     ax.set(xlabel="time [s]", ylabel="torque [N m] (negative = absorbing)", title="Dyno torque vs desired torque (paper fig. 9)")
     ax.legend(loc="best")
     _save(fig, out / "fig09_torque.png")
-    figs.append({"file": "fig09_torque.png", "title": "Dyno torque vs desired torque (fig. 9)",
-                 "caption": f"The torque the dyno applies (from the torque cell) against the torque the road would "
-                            f"apply per eq. 5 for the measured motion; both low-passed at {fc:g} Hz (zero phase; the filter's "
-                            "edges, first 1 s and last 0.25 s, are not drawn). Negative = absorbing."})
+    return {"file": "fig09_torque.png", "title": "Dyno torque vs desired torque (fig. 9)",
+            "caption": f"The torque the dyno applies (from the torque cell) against the torque the road would "
+                       f"apply per eq. 5 for the measured motion; both low-passed at {fc:g} Hz (zero phase; the filter's "
+                       "edges, first 1 s and last 0.25 s, are not drawn). Negative = absorbing."}
 
-    # fig. 10: errors
+
+def _fig_errors(c: _Figs) -> dict:
+    """Speed and torque errors (paper fig. 10)."""
+    out, m, plt, t, w = c.out, c.m, c.plt, c.t, c.w
+    w_v, rpm, t_des, t_dyno, edge, te = c.w_v, c.rpm, c.t_des, c.t_dyno, c.edge, c.te
     fig, (a, b) = plt.subplots(2, 1, figsize=(11, 6.5), sharex=True)
     tt, e1 = _dec(t, (w - w_v) * rpm)
     a.plot(tt, e1, color="C0", lw=0.8)
@@ -410,11 +424,14 @@ def figures(run: Run, out: Path, m: dict) -> list[dict]:
     b.legend(loc="best")
     fig.suptitle("Tracking errors (paper fig. 10)", fontweight="bold")
     _save(fig, out / "fig10_errors.png")
-    figs.append({"file": "fig10_errors.png", "title": "Errors (fig. 10)",
-                 "caption": "Top: speed tracking error w - w_v (rpm). Bottom: torque fidelity T_dyno - T_des (N m), "
-                            "the shaded band is the paper's 2 N m std."})
+    return {"file": "fig10_errors.png", "title": "Errors (fig. 10)",
+            "caption": "Top: speed tracking error w - w_v (rpm). Bottom: torque fidelity T_dyno - T_des (N m), "
+                       "the shaded band is the paper's 2 N m std."}
 
-    # the error's spectrum (emulator truth, no filter): where the full-band error lives
+
+def _fig_spectrum(c: _Figs) -> dict | None:
+    """The error's spectrum (emulator truth, no filter): where the full-band error lives; None on a real rig."""
+    run, out, m, plt, cfg, s, t = c.run, c.out, c.m, c.plt, c.cfg, c.s, c.t
     if run.emulated:
         e_true = M.torque_error_true(cfg, s, run.dt, run.j_shaft_true)[min(int(1.0 / run.dt), len(t) // 2):]
         f, pxx = M.error_psd(e_true, run.dt)
@@ -435,14 +452,18 @@ def figures(run: Run, out: Path, m: dict) -> list[dict]:
                      f"{_num(m, 'dyno_torque_noise_nm'):.3f} N m above 10 Hz)")
         ax.legend(loc="lower left")
         _save(fig, out / "error_spectrum.png")
-        figs.append({"file": "error_spectrum.png", "title": "Torque error spectrum",
-                     "caption": "PSD of the eq. 5 error from the emulator's truth, J_veh dw/dt + T_drag(w) - T_veh, with no "
-                                f"filter, at the {m.get('torque_err_true_at') or 'vehicle side (rigid shaft)'} (a compliant "
-                                "shaft: T_dyno + (J_veh - J_shaft) dw_dyno/dt + T_drag(w_dyno), metrics.py); each shaded "
-                                "band is labelled with its std (one-segment periodogram: the bands add up in quadrature "
-                                "to the full band). The paper's method sees only what lies left of the dashed line."})
+        return {"file": "error_spectrum.png", "title": "Torque error spectrum",
+                "caption": "PSD of the eq. 5 error from the emulator's truth, J_veh dw/dt + T_drag(w) - T_veh, with no "
+                           f"filter, at the {m.get('torque_err_true_at') or 'vehicle side (rigid shaft)'} (a compliant "
+                           "shaft: T_dyno + (J_veh - J_shaft) dw_dyno/dt + T_drag(w_dyno), metrics.py); each shaded "
+                           "band is labelled with its std (one-segment periodogram: the bands add up in quadrature "
+                           "to the full band). The paper's method sees only what lies left of the dashed line."}
+    return None
 
-    # fig. 11: effort and pressure
+
+def _fig_effort(c: _Figs) -> dict:
+    """Feedforward vs feedback effort and the supply pressure (paper fig. 11)."""
+    run, out, m, plt, s, t = c.run, c.out, c.m, c.plt, c.s, c.t
     fig, (a, b) = plt.subplots(2, 1, figsize=(11, 6.5), sharex=True, gridspec_kw={"height_ratios": [2, 1]})
     nwin = max(1, int(round(0.05 / run.dt)))
     uff_m, ufb_m = _movmean(s["u_ff"], nwin), _movmean(s["u_fb"], nwin)
@@ -459,11 +480,14 @@ def figures(run: Run, out: Path, m: dict) -> list[dict]:
     b.plot(tt, p, color="C4", lw=1.0)
     b.set(xlabel="time [s]", ylabel="ΔP [psi]", title="Supply pressure (measured)")
     _save(fig, out / "fig11_effort.png")
-    figs.append({"file": "fig11_effort.png", "title": "Effort and pressure (fig. 11)",
-                 "caption": "The displacement command U split into feedforward and feedback (50 ms means over the raw "
-                            "samples; a good model leaves the feedback small), and the measured supply pressure ΔP in psi."})
+    return {"file": "fig11_effort.png", "title": "Effort and pressure (fig. 11)",
+            "caption": "The displacement command U split into feedforward and feedback (50 ms means over the raw "
+                       "samples; a good model leaves the feedback small), and the measured supply pressure ΔP in psi."}
 
-    # drive trace
+
+def _fig_trace(c: _Figs) -> dict:
+    """The drive trace against the cycle with its tolerance band."""
+    run, out, m, plt, s, t, w, ratio = c.run, c.out, c.m, c.plt, c.s, c.t, c.w, c.ratio
     tr = m.get("trace", {})
     if run.has_cycle:
         fig, ax = plt.subplots(figsize=(11, 5))
@@ -485,13 +509,16 @@ def figures(run: Run, out: Path, m: dict) -> list[dict]:
                title=f"Drive trace: {tr.get('count', 0)} excursion(s) beyond ±{tr.get('tol_mph', 2):g} mph / ±{tr.get('tol_s', 1):g} s")
         ax.legend(loc="best")
         _save(fig, out / "trace.png")
-        figs.append({"file": "trace.png", "title": "Drive trace",
-                     "caption": "Vehicle speed against the scaled cycle in mph with the usual tolerance band (±2 mph "
-                                "within ±1 s); excursions are shaded red."})
+        return {"file": "trace.png", "title": "Drive trace",
+                "caption": "Vehicle speed against the scaled cycle in mph with the usual tolerance band (±2 mph "
+                           "within ±1 s); excursions are shaded red."}
     else:
-        figs.append({"file": None, "title": "Drive trace", "caption": "skipped: no cycle speed recorded in this run."})
+        return {"file": None, "title": "Drive trace", "caption": "skipped: no cycle speed recorded in this run."}
 
-    # timing
+
+def _fig_timing(c: _Figs) -> dict:
+    """Loop period and compute time histograms (real-time runs)."""
+    run, out, plt, s = c.run, c.out, c.plt, c.s
     if run.realtime:
         per = s["period_us"][np.isfinite(s["period_us"])]
         cmp_ = s["compute_us"][np.isfinite(s["compute_us"])]
@@ -508,14 +535,17 @@ def figures(run: Run, out: Path, m: dict) -> list[dict]:
               title=f"Compute: p50 {np.percentile(cmp_, 50):.0f}, p99 {np.percentile(cmp_, 99):.0f} µs")
         b.legend()
         _save(fig, out / "timing.png", time_axes=False)  # histograms: no time axis
-        figs.append({"file": "timing.png", "title": "Loop timing",
-                     "caption": "Histograms (log counts) of the measured loop period and of the compute time per "
-                                "tick; the dashed line is the nominal period."})
+        return {"file": "timing.png", "title": "Loop timing",
+                "caption": "Histograms (log counts) of the measured loop period and of the compute time per "
+                           "tick; the dashed line is the nominal period."}
     else:
-        figs.append({"file": None, "title": "Loop timing",
-                     "caption": "skipped: an offline (sim) run has no wall-clock timing (compute_us is NULL)."})
+        return {"file": None, "title": "Loop timing",
+                "caption": "skipped: an offline (sim) run has no wall-clock timing (compute_us is NULL)."}
 
-    # road fidelity
+
+def _fig_road(c: _Figs) -> dict:
+    """Road fidelity: the dyno against the road for the same true vehicle torque (emulated runs)."""
+    run, out, m, plt, cfg, s, t, rpm = c.run, c.out, c.m, c.plt, c.cfg, c.s, c.t, c.rpm
     rf = plant_road_fidelity(run)
     if run.emulated:
         w_true = s["w_true_rad_s"]
@@ -544,13 +574,38 @@ def figures(run: Run, out: Path, m: dict) -> list[dict]:
               title=f"Difference (RMS {_num(m, 'road_fidelity_rms_rpm'):.2f} rpm, max {_num(m, 'road_fidelity_max_rpm'):.2f} rpm; {clock})")
         b.legend(loc="best", fontsize=8)
         _save(fig, out / "road_fidelity.png")
-        figs.append({"file": "road_fidelity.png", "title": "Road fidelity",
-                     "caption": "The emulator's true shaft speed against the speed the same true vehicle-torque history "
-                                "gives on the road (eq. 4 integrated); the lower panel is the difference in rpm."})
+        return {"file": "road_fidelity.png", "title": "Road fidelity",
+                "caption": "The emulator's true shaft speed against the speed the same true vehicle-torque history "
+                           "gives on the road (eq. 4 integrated); the lower panel is the difference in rpm."}
     else:
-        figs.append({"file": None, "title": "Road fidelity",
-                     "caption": "skipped: no emulator truth in this run (a real rig)."})
-    return figs
+        return {"file": None, "title": "Road fidelity",
+                "caption": "skipped: no emulator truth in this run (a real rig)."}
+
+
+def figures(run: Run, out: Path, m: dict) -> list[dict]:
+    """Write the PNGs; returns [{file, title, caption}] in report order (skipped ones with a note)."""
+    plt = _plt()
+    cfg, s = run.cfg, run.s
+    t = s["t_s"] - s["t_s"][0]
+    w, w_v = s["w_rad_s"], s["w_v_rad_s"]
+    rpm = 1.0 / RPM_RAD_S
+    ratio = cfg.vehicle.ratio_m_per_rad
+    title_run = f"{run.path.name} ({run.meta.get('mode', '?')}, {cfg.vehicle.name})"
+    _MARKS[:] = _event_marks(run, float(s["t_s"][0]))
+    fc, fs = cfg.metrics.derivative_cutoff_hz, 1.0 / run.dt
+    t_des, dw = M.torque_desired(cfg, w, run.dt)
+    sens = cfg.controller.sensors
+    t_meas = s["t_meas_nm"] * sens.torque_sign - sens.torque_offset_nm
+    t_dyno = cfg.rig.j_dyno_kgm2 * dw - M._lowpass(t_meas, fc, fs)
+    # the zero-phase filter's edges (first 1 s as in metrics.compute, last 0.25 s) are not drawn
+    edge = np.ones(len(t), dtype=bool)
+    edge[: min(int(1.0 / run.dt), len(t) // 2)] = False
+    edge[max(len(t) - int(0.25 / run.dt), len(t) // 2):] = False
+    te = t[edge]
+    c = _Figs(run, out, m, plt, cfg, s, t, w, w_v, rpm, ratio, title_run, fc, fs, t_des, t_dyno, edge, te)
+    figs = [f(c) for f in (_fig_speed, _fig_torque, _fig_errors, _fig_spectrum, _fig_effort, _fig_trace,
+                           _fig_timing, _fig_road)]
+    return [f for f in figs if f is not None]
 
 
 # --------------------------------------------------------------------------------------------------
