@@ -1,4 +1,4 @@
-"""Where the eq. 5 error comes from (issue 11): the truth-based error of one sim run split three ways.
+"""Where the eq. 5 error comes from (docs/controller.md#noise-aware-layer): the truth-based error of one sim run split three ways.
 
     python bench/bench_error_budget.py [-c LAYER.yaml ...] [--duration S] [--set k=v ...] [--plant-set k=v ...]
 

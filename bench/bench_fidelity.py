@@ -1,6 +1,6 @@
 """Torque fidelity across the spectrum: ours (config/paper-rig.yaml), the paper as printed
 (config/paper-literal.yaml) and the noise-aware layer (config/noise-aware.yaml) in the same conditions, the table of
-issue 11.
+docs/measurements.md.
 
     python bench/bench_fidelity.py [--duration S] [--seed N] [--plant-set k=v ...] [--set k=v ...] [--cycle NAME]
 

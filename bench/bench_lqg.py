@@ -1,11 +1,11 @@
-"""Research harness (issue 11), not product code: the whole controller as ONE H2 (LQG) design, in the closed-loop sim
+"""Research harness (docs/controller.md#noise-aware-layer), not product code: the whole controller as ONE H2 (LQG) design, in the closed-loop sim
 against config/noise-aware.yaml, same plant, same seed.
 
     python bench/bench_lqg.py [--duration S] [--rz W] [--ru W] [--q-beta Q] [--only lqg|noise_aware]
 
 Why: the noise-aware controller (two Kalman filters, eq. 15 feedforward, a speed loop designed apart) sits on a
 front where its error below and above 10 Hz trade one for the other (lo^2 + hi^2 ~ const over ~120 tunings), short
-of issue 11's 0-10 Hz target. The error is e = J_veh dw/dt + T_drag - T_veh = (J_veh / J_shaft)(T_dyno - T_dyno*):
+of the 0-10 Hz target of docs/measurements.md. The error is e = J_veh dw/dt + T_drag - T_veh = (J_veh / J_shaft)(T_dyno - T_dyno*):
 34x the dyno torque's miss of the ideal one, so the design that minimizes E[e^2] over everything at once is an H2
 problem on the rig's linear model:
     states  w, x (swashplate), T_veh = wp/(s+wp) d, d' = r, r' = -wd r + wd xi (the demand: a random walk below wd,

@@ -20,10 +20,7 @@ from vvdyno_rt.config import Config, load_config
 from vvdyno_rt.telemetry.rundb import SAMPLE_COLUMNS
 from vvdyno_rt.telemetry.ring import SampleRing
 
-try:
-    from vvdyno_rt.runtime.daemon import Daemon
-except ImportError:  # the layout before the one-tick redesign
-    from vvdyno_rt.runtime.loop import Daemon
+from vvdyno_rt.runtime.daemon import Daemon
 
 
 def open_pair(interface: str, channel: str):

@@ -16,7 +16,7 @@ vehicle:
   road_load: {kind: physical, crr: 0.010, cd_a_m2: 0.70, air_density_kg_m3: 1.2}
 controller:
   observer:
-    kind: poles                   # eq. 14 at pole_rad_s; kalman: config/noise-aware.yaml (issue 11)
+    kind: poles                   # eq. 14 at pole_rad_s; kalman: config/noise-aware.yaml (docs/controller.md#noise-aware-layer)
     powertrain_bandwidth_hz: 1.6  # the vehicle's torque follows its demand with ~0.1 s of lag ...
     demand_walk_nm_per_sqrt_s: 17 # ... and the demand moves ~17 N*m in a second (UDDS x 0.65, default car)
     ff_noise_weight: null         # the feedforward's filter: noise weighted J_veh / J_shaft (what it costs there)

@@ -38,7 +38,7 @@ def test_500_kbit_warns():
     assert bl.total_worst == pytest.approx(0.594)
     assert bl.warning
     assert "WARNING" in bl.summary()
-    # the two 1 ms frames alone: 44-54 % of 500 kbit/s (DESIGN §4)
+    # the two 1 ms frames alone: 44-54 % of 500 kbit/s (docs/can.md#catalogue)
     one_ms = [m for m in bl.messages if m.cycle_time_ms == 1]
     assert sum(m.load_nominal for m in one_ms) == pytest.approx(0.444)
     assert sum(m.load_worst for m in one_ms) == pytest.approx(0.54)

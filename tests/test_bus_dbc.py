@@ -1,4 +1,4 @@
-"""The message catalogue dbc/vvdyno.dbc against DESIGN §4."""
+"""The message catalogue dbc/vvdyno.dbc against docs/can.md#catalogue."""
 
 import math
 

@@ -1,4 +1,4 @@
-"""`vvdyno-rt commission` (issue 12): identify -> tare -> design -> model check -> the three verification
+"""`vvdyno-rt commission` (docs/procedures.md#commission): identify -> tare -> design -> model check -> the three verification
 procedures -> a report, offline on the emulator. On the paper rig and on another rig (the config's rig is the
 paper's; the emulator's is not) everything passes with the parameters found within 3 % of the emulator's; a
 torque cell whose zero is off beyond the tare limit fails the commissioning and the procedures are not run."""

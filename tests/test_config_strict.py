@@ -180,7 +180,7 @@ def test_every_preset_still_loads(preset):
 def test_layered_presets_and_test_helper_values_still_load():
     load_config([ROOT / "config/paper-rig.yaml", ROOT / "config/paper-literal.yaml"])
     load_config([ROOT / "config/paper-rig.yaml", ROOT / "config/vehicles/pickup.yaml"])
-    # tests/twoproc.py (guest 100 Hz, hub), tests/test_vcan_faults.py, cli/demo.py lockstep, verify_bus
+    # tests/twoproc.py (guest 100 Hz, hub), tests/test_vcan_faults.py, cli/demo.py lockstep, procedures/bus_runner.py
     for sets in (["loop.rate_hz=100.0", "supervisor.stale_ms=200.0", "supervisor.max_stall_periods=200",
                   "controller.feedback.omega_n_rad_s=40", "controller.feedforward.lambda_rad_s=60",
                   "controller.observer.pole_rad_s=100"],

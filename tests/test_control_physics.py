@@ -21,7 +21,7 @@ LITERAL = [ROOT / "config/paper-rig.yaml", ROOT / "config/paper-literal.yaml"]
 
 
 def shaft_truth(t_veh, t_dyno, dt, j_dyno=0.2436, j_trans=0.0064, w0=50.0):
-    """Integrate eq. 1 finely; return w and T_meas per DESIGN §1 (positive when the vehicle drives the dyno)."""
+    """Integrate eq. 1 finely; return w and T_meas per docs/physics.md#sign-conventions (positive when the vehicle drives the dyno)."""
     j = j_dyno + j_trans
     w = np.empty(len(t_veh))
     x = w0
@@ -300,7 +300,7 @@ def test_saturation_recovery_never_latches_the_clamp():
 def test_saturation_recovery_holds_from_each_clamps_own_onset():
     """A clamp after an earlier one starts its hold from its own error, not the old clamp's: a shaft too slow
     (upper clamp), back to w_v, then too fast (lower clamp) must see the feedback keep pushing U down.
-    The speed steps here are instantaneous: with the feedback's speed low-pass (issue 11) the clamp is reached while
+    The speed steps here are instantaneous: with the feedback's speed low-pass (docs/controller.md#noise-aware-layer) the clamp is reached while
     the filtered error is still arriving and the hold takes that smaller error (the recovery then hands it back
     over ~recovery_tau_s); this test is about the hold logic, so it runs on the raw speed."""
     cfg = Config()

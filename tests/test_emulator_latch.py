@@ -1,4 +1,4 @@
-"""The emulated drive latches off on a second DynoCommand sender (review item 6): U = 0 whatever the commands,
+"""The emulated drive latches off on a second DynoCommand sender: U = 0 whatever the commands,
 DynoStatus bit 6 set, until no conflict for 1 s and an enable-off command. In-process, python-can virtual bus,
 clock injected (the emulator's receive path `_newest_command` and `_publish`, as its realtime loop calls them)."""
 

@@ -1,4 +1,4 @@
-"""The speed loop's band boost (controller.feedback.boost_*, issue 11): the speed error through 1 + k BP(s) before C.
+"""The speed loop's band boost (controller.feedback.boost_*, docs/controller.md#noise-aware-layer): the speed error through 1 + k BP(s) before C.
 What runs per tick (Feedback.step) is the transfer the design's margins are computed on, it is off unless set, and a
 bad value is refused naming its field."""
 

@@ -1,4 +1,4 @@
-"""identify (issue 12, item 1) and check's model-vs-rig warning (item 3).
+"""identify (docs/procedures.md#identify) and check's model-vs-rig warning (docs/procedures.md#identify).
 
 The identification runs the excitation through the supervised tick on plant variants whose parameters are not the
 paper's (the controller config, i.e. the fit's starting point, stays the paper rig's), and must find the plant's

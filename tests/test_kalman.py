@@ -1,4 +1,4 @@
-"""The noise-aware observer (issue 11): a steady-state Kalman filter designed from the stated noise model."""
+"""The noise-aware observer (docs/controller.md#noise-aware-layer): a steady-state Kalman filter designed from the stated noise model."""
 
 import math
 

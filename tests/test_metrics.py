@@ -1,4 +1,4 @@
-"""The fidelity metrics (issue 11): the full-band error from the emulator's truth, its bands, its mean, the dyno
+"""The fidelity metrics (docs/controller.md#noise-aware-layer): the full-band error from the emulator's truth, its bands, its mean, the dyno
 torque noise. Each is checked against what it claims to measure, on signals whose answer is known."""
 
 import math

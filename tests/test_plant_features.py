@@ -303,7 +303,7 @@ def test_compliant_shaft_matches_a_fine_rk4_of_the_two_mass_ode_and_settles_to_t
         assert s.w == pytest.approx(x[0], abs=1e-9)
         assert s.w_dyno == pytest.approx(x[1], abs=1e-9)
         assert s.theta == pytest.approx(x[2], abs=1e-11)
-    # constant torques: the ringing dies and the twist torque is the rigid cell's T_meas (DESIGN §1)
+    # constant torques: the ringing dies and the twist torque is the rigid cell's T_meas (docs/physics.md#sign-conventions)
     tv, td = 40.0, -25.0
     for _ in range(3000):
         s.step(tv, td, DT)

@@ -148,7 +148,7 @@ def test_reset_needs_a_rising_edge_and_returns_to_wait_sensors():
     assert sv.state == State.FAULT  # no edge
 
 
-# ----------------------------------------------------------------------------- enable expiry (review item 3)
+# ----------------------------------------------------------------------------- enable expiry
 
 
 def test_enable_not_refreshed_expires_running_to_ready_with_the_safe_command():
@@ -194,7 +194,7 @@ def test_refreshed_enable_keeps_running_and_autostart_is_unaffected():
     assert sv2.state == State.RUNNING
 
 
-# ----------------------------------------------------------------------------- reset rule (review item 3)
+# ----------------------------------------------------------------------------- reset rule
 
 
 def _fault(fault_inputs: dict, **cfg) -> tuple[Supervisor, float]:

@@ -1,4 +1,4 @@
-"""Tare (issue 12): at the first READY, shaft at rest and the dyno at the safe U, the torque cell's zero is
+"""Tare (docs/supervisor.md#tare): at the first READY, shaft at rest and the dyno at the safe U, the torque cell's zero is
 averaged over supervisor.tare_window_s before RUNNING may start, and the controller subtracts it. A moving shaft
 skips it (event), an implausible zero is fault TARE (named, latched, a reset takes it again), tare: false waits
 for nothing. Offline through the same Tick as the daemon; on UDDS a 0.5 N*m cell offset stops making the

@@ -50,7 +50,7 @@ def runner_options_error(args) -> str | None:
 
 
 class ProcessRunner:
-    """Context manager: a verify_bus.BusRunner for --interface/--channel (remote without --channel: a loopback
+    """Context manager: a procedures/bus_runner.py BusRunner for --interface/--channel (remote without --channel: a loopback
     hub of its own, stopped on exit), or None without --interface (offline)."""
 
     def __init__(self, args, hub_name: str) -> None:  # noqa: ANN001

@@ -2,7 +2,7 @@
 loop over a staircase of set speeds, inside the speed band and below the supervisor's overspeed) runs through the
 supervised tick, first with the vehicle side passive (T_veh = 0), then with the vehicle applying torque steps (the
 torque cell's reading is what separates K from the inertia: with T_veh = 0 alone only K/J, a, b/J and J_trans are
-identifiable). A least-squares fit of the model of DESIGN §1 -- K pumping and motoring, the swashplate pole a, the
+identifiable). A least-squares fit of the model of docs/physics.md#sign-conventions -- K pumping and motoring, the swashplate pole a, the
 damping b, J_dyno and J_trans -- is printed with 95 % intervals (from the Jacobian, inflated by the residuals'
 autocorrelation; model error is not in them) and the fit residuals, with the controller's eq.-12-form model
 (k, p1, p2) derived from it. --out writes a YAML fragment to layer on the rig config (-c rig.yaml -c FRAGMENT).

@@ -193,7 +193,7 @@ class FeedbackConfig(StrictModel):
     # ... but a large speed error (a full tip-in the swashplate could not follow) is never handed back slower
     # than this time constant: the torque limit above gives way to |error| J / recovery_max_tau_s
     recovery_max_tau_s: Q(ge=1e-3, le=1e4) = 1.0
-    # A band boost of the speed loop (issue 11): the speed error goes through 1 + boost_gain BP(s), BP a band-pass
+    # A band boost of the speed loop (docs/controller.md#noise-aware-layer): the speed error goes through 1 + boost_gain BP(s), BP a band-pass
     # centred at boost_hz of quality boost_q (gain 1 there, none at DC or far above): more loop gain in the band
     # where a vehicle's torque transients leave the error (1-5 Hz), and not above, where the encoder's steps are.
     # null: off. `design` includes it in the margins.
@@ -265,7 +265,7 @@ class SensorsConfig(StrictModel):
 
 
 class ResonanceGuardConfig(StrictModel):
-    # Resonance guard (control/ringing.py, issue 11): for a controller whose feedforward filter is slow (the
+    # Resonance guard (control/ringing.py, docs/controller.md#noise-aware-layer): for a controller whose feedforward filter is slow (the
     # noise-aware observer), which rings up a driveline mode below ~18 Hz. The cell torque in band_hz (4th-order
     # Butterworth high- and low-pass) is cut into half-cycles; `lobes` of them in a row, each peaking at
     # amplitude_nm or more and at least growth_min times the one before (a ringing that holds or grows; a torque

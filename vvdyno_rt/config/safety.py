@@ -89,7 +89,7 @@ class SupervisorConfig(StrictModel):
     reset_max_speed_rpm: Q(ge=0, le=1e6) = 50.0
     # ... and, for faults without a measured cause (second controller, overrun), none seen for this long
     reset_quiet_ms: Q(ge=0, le=60_000) = 100.0
-    # Tare (issue 12): at the first READY, with the shaft at rest (|w| <= tare_rest_rpm on every sample) and the
+    # Tare (docs/supervisor.md#tare): at the first READY, with the shaft at rest (|w| <= tare_rest_rpm on every sample) and the
     # dyno at the safe U, the torque cell is averaged over tare_window_s before RUNNING may start; that zero
     # replaces controller.sensors.torque_offset_nm (event "tare", run meta tare_json). A zero further than
     # tare_max_offset_nm from the configured offset is fault TARE; a moving shaft skips the tare (event

@@ -13,7 +13,7 @@ s (s + c)(s^2 + d1 s + d0) + k (q2 s^2 + q1 s + q0) is made (s + p_fast)(s + slo
 so the actuator pole stays cancelled and the slow pole moves to `slow_pole_rad_s`; the closed loop is then
 k q2 (s + z) / ((s + slow)(s^2 + 2 zeta wn s + wn^2)) (unity at DC) and the checks compare against that.
 
-Structures (DESIGN §2):
+Structures (docs/controller.md#structures):
   series: M = the open-loop model P (eq. 12 / eq. 10), U = U_ff + C (w_v - w).
   paper:  M = Gp of eq. 11 (inner P loop Kp around the open-loop model), r = C (w_v - w),
           U = U_ff + Kp (r - w). As seen by the open-loop plant the controller is Kp (1 + C).

@@ -1,4 +1,4 @@
-"""The discrete feedback C(z) with anti-windup, in both structures of DESIGN §2.
+"""The discrete feedback C(z) with anti-windup, in both structures of docs/controller.md#structures.
 
 C(s) = g [1 + ki / s + kf / (s + c)], each term by Tustin with the design's pre-warp
 (s -> kt (z - 1) / (z + 1)), so the sum equals the Tustin image of C exactly.

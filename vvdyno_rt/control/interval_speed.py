@@ -5,7 +5,7 @@ The cell reports w_meas = round(w / r) r (sensors.speed_resolution_rpm r), so th
 low-pass on the reading (sensors.speed_filter_rad_s) keeps those steps off the swashplate at the price of phase,
 which caps the feedback's gain; this estimator (sensors.speed_estimator: interval) keeps them off without it. Per tick:
 
-    predict  w' = w + dt (T_veh + K x dP/dP_nom - b w + bias) / J_shaft     the shaft (DESIGN §1); T_veh the
+    predict  w' = w + dt (T_veh + K x dP/dP_nom - b w + bias) / J_shaft     the shaft (docs/physics.md#sign-conventions); T_veh the
              observer's feedforward estimate, x a first-order model (pole a) of the swashplate driven by the
              command last sent, K, a, b the feedforward's
     clamp    w' into [w_meas - h, w_meas + h]; the correction c teaches the bias (bias += bias_gain J_shaft / dt c,

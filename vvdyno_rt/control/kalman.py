@@ -1,6 +1,6 @@
 """Noise-aware torque observer: a steady-state Kalman filter designed once, at start-up, from a stated noise model.
 
-States x = (w, T_veh, Ṫ_veh), inputs u = (T_meas, w_meas) as in the eq. 14 observer (signs per DESIGN §1):
+States x = (w, T_veh, Ṫ_veh), inputs u = (T_meas, w_meas) as in the eq. 14 observer (signs per docs/physics.md#sign-conventions):
     J_trans dw/dt = T_veh - T_meas            (T_meas = the cell's reading: its noise drives w, as in the shaft)
     dT_veh/dt     = Ṫ_veh
     dṪ_veh/dt     = -w_pt Ṫ_veh + w_pt xi     (T_veh = the powertrain's lag, bandwidth w_pt, of a demand that

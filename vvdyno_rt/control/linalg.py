@@ -1,7 +1,7 @@
 """The one piece of linear algebra the core needs beyond numpy: the matrix exponential, for the exact (ZOH)
 discretizations done once at start-up (observer, design). Scaling and squaring with a Taylor series: for the
 small, well-conditioned matrices here (2-5 states, |A dt| << 1) it agrees with scipy.linalg.expm to ~1e-15
-(tests/test_control_core_standalone.py checks it), and it keeps scipy out of the core's imports.
+(tests/test_tick.py checks it), and it keeps scipy out of the core's imports.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Torque observer (paper eq. 14, signs per DESIGN §1), discretized exactly (ZOH) once at start-up.
+"""Torque observer (paper eq. 14, signs per docs/physics.md#sign-conventions), discretized exactly (ZOH) once at start-up.
 
     J_trans dŵ/dt = T̂_veh - T_meas + L1 (w - ŵ)
     dT̂_veh/dt    = [Ṫ̂_veh] + L2 (w - ŵ)

@@ -3,7 +3,7 @@
 RingMeter is the supervisor's OSCILLATION statistic (supervisor.py); metrics.py runs the same filter offline
 (cell_oscillation_max_nm). ResonanceGuard acts below that fault.
 
-ResonanceGuard (controller.resonance_guard, issue 11): a slow feedforward filter (the noise-aware observer's)
+ResonanceGuard (controller.resonance_guard, docs/controller.md#noise-aware-layer): a slow feedforward filter (the noise-aware observer's)
 leaves the dyno's side of a compliant shaft free to move at a torsional mode below ~18 Hz, and the loop rings
 the mode up; a fast path (eq. 14 at 500 rad/s into a fast inversion) passes the shaft's torque on at once and
 holds the mode down, at the price of the cell's noise in the dyno's torque. The guard watches the cell torque in

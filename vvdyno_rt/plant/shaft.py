@@ -3,7 +3,7 @@
 Shaft           rigid (eq. 1): J_shaft dw/dt = T_veh + T_dyno, J_shaft = J_trans + J_dyno.
 CompliantShaft  torsionally compliant (shaft.resonance_hz): the transmission side J_trans and the dyno side J_dyno
                 joined by a spring k and a damper c (on the twist rate), the torque cell measuring the shaft torque
-                T_s = k theta + c (w_t - w_d) between them (positive when the vehicle drives the dyno, DESIGN §1):
+                T_s = k theta + c (w_t - w_d) between them (positive when the vehicle drives the dyno, docs/physics.md#sign-conventions):
                     J_trans dw_t/dt = T_veh - T_s,   J_dyno dw_d/dt = T_s + T_dyno,   dtheta/dt = w_t - w_d.
                 The mode rings at f_n = sqrt(k / J_eff) / 2 pi, J_eff = J_trans J_dyno / J_shaft, with damping ratio
                 zeta = c / (2 J_eff w_n): k and c are derived from f_n and zeta. Discretized exactly for torques held

@@ -1,4 +1,4 @@
-"""Torque cell and speed encoder: T_meas = (J_dyno/J_shaft) T_veh - (J_trans/J_shaft) T_dyno (DESIGN §1) on a rigid
+"""Torque cell and speed encoder: T_meas = (J_dyno/J_shaft) T_veh - (J_trans/J_shaft) T_dyno (docs/physics.md#sign-conventions) on a rigid
 shaft, the shaft's twist torque on a compliant one (shaft.py), with sign, offset, Gaussian noise, resolution and a transport delay of N samples."""
 
 from __future__ import annotations

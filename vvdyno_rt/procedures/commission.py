@@ -1,4 +1,4 @@
-"""Commissioning a rig in one sitting (issue 12), offline on the emulator:
+"""Commissioning a rig in one sitting (docs/procedures.md#commission), offline on the emulator:
 
     identify -> tare -> design -> model check -> verify inertia | coastdown | response -> report
 

@@ -1,4 +1,4 @@
-"""Commissioning: identify the rig's physical model (DESIGN §1) from an excitation run through the supervised tick.
+"""Commissioning: identify the rig's physical model (docs/physics.md#sign-conventions) from an excitation run through the supervised tick.
 
     excitation  the controller's place in the tick (sim.run(controller=...)) is taken by `Excitation`, a duck-typed
                 Controller whose step returns U = hold(w_set) + kp (w_set - w) - c T_meas / K + A prbs(t): a PRBS
@@ -273,7 +273,7 @@ LEAD_S = 0.1  # offline: WAIT_SENSORS -> READY -> RUNNING takes a dozen ticks be
 
 
 # --------------------------------------------------------------------------------------------------
-# Running the excitation (offline, or through the daemon and the emulator on a bus: verify_bus.BusRunner)
+# Running the excitation (offline, or through the daemon and the emulator on a bus: procedures/bus_runner.py)
 # --------------------------------------------------------------------------------------------------
 def offline_segment(cfg: Config, pc: PlantConfig, p: Plan, i: int) -> dict[str, np.ndarray]:
     """Segment i through sim.run with the Excitation as the tick's controller (the supervisor's limits and faults
@@ -319,7 +319,7 @@ def measured(cfg: Config, seg: SegmentPlan, s: dict[str, np.ndarray]) -> dict:
 
 def run_excitation(cfg: Config, pc: PlantConfig, p: Plan, runner=None) -> list[dict]:
     """Each segment of the plan, offline (runner None) or through runner.identify_segment(cfg, pc, p, i) (the
-    daemon and the emulator as processes on a bus: verify_bus.BusRunner); the RUNNING ticks' measured signals."""
+    daemon and the emulator as processes on a bus: procedures/bus_runner.py); the RUNNING ticks' measured signals."""
     out = []
     for i, seg in enumerate(p.segments):
         s = offline_segment(cfg, pc, p, i) if runner is None else runner.identify_segment(cfg, pc, p, i)

@@ -1,4 +1,4 @@
-"""Road fidelity on the plant's own clock (DESIGN §8), for real-time runs.
+"""Road fidelity on the plant's own clock (docs/run-database.md#metrics), for real-time runs.
 
 Road fidelity compares the shaft speed with the speed the same true vehicle torque would give on the road
 (eq. 4). Both come from the plant, so the comparison belongs on the plant's time base: one row of the emulator's

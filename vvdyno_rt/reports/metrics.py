@@ -1,4 +1,4 @@
-"""Run metrics (DESIGN §8), computed offline from the samples of a run (numpy/scipy; never in the loop).
+"""Run metrics (docs/run-database.md#metrics), computed offline from the samples of a run (numpy/scipy; never in the loop).
 
 speed tracking      w - w_v (RMS / max, rpm)
 torque fidelity     T_dyno - T_des, T_des = -(J_veh - J_shaft) dw/dt - T_drag(w)   (eq. 5)

@@ -1,6 +1,6 @@
 """The report of a `verify` run database: each procedure's own figures and tables, against its tolerances.
 
-A verify database holds the procedure's segments end to end (verify.Recorder: ticks renumbered, t_s continuous,
+A verify database holds the procedure's segments end to end (procedures/runner.py Recorder: ticks renumbered, t_s continuous,
 `segments_json` with each segment's tick range, `verify_json` with the full result). A run report of it would
 join unrelated segments; this one takes each segment on its own:
   response   one panel per step: the true dyno torque around the step, the +-10 % band of the step around its

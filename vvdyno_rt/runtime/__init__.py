@@ -1,4 +1,6 @@
-"""Real-time primitives: deadline clock and fixed-rate schedule, best-effort RT setup, systemd notify.
+"""The runtime: the one tick (tick.py), the supervisor, the daemon with its bus I/O and lifecycle, and the
+real-time primitives under them (deadline clock, RT setup, systemd notify, child processes). One line per module:
+docs/layout.md; the loop: docs/loop.md.
 
 ``clock`` and ``sdnotify`` are imported eagerly (light, stdlib only); ``rtsetup`` on first access
 (it is also run as ``python -m vvdyno_rt.runtime.rtsetup`` by ``probe()``).

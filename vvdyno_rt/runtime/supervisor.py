@@ -1,4 +1,4 @@
-"""The safety state machine (DESIGN §6). Pure: time comes in as an argument, events go out as a list.
+"""The safety state machine (docs/supervisor.md#states). Pure: time comes in as an argument, events go out as a list.
 
     WAIT_SENSORS -> READY -> RUNNING -> FAULT (latched until reset) ;  STOPPING on SIGTERM (final)
 
@@ -53,7 +53,7 @@ class StartRule:
 
 
 class Tare:
-    """The torque cell's zero, taken once at the first READY (issue 12): with the shaft at rest and the dyno at the
+    """The torque cell's zero, taken once at the first READY (docs/supervisor.md#tare): with the shaft at rest and the dyno at the
     safe U, the newest cell samples are averaged over window_s; t_offset = sign * mean(raw) is the offset the
     controller then subtracts (T = sign * raw - t_offset). Pure: fed by the supervisor, read by the Tick.
       pending  collecting (RUNNING waits);  done: offset_nm is the tared zero;  skipped: the shaft moved (the
@@ -115,7 +115,7 @@ class Tare:
 
 def cell_step_limits(cfg: SupervisorConfig, j_shaft_kgm2: float, k_nm_per_u: float,
                      dt: float) -> tuple[float, float, float, float, float]:
-    """The torque cell's physical step limits for :class:`~vvdyno_rt.bus.codec.RxState` (``cell_limits``):
+    """The torque cell's physical step limits for :class:`~vvdyno_rt.bus.rx.RxState` (``cell_limits``):
     (max |dw/dt| rad/s^2, max |dT/dt| N*m/s, speed margin rad/s, torque margin N*m, nominal period s).
     The shaft cannot accelerate faster than all the torque on it allows: the cell's range (torque_limit_nm) plus
     the dyno's full displacement (K N*m per unit U at nominal pressure), over the shaft inertia, times

@@ -2,7 +2,7 @@
 
     a source's Reading -> Supervisor.step -> Controller.step (RUNNING only) -> Supervisor.command -> U, enable
                        -> the sink writes the command; Tick.sample() is the tick's rundb.Sample
-Every mode runs this one: the daemon (rt/daemon.py: the bus is its source and sink), the offline sim and verify
+Every mode runs this one: the daemon (runtime/daemon.py: the bus is its source and sink), the offline sim and verify
 (sim.py PlantIO: the plant model), the golden replay (replay.py: a recorded CAN log, with the recorded
 supervisor decisions in place of the live supervisor). A fix here (a stall, a fault, a flag) reaches them all.
 No clock and no I/O: time comes in as t_s; the daemon's late-send check comes in as a callable.
