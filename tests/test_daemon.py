@@ -42,11 +42,13 @@ class Bench:
         # the cell reads the road load at w: the virtual vehicle cruises at w, a steady state for the loop
         self.t = self.d.ctl.vehicle.road.torque(self.w)
 
-    def feed(self, cell: bool = True) -> None:
+    def feed(self, cell: bool = True, periods: int = 1) -> None:
+        """This tick's frames after `periods` periods: the drive kept sending its status through a loop gap (our
+        process was stalled, not the drive), so a status is due when a multiple of 10 periods has passed."""
         msgs = [*self.enc.encode_cell(self.w, self.t)] if cell else []
-        if self.n % 10 == 0:
+        if self.n // 10 != (self.n + periods) // 10 or self.n == 0:
             msgs.append(self.enc.encode_dyno_status(1.45e7, 0.0, 0))
-        self.n += 1
+        self.n += periods
         for m in msgs:
             m.timestamp = self.now * 1e-9
             self.feeder.send(m)
@@ -55,7 +57,7 @@ class Bench:
 
     def tick(self, gap_periods: int = 0, cell: bool = True) -> State:
         self.now += (1 + gap_periods) * PERIOD
-        self.feed(cell)
+        self.feed(cell, 1 + gap_periods)
         return self.d.tick(self.now, skipped=gap_periods)
 
     def command(self) -> dict:
@@ -218,6 +220,8 @@ def test_control_requests_authenticated_and_alive_on_the_daemon(control_key):
                 now[0] += 1_000_000
                 for m in enc.encode_cell(1.0, 2.0):
                     feeder.send(m)
+                if now[0] // 1_000_000 % 10 == 0:  # the drive's status every 10 ms
+                    feeder.send(enc.encode_dyno_status(1.45e7, 0.0, 0))
                 st = d.tick(now[0])
             return st
 

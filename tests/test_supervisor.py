@@ -312,6 +312,21 @@ def test_a_long_stall_faults_only_while_running():
     assert sv2.update(0.0, **OK, stalled_periods=500) != State.FAULT
 
 
+def test_a_stall_inside_the_tick_is_the_stall_fault_too():
+    """Seen in CI on 2026-12-23: a 0.3 s SIGSTOP after the tick's clock read made its command late (READY for the
+    tick) and the next tick, which saw the 300-period gap, found READY, not RUNNING -- the stall rule did not apply
+    and the run resumed. A tick as late as a stall is the OVERRUN fault; a shorter one READY for one tick."""
+    sv, t = running()
+    sv.late(t, 20.0)
+    assert sv.state == State.READY and sv.command(0.7) == 0.0
+    t += DT
+    assert sv.update(t, **OK, enable=True) == State.RUNNING
+    sv.late(t, 302.5)  # max_stall_periods (50) x 1 ms = 50 ms
+    assert sv.state == State.FAULT and sv.fault == Fault.OVERRUN and sv.command(0.7) == 0.0
+    ev = [e for e in sv.drain_events() if e[2] == "fault"]
+    assert ev[-1][3] == {"fault": "OVERRUN", "code": 8, "stalled_ms": 302.5, "reason": "late"}
+
+
 def _drive(sv: Supervisor, t: float, torque, seconds: float, **extra) -> tuple[float, float | None]:
     """Feed the cell torque torque(t) for `seconds`; (time, when it faulted or None)."""
     t_fault = None

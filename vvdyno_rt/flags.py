@@ -67,3 +67,22 @@ class Fault(IntEnum):
     CELL_IMPLAUSIBLE = 12  # torque-cell status bits, a step no shaft can make, repeated or back-in-time frames
     TARE = 13  # the torque cell's zero at rest is further than tare_max_offset_nm from the configured offset
     OSCILLATION = 14  # the cell's torque above oscillation_above_hz rings beyond oscillation_limit_nm RMS (a shaft mode)
+    DRIVE_STALE = 15  # the drive's status (DynoStatus) older than its limit: the drive went silent
+
+
+#: the meaning of DynoStatus DS_FaultBits (dbc/vvdyno.dbc): the DYNO_FAULT event names the bits that are set
+DYNO_FAULT_BITS: dict[int, str] = {
+    1 << 0: "overpressure",
+    1 << 1: "oil overtemperature",
+    1 << 2: "drive fault",
+    1 << 3: "command timeout",
+    1 << 4: "not ready",
+    1 << 5: "emergency stop",
+    1 << 6: "command conflict",
+    1 << 7: "reserved bit 7",
+}
+
+
+def dyno_fault_names(bits: int) -> list[str]:
+    """The names of the DynoStatus fault bits set in `bits`, lowest bit first."""
+    return [n for b, n in DYNO_FAULT_BITS.items() if bits & b]

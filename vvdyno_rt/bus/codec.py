@@ -69,6 +69,8 @@ class Codec:
         self.checkers: dict[str, RxChecker] = {}
         self._rx_by_id: dict[int, RxChecker] = {}
         cell_msgs = [sp_msg] if sp_msg is tq_msg else [sp_msg, tq_msg]
+        #: the cantools Message(s) the torque cell's speed and torque come in (one, or two in separate frames)
+        self.cell_messages = tuple(cell_msgs)
         for m in cell_msgs:
             s_name = sp_sig if m is sp_msg else None
             t_name = tq_sig if m is tq_msg else None

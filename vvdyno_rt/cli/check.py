@@ -15,6 +15,7 @@ from vvdyno_rt.bus.codec import Codec
 from vvdyno_rt.config import unsafe_settings
 from vvdyno_rt.control.from_config import design as design_of
 from vvdyno_rt.procedures.identify import model_vs_rig, model_vs_rig_warning
+from vvdyno_rt.runtime.supervisor import drive_stale_limit_ms
 from vvdyno_rt.runtime import rtsetup
 from vvdyno_rt.cli.common import add_config_options, load_controller, positive_float, print_json
 from vvdyno_rt.cli.common_bus import add_bus_options, bus_overrides
@@ -60,6 +61,7 @@ def run(args) -> int:
     out["control"] = {"auth": cfg.can.control_auth, "key_file": str(cfg.can.control_key_file or ""),
                       "autostart": cfg.supervisor.autostart, "enable_timeout_ms": cfg.supervisor.enable_timeout_ms,
                       "reset_max_speed_rpm": cfg.supervisor.reset_max_speed_rpm}
+    out["staleness"] = staleness(cfg, codec, warnings)
     if load.warning:
         warnings.append(f"bus load {100 * load.total_worst:.1f} % worst case is above {100 * load.warn_fraction:.0f} %: "
                         "use 1 Mbit/s or CAN FD, or fewer 1 ms frames")
@@ -84,6 +86,11 @@ def run(args) -> int:
     else:
         print(f"config ok; DBC {codec.dbc_path}")
         print(load.summary())
+        sl = out["staleness"]
+        print(f"staleness: torque cell {sl['cell']['stale_ms']:g} ms (DBC cycle "
+              + ", ".join(f"{n} {c} ms" for n, c in sl["cell"]["cycle_ms"].items())
+              + f"); drive status {sl['drive']['limit_ms']:g} ms ({'derived from ' if sl['drive']['derived'] else 'set; '}"
+              f"DBC cycle {sl['drive']['cycle_ms']} ms)")
         print(f"feedback {des.structure}: discrete closed loop {'stable' if disc['stable'] else 'UNSTABLE'} "
               f"(max |z| {disc['max_pole_radius']:.6f}), PM {disc['phase_margin_deg']:.1f} deg")
         pm = mvr["params"]
@@ -115,6 +122,30 @@ def run(args) -> int:
         print("vvdyno-rt check: the feedback design is unstable (see `vvdyno-rt design`)", file=sys.stderr)
         return 2
     return 1 if failures else 0
+
+
+def staleness(cfg, codec: Codec, warnings: list[str]) -> dict:
+    """The cell's and the drive's staleness limits against their DBC cycle times (docs/supervisor.md#faults): a
+    limit under two cycles trips on one late frame; a message with no cycle time cannot be judged."""
+    sv = cfg.supervisor
+    cell_cycles = {m.name: m.cycle_time for m in codec.cell_messages}
+    for name, cyc in cell_cycles.items():
+        if not cyc:
+            warnings.append(f"torque-cell message {name} has no cycle time in its DBC (GenMsgCycleTime): "
+                            f"supervisor.stale_ms ({sv.stale_ms:g} ms) cannot be checked against it")
+        elif sv.stale_ms < 2 * cyc:
+            warnings.append(f"supervisor.stale_ms {sv.stale_ms:g} ms is below two cycles of {name} ({cyc} ms): "
+                            "one late frame is STALE_SENSOR")
+    ds_cycle = codec.messages["DynoStatus"].cycle_time
+    limit = drive_stale_limit_ms(sv, ds_cycle)
+    if not ds_cycle:
+        warnings.append(f"DynoStatus has no cycle time in its DBC (GenMsgCycleTime): the drive limit is {limit:g} ms "
+                        "(an assumed 100 ms cycle); set supervisor.drive_stale_ms")
+    elif limit < 2 * ds_cycle:
+        warnings.append(f"supervisor.drive_stale_ms {limit:g} ms is below two cycles of DynoStatus ({ds_cycle} ms): "
+                        "one late status is DRIVE_STALE")
+    return {"cell": {"stale_ms": sv.stale_ms, "cycle_ms": cell_cycles},
+            "drive": {"limit_ms": limit, "cycle_ms": ds_cycle, "derived": sv.drive_stale_ms is None}}
 
 
 def listen_to_bus(cfg, codec: Codec, listen_s: float, warnings: list[str], failures: list[str]) -> dict:

@@ -40,12 +40,49 @@ def open_codec_and_bus(cfg, command: str):
 
 
 # ----------------------------------------------------------------------------- procedures through the processes
+ARPHRD_CAN = 280  # /sys/class/net/<dev>/type of a CAN device (linux/if_arp.h)
+EMULATOR_BUSES = ("socketcan on a virtual CAN device (vcan)", "remote (the loopback hub)", "virtual")
+
+
+def emulator_bus_refusal(interface: str, channel: str | None, sysfs: str = "/sys/class/net") -> str | None:
+    """Why a procedure's emulator must not start on this bus, or None. A procedure over a bus starts the plant
+    emulator: an emulated torque cell and drive beside a real rig's would be read and commanded as the plant. Only
+    buses that cannot reach hardware are accepted: python-can's in-process `virtual`, `remote` (the config keeps it
+    on loopback: the project's hub), and `socketcan` on a virtual CAN device -- one the kernel lists under
+    /sys/devices/virtual/net with the CAN link type, whatever its name (a real can0 renamed vcan0 is refused)."""
+    if interface in ("virtual", "remote"):
+        return None
+    what = (f"--interface {interface}" + (f" --channel {channel}" if channel else "")
+            + " is not a virtual bus: a procedure over a bus starts the plant emulator, which would put an emulated"
+              " torque cell and drive on a real rig's bus beside the real ones")
+    alt = f"; use {', '.join(EMULATOR_BUSES)} (procedures on a real rig are not built yet: docs/limits.md#known-limits)"
+    if interface != "socketcan":
+        return what + alt
+    dev = os.path.join(sysfs, str(channel))
+    if not os.path.exists(dev):
+        return f"--interface socketcan --channel {channel}: no such network device (expected a vcan device, e.g. vcan0)"
+    try:
+        with open(os.path.join(dev, "type"), encoding="ascii") as f:
+            link_type = int(f.read().strip())
+    except (OSError, ValueError):
+        link_type = None
+    real = os.path.realpath(dev)
+    if link_type != ARPHRD_CAN:
+        return (f"--interface socketcan --channel {channel}: not a CAN device (link type {link_type}, expected "
+                f"{ARPHRD_CAN})")
+    if "/devices/virtual/" not in real + "/":
+        return what + f" ({real} is a hardware device)" + alt
+    return None
+
+
 def runner_options_error(args) -> str | None:
-    """verify / identify --interface [--channel]: what is wrong with the pair, or None."""
+    """verify / identify --interface [--channel]: what is wrong with the pair, or None (before any process)."""
     if args.channel and not args.interface:
         return "--channel needs --interface (e.g. socketcan, or remote for the loopback hub)"
     if args.interface and args.interface != "remote" and not args.channel:
         return f"--interface {args.interface} needs --channel (e.g. vcan0)"
+    if args.interface:
+        return emulator_bus_refusal(args.interface, args.channel)
     return None
 
 

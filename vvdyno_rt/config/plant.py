@@ -87,6 +87,13 @@ class PlantFaults(StrictModel):
     # the torque cell falls silent at this plant time [s] (for cell_silent_for_s): the supervisor's stale-sensor path
     cell_silent_from_s: Q(ge=0, le=1e7) | None = None
     cell_silent_for_s: Q(gt=0, le=1e7) = 1e7
+    # the drive's status (DynoStatus) falls silent at this plant time [s] (for drive_status_silent_for_s): the
+    # supervisor's DRIVE_STALE path (the emulator and the offline sim)
+    drive_status_silent_from_s: Q(ge=0, le=1e7) | None = None
+    drive_status_silent_for_s: Q(gt=0, le=1e7) = 1e7
+    # the drive reports these DS_FaultBits from this plant time [s] on (e.g. 32: emergency stop, flags.DYNO_FAULT_BITS)
+    drive_fault_bits: I(ge=0, le=255) = 0
+    drive_fault_from_s: Q(ge=0, le=1e7) | None = None
 
 
 class PlantConfig(StrictModel):

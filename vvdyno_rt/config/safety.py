@@ -19,6 +19,7 @@ if TYPE_CHECKING:
 #: it no longer protects) is refused unless the field is listed in supervisor.unsafe_acknowledge.
 SAFE_LIMITS: dict[str, tuple[str, float | None, float | None]] = {
     "stale_ms": ("ms", None, 1000.0),
+    "drive_stale_ms": ("ms", None, 1000.0),
     "overspeed_rpm": ("rpm", None, 12_000.0),
     "torque_limit_nm": ("N m", None, 10_000.0),
     "saturation_hold_s": ("s", None, 60.0),
@@ -52,6 +53,10 @@ class SupervisorConfig(StrictModel):
     its protective bound, like switching off E2E, is refused unless acknowledged in ``unsafe_acknowledge``."""
 
     stale_ms: Q(ge=0.1, le=1e6) = 5.0
+    # the drive's status (DynoStatus: its pressure, fault and E-stop bits) older than this outside WAIT_SENSORS:
+    # fault DRIVE_STALE. null: derived from the DBC's cycle time of DynoStatus (GenMsgCycleTime, 10 ms):
+    # DRIVE_STALE_CYCLES (3) cycles, and never less than stale_ms plus one cycle (docs/supervisor.md#faults)
+    drive_stale_ms: Q(ge=0.1, le=1e6) | None = None
     overspeed_rpm: Q(ge=1, le=1e6) = 6000.0
     torque_limit_nm: Q(ge=0.1, le=1e7) = 1400.0
     saturation_hold_s: Q(ge=1e-3, le=1e6) = 2.0
@@ -113,7 +118,7 @@ class SupervisorConfig(StrictModel):
     oscillation_hold_s: Q(ge=0.0, le=1e3) = 0.5
     #: Protections knowingly weakened, e.g. ``[e2e, stale_ms]``: needed for ``can.e2e: false`` (or exempting
     #: one of our own messages from E2E), for a supervisor limit beyond its protective bound (SAFE_LIMITS:
-    #: stale_ms <= 1000 ms, overspeed_rpm <= 12000, torque_limit_nm <= 10000, saturation_hold_s <= 60,
+    #: stale_ms <= 1000 ms, drive_stale_ms <= 1000 ms, overspeed_rpm <= 12000, torque_limit_nm <= 10000, saturation_hold_s <= 60,
     #: saturation_duty_max <= 0.95,
     #: max_consecutive_overruns / max_stall_periods / e2e_error_limit <= 1000, 0.001 <= e2e_window_s <= 60,
     #: safe_ramp_per_s >= 0.5, cell_implausible_limit <= 1000, 0.001 <= cell_implausible_window_s <= 60,

@@ -25,6 +25,7 @@ import numpy as np
 from vvdyno_rt import __version__
 
 from vvdyno_rt.reports import metrics
+from vvdyno_rt.bus.catalogue import load_dbc
 from vvdyno_rt.config import Config, PlantConfig, dump_yaml
 from vvdyno_rt.control.core import Controller
 from vvdyno_rt.cycles import Cycle, load_cycle
@@ -32,7 +33,7 @@ from vvdyno_rt.flags import State
 from vvdyno_rt.plant.driver import ProfileDriver
 from vvdyno_rt.plant.model import Plant
 from vvdyno_rt.telemetry.rundb import SAMPLE_COLUMNS, RunDB
-from vvdyno_rt.runtime.supervisor import Supervisor
+from vvdyno_rt.runtime.supervisor import Supervisor, drive_stale_limit_ms
 from vvdyno_rt.runtime.tick import Reading, Tick
 
 # rows flushed (to arrays, and the db) every 2048 ticks: the kept rows and their floats (~1 MB) stay in cache
@@ -70,6 +71,14 @@ class PlantIO:
         self.silent_from = f.cell_silent_from_s if f.cell_silent_from_s is not None else math.inf
         self.silent_to = self.silent_from + f.cell_silent_for_s
         self.t_last_cell = 0.0
+        # the drive: silent (DRIVE_STALE) and fault bits (DYNO_FAULT) as injected; else its status is always new
+        ds = f.drive_status_silent_from_s
+        self.drive_silent_from = ds if ds is not None else math.inf
+        self.drive_silent_to = self.drive_silent_from + f.drive_status_silent_for_s
+        self.drive_fault_from = f.drive_fault_from_s if f.drive_fault_from_s is not None else math.inf
+        self.drive_fault_bits = f.drive_fault_bits
+        self.t_last_drive = 0.0
+        self.drive_faults_injected = ds is not None or f.drive_fault_from_s is not None
 
     def read(self, t_s: float) -> Reading:
         p, r = self.plant, self.r
@@ -83,6 +92,13 @@ class PlantIO:
             r.cell_new = True
             r.sensor_age_s = 0.0
             self.t_last_cell = t_s
+        if self.drive_faults_injected:
+            if self.drive_silent_from <= p.t < self.drive_silent_to:
+                r.drive_age_s = t_s - self.t_last_drive
+            else:
+                r.drive_age_s = 0.0
+                self.t_last_drive = t_s
+                r.dyno_fault_bits = self.drive_fault_bits if p.t >= self.drive_fault_from else 0
         return r
 
     def write(self, u: float, enable: bool) -> None:
@@ -119,10 +135,14 @@ def run(
         plant.driver = ProfileDriver(t_veh_profile, plant.driver)
     ctl = Controller.from_config(cfg) if controller is None else controller
     sn = cfg.controller.sensors
-    sup = Supervisor(cfg.supervisor, dt, safe_u=cfg.controller.limits.safe_u, torque_sign=sn.torque_sign,
-                     torque_offset_nm=sn.torque_offset_nm)
-    tick = Tick(ctl, sup, cfg.controller.limits.safe_u)
     io = PlantIO(plant, dt, hold=hold)
+    drive_stale_s = math.inf  # the model's drive never falls silent, unless the plant config injects it
+    if io.drive_faults_injected:
+        ds_msg = load_dbc(cfg.can.dbc).get_message_by_name("DynoStatus")
+        drive_stale_s = drive_stale_limit_ms(cfg.supervisor, ds_msg.cycle_time) / 1000.0
+    sup = Supervisor(cfg.supervisor, dt, safe_u=cfg.controller.limits.safe_u, torque_sign=sn.torque_sign,
+                     torque_offset_nm=sn.torque_offset_nm, drive_stale_s=drive_stale_s)
+    tick = Tick(ctl, sup, cfg.controller.limits.safe_u)
     duration = cycle.duration_s if duration_s is None else duration_s
     n = int(round(duration / dt))
     db = RunDB(db_path) if db_path else None

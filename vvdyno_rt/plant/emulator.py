@@ -3,7 +3,7 @@
 It steps the truth model (vvdyno_rt.plant) once per period (realtime: a wake-up late by whole periods steps
 those too, with the newest command -- the physics does not wait for this process; up to CATCH_UP_MAX_STEPS at
 once, beyond that the plant stands still and the steps are counted as frozen), publishes TorqueCell every period and
-DynoStatus every 10, and applies the newest valid DynoCommand -- with the drive's own watchdog: no valid
+DynoStatus at its DBC cycle time (10 ms: every 10th period at 1 kHz, every period at 100 Hz), and applies the newest valid DynoCommand -- with the drive's own watchdog: no valid
 DynoCommand for `command_timeout_ms`, or enable off, and the swashplate command drops to U = 0.
 
 Modes
@@ -88,6 +88,15 @@ class Emulator:
         self._writer = TruthWriter(self.truth_path) if self.truth_path else None  # rundb owns the truth file
         self.stop_requested = False
         self.mute_cell = False  # fault injection (SIGUSR1 toggles): the torque cell goes silent
+        # DynoStatus at its DBC cycle time in plant periods; plant.faults silence it or set its fault bits
+        cyc = codec.messages["DynoStatus"].cycle_time
+        self.status_every = max(1, round(cyc * 1e-3 / self.dt)) if cyc else 10
+        self._next_status = 0  # the step count at which the next DynoStatus is due
+        f = plant_cfg.faults
+        ds = f.drive_status_silent_from_s
+        self.drive_silent = (ds, ds + f.drive_status_silent_for_s) if ds is not None else None
+        self.drive_fault = (f.drive_fault_from_s, f.drive_fault_bits) if f.drive_fault_from_s is not None else None
+        self.drive_silent_publishes = 0  # DynoStatus frames left out (faults.drive_status_silent_from_s)
         self.cell_mutes = 0
         self.u_applied = 0.0
         self.commands = 0
@@ -123,9 +132,19 @@ class Emulator:
         if not self.mute_cell:
             for m in self.codec.encode_cell(w, t):
                 self._send(m)
-        if (self.steps + self.held_publishes) % 10 == 0:
-            self._send(self.codec.encode_dyno_status(dp, self.plant.actuator.d,
-                                                     DS_FAULT_COMMAND_CONFLICT if self.latched else 0))
+        k = self.steps + self.held_publishes
+        if k >= self._next_status:  # also when a catch-up stepped over the multiple: a status is never skipped
+            self._next_status = k - k % self.status_every + self.status_every
+            t_plant = self.plant.t
+            sil = self.drive_silent
+            if sil is not None and sil[0] <= t_plant < sil[1]:
+                self.drive_silent_publishes += 1
+                return
+            bits = DS_FAULT_COMMAND_CONFLICT if self.latched else 0
+            df = self.drive_fault
+            if df is not None and t_plant >= df[0]:
+                bits |= df[1]
+            self._send(self.codec.encode_dyno_status(dp, self.plant.actuator.d, bits))
 
     def _conflict_latch(self, now_ns: int, fresh: bool) -> bool:
         """Update the command-conflict latch after receiving; True while the drive is latched off, and on a step
@@ -266,6 +285,7 @@ class Emulator:
             "rx": self.codec.rx_stats().as_dict(),
             "final_u": self.u_applied,
             "cell_mutes": self.cell_mutes,
+            "drive_silent_publishes": self.drive_silent_publishes,
             "overruns": self.schedule.overruns if self.schedule is not None else 0,
             "w_rad_s": self.plant.shaft.w,
             "held_publishes": self.held_publishes,

@@ -2,8 +2,9 @@
 
     read(now, r)              drain RX without blocking (every frame checked and counted, the newest of each
                               message kept in RxState) into the tick's Reading: the cell's sample (new or held),
-                              dP, the drive's fault bits, another controller's commands, the operator's enable and
-                              reset, the cell's status and plausibility, the E2E error count, the bus's health
+                              dP, the drive's fault bits and its status's age, another controller's commands,
+                              the operator's enable and reset, the cell's status and plausibility, the E2E
+                              error count, the bus's health
     write_command(u, running) DynoCommand (the enable bit is `running`)
     write_status(...)         ControllerStatus
 
@@ -20,6 +21,7 @@ from vvdyno_rt.bus.codec import Codec
 from vvdyno_rt.bus.rx import DrainStats, RxState, drain
 from vvdyno_rt.runtime.tick import Reading
 
+_INF = float("inf")
 BUS_ERRORS = (can.CanError, OSError, ValueError)  # what python-can's send / recv raise on a bus in trouble
 
 
@@ -44,6 +46,12 @@ class BusIO:
         self.ticks_without_cell = 0
         self.cell_seq_seen = 0
         self.last_cell_ns = -(1 << 62)
+        self.drive_status_seen = 0
+        self.last_drive_ns: int | None = None  # when a new DynoStatus was last drained (None: never)
+        # frame trigger: the torque cell is the loop's clock, so the drive status's age counts ticks of this many
+        # seconds (lockstep over a slow transport stretches ten ticks in wall time, not in the cell's time)
+        self.drive_age_tick_s: float | None = None
+        self._ticks_since_drive = 0
         if push_frame is None:
             self.handler = rx
         else:
@@ -77,6 +85,18 @@ class BusIO:
             self.ticks_without_cell += 1
             r.cell_new = False
         r.sensor_age_s = (now - self.last_cell_ns) * 1e-9
+        if rx.dyno_status_seq != self.drive_status_seen:
+            self.drive_status_seen = rx.dyno_status_seq
+            self.last_drive_ns = now
+            self._ticks_since_drive = 0
+        elif self.last_drive_ns is not None:
+            self._ticks_since_drive += 1
+        if self.last_drive_ns is None:
+            r.drive_age_s = _INF
+        elif self.drive_age_tick_s is None:
+            r.drive_age_s = (now - self.last_drive_ns) * 1e-9
+        else:
+            r.drive_age_s = self._ticks_since_drive * self.drive_age_tick_s
         ds = rx.dyno_status
         r.dp = ds.dp_pa if ds is not None else self.dp_nominal_pa
         r.dyno_fault_bits = ds.fault_bits if ds is not None else 0

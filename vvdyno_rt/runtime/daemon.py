@@ -27,7 +27,7 @@ from vvdyno_rt.control.core import Controller
 from vvdyno_rt.flags import FLAG_BUS_ERROR, State
 from vvdyno_rt.runtime.busio import BUS_ERRORS, BusIO
 from vvdyno_rt.runtime.clock import PeriodicSchedule
-from vvdyno_rt.runtime.supervisor import Supervisor, cell_step_limits
+from vvdyno_rt.runtime.supervisor import Supervisor, cell_step_limits, drive_stale_limit_ms
 from vvdyno_rt.runtime.tick import Reading, Tick
 
 
@@ -83,8 +83,9 @@ class Daemon:
         if autostart is not None:
             sup_cfg.autostart = autostart
         sn = cfg.controller.sensors
+        self.drive_stale_ms = drive_stale_limit_ms(sup_cfg, codec.messages["DynoStatus"].cycle_time)
         self.sup = Supervisor(sup_cfg, self.dt, safe_u=cfg.controller.limits.safe_u, torque_sign=sn.torque_sign,
-                              torque_offset_nm=sn.torque_offset_nm)
+                              torque_offset_nm=sn.torque_offset_nm, drive_stale_s=self.drive_stale_ms / 1000.0)
         self.core = Tick(self.ctl, self.sup, cfg.controller.limits.safe_u)
         self.reading = Reading()
         self.rx = RxState(codec, cell_step_limits(sup_cfg, cfg.rig.j_shaft_kgm2, cfg.rig.k_nm_per_u, self.dt))
@@ -222,6 +223,8 @@ class Daemon:
         if not frame_trigger:  # the torque cell is the clock in frame mode: its gaps are staleness
             self._late_send_ns = cfg.supervisor.gap_safe_periods * self.period_ns
             self._gap_by_clock = True
+        else:  # ... and the drive status's age is counted in its ticks (BusIO.drive_age_tick_s)
+            self.io.drive_age_tick_s = self.dt
         io = self.io
         tick = self.tick
         while True:

@@ -2,12 +2,12 @@
 
     WAIT_SENSORS -> READY -> RUNNING -> FAULT (latched until reset) ;  STOPPING on SIGTERM (final)
 
-WAIT_SENSORS  until the torque cell is fresh (and the dyno status, when required) for `fresh_ticks` ticks
+WAIT_SENSORS  until the torque cell and the drive's status are fresh for `fresh_ticks` ticks
 READY         sensors fresh, dyno held at the safe command; a fresh enable (ControlRequest or --autostart) -> RUNNING
 RUNNING       the controller's command goes out; enable dropped, or not refreshed for enable_timeout_ms -> READY
-FAULT         any fault: stale torque cell, E2E errors above the limit, overspeed, torque out of range,
+FAULT         any fault: stale torque cell, a silent drive (DRIVE_STALE), E2E errors above the limit, overspeed, torque out of range,
               non-finite values, saturation held too long, bus error / interface down, repeated overruns or one long stall,
-              dyno drive fault bits, a second controller sending DynoCommand, an implausible torque cell (status
+              dyno drive fault bits (the event names them: emergency stop, ...), a second controller sending DynoCommand, an implausible torque cell (status
               bits, steps no shaft can make, replayed / conflicting frames: CELL_IMPLAUSIBLE), a dead logger or a
               full telemetry ring (TELEMETRY). The command goes to the safe value (at once, or ramped). Latched:
               only a reset request (rising edge) leaves it, back to WAIT_SENSORS -- accepted only when the fault's
@@ -23,7 +23,7 @@ from __future__ import annotations
 import math
 from vvdyno_rt.config import SupervisorConfig
 from vvdyno_rt.control.ringing import RingMeter
-from vvdyno_rt.flags import Fault, State
+from vvdyno_rt.flags import Fault, State, dyno_fault_names
 
 _RUNNING = State.RUNNING
 from vvdyno_rt.units import RPM_RAD_S
@@ -126,12 +126,27 @@ def cell_step_limits(cfg: SupervisorConfig, j_shaft_kgm2: float, k_nm_per_u: flo
 
 
 OSCILLATION_CLIP = 3.0  # the high-passed torque is clipped at this many times the limit (control/ringing.py RingMeter)
+DRIVE_STALE_CYCLES = 3  # the drive's status may miss two frames; the third missing one is DRIVE_STALE
+DRIVE_CYCLE_UNKNOWN_MS = 100.0  # a DynoStatus without a DBC cycle time (event-driven): assumed cycle for the limit
+
+
+def drive_stale_limit_ms(cfg: SupervisorConfig, cycle_ms: float | None) -> float:
+    """The drive status's staleness limit [ms] (docs/supervisor.md#faults): supervisor.drive_stale_ms when set,
+    else DRIVE_STALE_CYCLES cycles of the DBC's DynoStatus cycle time, and never less than the cell's stale_ms plus
+    one cycle (a loop run slowly with a wide stale_ms -- a guest, a hub -- sees the drive's frames just as late)."""
+    if cfg.drive_stale_ms is not None:
+        return float(cfg.drive_stale_ms)
+    cyc = float(cycle_ms) if cycle_ms else DRIVE_CYCLE_UNKNOWN_MS
+    return max(DRIVE_STALE_CYCLES * cyc, cfg.stale_ms + cyc)
 
 
 class Supervisor:
     def __init__(self, cfg: SupervisorConfig, dt: float, safe_u: float = 0.0, fresh_ticks: int = 10,
-                 torque_sign: float = 1.0, torque_offset_nm: float = 0.0):
+                 torque_sign: float = 1.0, torque_offset_nm: float = 0.0, drive_stale_s: float = math.inf):
         self.cfg = cfg
+        # the drive's status older than this outside WAIT_SENSORS: DRIVE_STALE (drive_stale_limit_ms; inf: a source
+        # whose drive cannot fall silent, the plant model)
+        self.drive_stale_s = drive_stale_s
         # the cell's zero at the first READY (None: tare off); torque_sign / _offset_nm: controller.sensors
         self.tare = (Tare(cfg.tare_window_s, dt, cfg.tare_rest_rpm * RPM_RAD_S, cfg.tare_max_offset_nm, torque_sign,
                           torque_offset_nm) if cfg.tare else None)
@@ -191,6 +206,12 @@ class Supervisor:
         self._refused_event_t = -math.inf
         self._refused_event_n = 0
 
+    def _drive_age_detail(self, age_s: float) -> dict:
+        limit_ms = round(self.drive_stale_s * 1000.0, 3)
+        if math.isinf(age_s):
+            return {"age_ms": None, "never_seen": True, "limit_ms": limit_ms}
+        return {"age_ms": round(age_s * 1000.0, 3), "limit_ms": limit_ms}
+
     # ------------------------------------------------------------------ transitions
     def _to(self, now: float, state: State, level: str = "info", **detail) -> None:
         if state != self.state:
@@ -246,6 +267,7 @@ class Supervisor:
                     and r.foreign_commands == self._foreign_seen and r.control_refused[0] == self._refused_seen
                     and r.cell_status_bad == cs[0] and r.cell_step_bad == cs[1] and r.cell_sequence_bad == cs[2]
                     and not (cb[0] or cb[1] or cb[2]) and r.sensor_age_s <= self.stale_s
+                    and r.drive_age_s <= self.drive_stale_s
                     and abs(w) <= self.overspeed and abs(t_meas) <= self.torque_limit  # NaN fails these too
                     and self._osc_over <= self._osc_hold):
                 if r.saturated:
@@ -296,6 +318,8 @@ class Supervisor:
         b = self._e2e_bucket + (new_e2e if new_e2e > 0 else 0) - self._e2e_leak
         self._e2e_bucket = b if b > 0.0 else 0.0
         fresh = sensor_age_s <= self.stale_s
+        drive_age_s = r.drive_age_s
+        drive_fresh = drive_age_s <= self.drive_stale_s
         cs, cb = self._cell_seen, self._cell_bucket
         if (cell_status_bad == cs[0] and cell_step_bad == cs[1] and cell_sequence_bad == cs[2]
                 and not (cb[0] or cb[1] or cb[2])):
@@ -305,7 +329,8 @@ class Supervisor:
         if st == State.FAULT:
             self._foreign_seen = foreign_commands  # a reset is judged on the frames after it (reset_quiet_ms)
             why = self.cause_cleared(now, fresh=fresh, w=w, t_meas=t_meas, bus_ok=bus_ok,
-                                     dyno_fault_bits=dyno_fault_bits, telemetry_ok=telemetry_ok) if reset_edge else None
+                                     dyno_fault_bits=dyno_fault_bits, telemetry_ok=telemetry_ok,
+                                     drive_fresh=drive_fresh) if reset_edge else None
             if reset_edge and why is not None:
                 self.events.append((now, "warning", "reset_refused", {"fault": self.fault.name, "reason": why}))
             elif reset_edge:
@@ -342,6 +367,9 @@ class Supervisor:
                                 age_ms=round(sensor_age_s * 1000.0, 3))
             else:
                 self.trip(now, Fault.STALE_SENSOR, age_ms=round(sensor_age_s * 1000.0, 3))
+        elif st != State.WAIT_SENSORS and not drive_fresh:
+            # the drive's pressure, fault and E-stop bits come only with its status: a silent drive is a fault
+            self.trip(now, Fault.DRIVE_STALE, **self._drive_age_detail(drive_age_s))
         elif fresh and not (math.isfinite(w) and math.isfinite(t_meas)):
             self.trip(now, Fault.NONFINITE)
         elif fresh and abs(w) > self.overspeed:
@@ -349,7 +377,7 @@ class Supervisor:
         elif fresh and abs(t_meas) > self.torque_limit:
             self.trip(now, Fault.TORQUE_RANGE, t_meas_nm=round(t_meas, 2))
         elif dyno_fault_bits and st != State.WAIT_SENSORS:
-            self.trip(now, Fault.DYNO_FAULT, bits=int(dyno_fault_bits))
+            self.trip(now, Fault.DYNO_FAULT, bits=int(dyno_fault_bits), names=dyno_fault_names(int(dyno_fault_bits)))
         elif foreign_commands > self._foreign_seen:
             self.trip(now, Fault.SECOND_CONTROLLER, frames=int(foreign_commands))
         self._foreign_seen = foreign_commands
@@ -384,7 +412,7 @@ class Supervisor:
                                          "timeout_ms": self.cfg.enable_timeout_ms}))
                 self._to(now, State.READY, reason="enable_expired" if self._enable_expired else "disabled")
         elif st == State.WAIT_SENSORS:
-            self._fresh = self._fresh + 1 if fresh else 0
+            self._fresh = self._fresh + 1 if fresh and drive_fresh else 0
             if self._fresh >= self.fresh_ticks:
                 self._to(now, State.READY)
         elif st == State.READY:
@@ -426,9 +454,14 @@ class Supervisor:
 
     def late(self, now: float, late_ms: float) -> None:
         """This tick's command would go out late_ms after its wake-up (stopped or starved mid-tick): READY for
-        this tick (the safe command instead of a stale one, the controller not stepped), a resume next tick."""
+        this tick (the safe command instead of a stale one, the controller not stepped), a resume next tick -- or,
+        as long as a stall of max_stall_periods, the OVERRUN fault: the stall rule needs RUNNING, and the next
+        tick, which sees the gap, would find READY (seen in CI: a 0.3 s SIGSTOP mid-tick resumed RUNNING)."""
         if self.state == State.RUNNING:
-            self._to(now, State.READY, reason="late", late_ms=round(late_ms, 3))
+            if late_ms >= self.cfg.max_stall_periods * self.dt * 1e3:
+                self.trip(now, Fault.OVERRUN, stalled_ms=round(late_ms, 3), reason="late")
+            else:
+                self._to(now, State.READY, reason="late", late_ms=round(late_ms, 3))
 
     # ------------------------------------------------------------------ torque-cell plausibility
     _CELL_REASONS = ("status", "step", "sequence")
@@ -476,7 +509,7 @@ class Supervisor:
     _enable_expired = False
 
     def cause_cleared(self, now: float, *, fresh: bool, w: float, t_meas: float, bus_ok: bool = True,
-                      dyno_fault_bits: int = 0, telemetry_ok: bool = True) -> str | None:
+                      dyno_fault_bits: int = 0, telemetry_ok: bool = True, drive_fresh: bool = True) -> str | None:
         """None when a reset of the latched fault may be accepted now, else why not: the torque cell must be
         fresh (the speed known), the shaft slower than reset_max_speed_rpm, and the fault's own cause gone."""
         f = self.fault
@@ -495,7 +528,10 @@ class Supervisor:
         if f == Fault.BUS and not bus_ok:
             return "bus still failing"
         if f == Fault.DYNO_FAULT and dyno_fault_bits:
-            return f"dyno fault bits still set (0x{int(dyno_fault_bits):02X})"
+            names = ", ".join(dyno_fault_names(int(dyno_fault_bits)))
+            return f"dyno fault bits still set (0x{int(dyno_fault_bits):02X}: {names})"
+        if f == Fault.DRIVE_STALE and not drive_fresh:
+            return "the drive's status is still not arriving"
         if f == Fault.SECOND_CONTROLLER and now - self._t_foreign < self.reset_quiet_s:
             return f"a foreign DynoCommand within the last {self.cfg.reset_quiet_ms:g} ms"
         if f == Fault.OVERRUN and now - self._t_overrun < self.reset_quiet_s:

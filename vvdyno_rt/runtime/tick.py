@@ -35,6 +35,7 @@ class Reading:
     dp: float = 0.0  # pump pressure difference [Pa]
     cell_new: bool = True  # a new torque-cell sample this tick (else the held one)
     sensor_age_s: float = 0.0  # since the newest torque-cell sample
+    drive_age_s: float = 0.0  # since the newest drive status (DynoStatus); inf: none yet
     e2e_errors_total: int = 0
     bus_ok: bool = True
     consecutive_overruns: int = 0
