@@ -6,8 +6,8 @@ import argparse
 import importlib
 import sys
 
-COMMANDS = ["design", "sim", "run", "emulate", "demo", "monitor", "check", "replay", "verify", "identify", "commission",
-            "report", "export", "finalize"]
+COMMANDS = ["design", "sim", "run", "emulate", "demo", "monitor", "operate", "check", "replay", "verify", "identify",
+            "commission", "report", "export", "finalize"]
 
 
 def build_parser(only: str | None = None) -> tuple[argparse.ArgumentParser, dict]:

@@ -110,3 +110,25 @@ class ProcessRunner:
     def __exit__(self, *exc) -> None:  # noqa: ANN002
         if self.hub is not None:
             self.hub.stop()
+
+
+def pick_bus(args, cfg) -> tuple[str, str, str, str | None]:
+    """The bus of a running cell for monitor / operate: (interface, channel, where it came from, run database or
+    None) -- --interface/--channel, else the config's can: section when it names a real bus, else a running demo of
+    this user, else vcan0."""
+    from vvdyno_rt.runtime.monitor import find_published_bus
+
+    db = getattr(args, "db", None)
+    if args.interface:
+        return cfg.can.interface, cfg.can.channel, "--interface", db
+    if cfg.can.interface != "virtual":
+        return cfg.can.interface, cfg.can.channel, "config can:", db
+    demo = find_published_bus()
+    if demo is not None:
+        return demo["interface"], demo["channel"], f"running demo (pid {demo['pid']})", db or demo.get("db")
+    if vcan0_exists():
+        return "socketcan", "vcan0", "vcan0", db
+    from vvdyno_rt.errors import InputError
+
+    raise InputError("no bus found: give --interface and --channel (e.g. --interface socketcan --channel can0); "
+                     "no running demo and no vcan0 found")

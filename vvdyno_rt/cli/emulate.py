@@ -1,5 +1,5 @@
 """The plant emulator as its own process on the bus: torque cell + dyno drive + the vehicle under test.
-SIGUSR1 toggles a silent torque cell (fault injection for tests and bench checks).
+SIGUSR1 toggles a silent torque cell, SIGUSR2 the drive's emergency stop (fault injection for tests and drills).
 Publishes TorqueCell at the loop rate and DynoStatus every 10 periods; applies DynoCommand with the drive's
 own timeout (no command for command_timeout_ms -> U = 0)."""
 
@@ -88,6 +88,7 @@ def run(args) -> int:
     signal.signal(signal.SIGTERM, emu.request_stop)
     signal.signal(signal.SIGINT, emu.request_stop)
     signal.signal(signal.SIGUSR1, emu.toggle_mute)  # fault injection: torque cell silent / back
+    signal.signal(signal.SIGUSR2, emu.toggle_estop)  # fault injection: the drive's E-stop pressed / released
     print(json.dumps({"event": "emulator_started", "mode": args.mode, "cycle": cycle.name, "truth": args.truth}),
           file=sys.stderr, flush=True)
     try:

@@ -15,7 +15,7 @@ import sys
 import time
 
 from vvdyno_rt.cli.common import add_config_options, load_controller, positive_float, print_json
-from vvdyno_rt.cli.common_bus import add_bus_options, bus_overrides, vcan0_exists
+from vvdyno_rt.cli.common_bus import add_bus_options, bus_overrides, pick_bus
 
 HELP = "live view of a running cell, listen-only on its bus (--once --json: one snapshot)"
 
@@ -35,32 +35,13 @@ def add_arguments(p) -> None:
     p.add_argument("--history", type=positive_float, default=30.0, metavar="S", help="seconds of sparkline (default 30)")
 
 
-def _pick_bus(args, cfg) -> tuple[str, str, str, str | None]:
-    """(interface, channel, where it came from, run database or None)."""
-    from vvdyno_rt.runtime.monitor import find_published_bus
-
-    if args.interface:
-        return cfg.can.interface, cfg.can.channel, "--interface", args.db
-    if cfg.can.interface != "virtual":
-        return cfg.can.interface, cfg.can.channel, "config can:", args.db
-    demo = find_published_bus()
-    if demo is not None:
-        return demo["interface"], demo["channel"], f"running demo (pid {demo['pid']})", args.db or demo.get("db")
-    if vcan0_exists():
-        return "socketcan", "vcan0", "vcan0", args.db
-    from vvdyno_rt.errors import InputError
-
-    raise InputError("no bus to monitor: give --interface and --channel (e.g. --interface socketcan --channel can0); "
-                     "no running demo and no vcan0 found")
-
-
 def run(args) -> int:
     from vvdyno_rt.errors import InputError
 
     # --interface/--channel validated as the config's can: fields (a remote relay must be on loopback)
     args.sets = list(args.sets) + bus_overrides(args)
     cfg = load_controller(args, codec=True)
-    iface, chan, source, db = _pick_bus(args, cfg)
+    iface, chan, source, db = pick_bus(args, cfg)
     if iface == "virtual" and source == "--interface":
         raise InputError("--interface virtual: python-can's virtual bus lives inside one process; a monitor in "
                          "another process would see nothing (use socketcan, remote or a hardware interface)")

@@ -91,9 +91,10 @@ class PlantFaults(StrictModel):
     # supervisor's DRIVE_STALE path (the emulator and the offline sim)
     drive_status_silent_from_s: Q(ge=0, le=1e7) | None = None
     drive_status_silent_for_s: Q(gt=0, le=1e7) = 1e7
-    # the drive reports these DS_FaultBits from this plant time [s] on (e.g. 32: emergency stop, flags.DYNO_FAULT_BITS)
+    # the drive reports these DS_FaultBits from this plant time [s] (e.g. 32: emergency stop, flags.DYNO_FAULT_BITS)
     drive_fault_bits: I(ge=0, le=255) = 0
     drive_fault_from_s: Q(ge=0, le=1e7) | None = None
+    drive_fault_for_s: Q(gt=0, le=1e7) = 1e7  # ... for this long (a released E-stop clears its bit)
 
 
 class PlantConfig(StrictModel):

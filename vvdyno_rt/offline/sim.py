@@ -76,6 +76,7 @@ class PlantIO:
         self.drive_silent_from = ds if ds is not None else math.inf
         self.drive_silent_to = self.drive_silent_from + f.drive_status_silent_for_s
         self.drive_fault_from = f.drive_fault_from_s if f.drive_fault_from_s is not None else math.inf
+        self.drive_fault_to = self.drive_fault_from + f.drive_fault_for_s
         self.drive_fault_bits = f.drive_fault_bits
         self.t_last_drive = 0.0
         self.drive_faults_injected = ds is not None or f.drive_fault_from_s is not None
@@ -98,7 +99,7 @@ class PlantIO:
             else:
                 r.drive_age_s = 0.0
                 self.t_last_drive = t_s
-                r.dyno_fault_bits = self.drive_fault_bits if p.t >= self.drive_fault_from else 0
+                r.dyno_fault_bits = self.drive_fault_bits if self.drive_fault_from <= p.t < self.drive_fault_to else 0
         return r
 
     def write(self, u: float, enable: bool) -> None:

@@ -40,6 +40,7 @@ from vvdyno_rt.telemetry.rundb import TruthWriter
 
 CATCH_UP_MAX_STEPS = 1000  # a stall of the emulator up to 1 s is stepped through on waking (~10 ms of CPU)
 
+DS_FAULT_ESTOP = 1 << 5  # DynoStatus DS_FaultBits bit5: emergency stop (flags.DYNO_FAULT_BITS)
 DS_FAULT_COMMAND_CONFLICT = 1 << 6  # DynoStatus DS_FaultBits bit6: latched off on a second DynoCommand sender
 LATCH_CONFLICTS = 3  # counter conflicts (second sender) ...
 LATCH_WINDOW_NS = 250_000_000  # ... within 0.25 s latch the drive; one or two are a controller's restart
@@ -95,9 +96,11 @@ class Emulator:
         f = plant_cfg.faults
         ds = f.drive_status_silent_from_s
         self.drive_silent = (ds, ds + f.drive_status_silent_for_s) if ds is not None else None
-        self.drive_fault = (f.drive_fault_from_s, f.drive_fault_bits) if f.drive_fault_from_s is not None else None
+        self.drive_fault = ((f.drive_fault_from_s, f.drive_fault_from_s + f.drive_fault_for_s, f.drive_fault_bits)
+                            if f.drive_fault_from_s is not None else None)
         self.drive_silent_publishes = 0  # DynoStatus frames left out (faults.drive_status_silent_from_s)
         self.cell_mutes = 0
+        self.estop = False  # fault injection (SIGUSR2 toggles): the drive's emergency stop, DS_FaultBits bit 5
         self.u_applied = 0.0
         self.commands = 0
         self.timeouts = 0  # steps run at U = 0 because commands had stopped
@@ -116,6 +119,10 @@ class Emulator:
 
     def request_stop(self, *_: object) -> None:
         self.stop_requested = True
+
+    def toggle_estop(self, *_: object) -> None:
+        """Fault injection (SIGUSR2 toggles): the drive's emergency stop pressed / released (DS_FaultBits bit 5)."""
+        self.estop = not self.estop
 
     def toggle_mute(self, *_: object) -> None:
         self.mute_cell = not self.mute_cell
@@ -140,10 +147,10 @@ class Emulator:
             if sil is not None and sil[0] <= t_plant < sil[1]:
                 self.drive_silent_publishes += 1
                 return
-            bits = DS_FAULT_COMMAND_CONFLICT if self.latched else 0
+            bits = (DS_FAULT_COMMAND_CONFLICT if self.latched else 0) | (DS_FAULT_ESTOP if self.estop else 0)
             df = self.drive_fault
-            if df is not None and t_plant >= df[0]:
-                bits |= df[1]
+            if df is not None and df[0] <= t_plant < df[1]:
+                bits |= df[2]
             self._send(self.codec.encode_dyno_status(dp, self.plant.actuator.d, bits))
 
     def _conflict_latch(self, now_ns: int, fresh: bool) -> bool:
