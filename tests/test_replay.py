@@ -82,8 +82,9 @@ def test_replay_stays_bit_exact_across_loop_gaps_and_late_ticks():
         for k in range(1500):
             b.w = 100.0 + 0.002 * k  # a slow ramp: the controller's states move
             b.t = b.d.ctl.vehicle.road.torque(b.w) + 3.0
-            # tick 1200: late before its step (the bench's clock is not the monotonic one: any late limit trips)
+            # tick 1200: 5 ms late before its step (shorter than a stall: READY for the tick, not OVERRUN)
             b.d._late_send_ns = 1 if k == 1200 else 0
+            b.d._late_ms = (lambda: 5.0) if k == 1200 else type(b.d)._late_ms.__get__(b.d)
             b.tick(gap_periods=6 if k in (500, 900) else 0)
         assert sum(1 for m in log if m.arbitration_id == 0x011 and not m.data[1] & 0x10) >= 3
     finally:
