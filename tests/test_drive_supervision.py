@@ -312,3 +312,10 @@ def test_check_states_the_limits_and_warns_for_a_drive_limit_under_two_cycles(ca
     assert main(["check", "--no-rt-probe", "--json", "--set", "supervisor.drive_stale_ms=15"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert any("drive_stale_ms 15 ms is below two cycles of DynoStatus" in w for w in out["warnings"])
+    assert out["protection"]["e2e"] == {"TorqueCell": True, "DynoStatus": True}
+    assert out["protection"]["status_bits"]["drive"]["bit 5"] == "emergency stop"
+    assert main(["check", "--no-rt-probe", "--json", "--set", "can.e2e_exempt=[DynoStatus]",
+                 "--set", "supervisor.unsafe_acknowledge=[e2e]"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["protection"]["e2e"]["DynoStatus"] is False
+    assert any(w.startswith("DynoStatus (0x20) is received without E2E") for w in out["warnings"])

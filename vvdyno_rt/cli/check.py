@@ -62,6 +62,7 @@ def run(args) -> int:
                       "autostart": cfg.supervisor.autostart, "enable_timeout_ms": cfg.supervisor.enable_timeout_ms,
                       "reset_max_speed_rpm": cfg.supervisor.reset_max_speed_rpm}
     out["staleness"] = staleness(cfg, codec, warnings)
+    out["protection"] = protection(codec, warnings)
     if load.warning:
         warnings.append(f"bus load {100 * load.total_worst:.1f} % worst case is above {100 * load.warn_fraction:.0f} %: "
                         "use 1 Mbit/s or CAN FD, or fewer 1 ms frames")
@@ -91,6 +92,10 @@ def run(args) -> int:
               + ", ".join(f"{n} {c} ms" for n, c in sl["cell"]["cycle_ms"].items())
               + f"); drive status {sl['drive']['limit_ms']:g} ms ({'derived from ' if sl['drive']['derived'] else 'set; '}"
               f"DBC cycle {sl['drive']['cycle_ms']} ms)")
+        pt = out["protection"]
+        print("E2E: " + ", ".join(f"{n} {'on' if on else 'OFF'}" for n, on in pt["e2e"].items())
+              + f"; status bits checked: cell {', '.join(pt['status_bits']['cell']) or 'none'}, drive DS_FaultBits "
+              + ", ".join(f"{k} {v}" for k, v in pt["status_bits"]["drive"].items()))
         print(f"feedback {des.structure}: discrete closed loop {'stable' if disc['stable'] else 'UNSTABLE'} "
               f"(max |z| {disc['max_pole_radius']:.6f}), PM {disc['phase_margin_deg']:.1f} deg")
         pm = mvr["params"]
@@ -146,6 +151,28 @@ def staleness(cfg, codec: Codec, warnings: list[str]) -> dict:
                         "one late status is DRIVE_STALE")
     return {"cell": {"stale_ms": sv.stale_ms, "cycle_ms": cell_cycles},
             "drive": {"limit_ms": limit, "cycle_ms": ds_cycle, "derived": sv.drive_stale_ms is None}}
+
+
+def protection(codec: Codec, warnings: list[str]) -> dict:
+    """What protects each measurement the supervisor relies on: E2E (CRC and counter) per received cell / drive
+    message, and the status bits the supervisor acts on. A message without E2E is a warning: a repeated, frozen or
+    corrupted frame of it is then taken as new."""
+    from vvdyno_rt.flags import DYNO_FAULT_BITS
+
+    out: dict = {"e2e": {}, "status_bits": {}}
+    for m in (*codec.cell_messages, codec.messages["DynoStatus"]):
+        chk = codec.checkers[m.name]
+        out["e2e"][m.name] = chk.data_ids is not None
+        if chk.data_ids is None:
+            warnings.append(f"{m.name} ({hex(m.frame_id)}) is received without E2E (no CRC, no counter): a repeated, "
+                            "frozen or corrupted frame is taken as new; only staleness and plausibility protect it")
+    cell_status = [f"{m.name}.TC_Status" for m in codec.cell_messages if any(s.name == "TC_Status" for s in m.signals)]
+    out["status_bits"]["cell"] = cell_status
+    if not cell_status:
+        warnings.append("the torque cell's messages have no TC_Status signal: its own fault / invalid bits are not "
+                        "checked (only staleness, steps and ranges)")
+    out["status_bits"]["drive"] = {f"bit {b.bit_length() - 1}": n for b, n in DYNO_FAULT_BITS.items()}
+    return out
 
 
 def listen_to_bus(cfg, codec: Codec, listen_s: float, warnings: list[str], failures: list[str]) -> dict:

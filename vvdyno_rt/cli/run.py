@@ -35,12 +35,17 @@ def add_arguments(p) -> None:
                         "identify --interface` writes it) in the controller's place, under the same supervisor")
     p.add_argument("--segment", type=int, default=0, metavar="N", help="with --excitation: which segment (default 0)")
     p.add_argument("--json", action="store_true", help="print the run summary as one JSON object at the end")
+    p.add_argument("--test-id", metavar="ID", help="the test's identity (run.test_id): meta, journal, report, exports")
+    p.add_argument("--operator", metavar="NAME", help="who runs it (run.operator)")
+    p.add_argument("--vehicle-id", metavar="ID", help="the vehicle under test (run.vehicle_id)")
 
 
 def run(args) -> int:
     log = log_setup()
     args.sets = list(args.sets) + bus_overrides(args)
     cfg = load_controller(args, codec=True)  # ConfigError (also a bad DBC / signal map) -> exit 2, nothing opened
+    cfg = with_run_identity(cfg, args)  # InputError naming the option -> exit 2
+    log = log.bind(**cfg.run.given())  # every journal line of this run says which test it is
     if cfg.can.interface == "virtual" and not getattr(args, "interface", None):
         # the embedded default: python-can's in-process bus, which no torque cell, drive or emulator can reach
         print("vvdyno-rt run: can.interface is 'virtual' (the default, an in-process bus no other node can reach): "
@@ -89,6 +94,29 @@ def run(args) -> int:
     if sys.stderr.isatty():  # a person at a terminal: the verdict in words, last (the journal has it in `stop`)
         print(f"run: {verdict_line}", file=sys.stderr)
     return 1 if rc == 0 and "db_error" in summary else rc
+
+
+_IDENTITY_OPTIONS = {"test_id": "--test-id", "operator": "--operator", "vehicle_id": "--vehicle-id"}
+
+
+def with_run_identity(cfg, args):
+    """cfg with --test-id / --operator / --vehicle-id over its run: section (taken as text, never as YAML: a test ID
+    0012 stays 0012); a value that is not at most 64 printable characters is an InputError naming the option."""
+    from pydantic import ValidationError
+
+    from vvdyno_rt.config import RunConfig
+    from vvdyno_rt.errors import InputError
+
+    given = {k: getattr(args, k) for k in _IDENTITY_OPTIONS if getattr(args, k, None) is not None}
+    if not given:
+        return cfg
+    try:
+        rc = RunConfig.model_validate({**cfg.run.model_dump(), **given})
+    except ValidationError as e:
+        field = str(e.errors()[0]["loc"][0])
+        raise InputError(f"{_IDENTITY_OPTIONS.get(field, field)} {given.get(field)!r}: expected at most 64 printable "
+                         "characters (no control characters)") from None
+    return cfg.model_copy(update={"run": rc})
 
 
 def _excitation(cfg, path: str, segment: int):

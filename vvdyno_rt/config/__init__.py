@@ -16,7 +16,7 @@ from vvdyno_rt.config.fields import ConfigError
 from vvdyno_rt.config.loader import (MAX_DEPTH, MAX_FILE_BYTES, codec_problem, dump_yaml, load, load_config,
                                      load_plant, parse_set)
 from vvdyno_rt.config.models import (CoastdownRoadLoad, Config, ControllerConfig, LoopConfig, PhysicalRoadLoad,
-                                     RigConfig, VehicleConfig, lbf_to_si, si_to_lbf)
+                                     RigConfig, RunConfig, VehicleConfig, lbf_to_si, si_to_lbf)
 from vvdyno_rt.config.plant import (PlantActuator, PlantConfig, PlantDriver, PlantPressure, PlantShaft,
                                     PlantTorqueCell)
 from vvdyno_rt.config.safety import (SAFE_LIMITS, UNSAFE_KEYS, SupervisorConfig, safety_violations,
@@ -26,7 +26,7 @@ __all__ = [
     "MAX_DEPTH", "MAX_FILE_BYTES", "SAFE_LIMITS", "UNSAFE_KEYS",
     "CoastdownRoadLoad", "Config", "ConfigError", "ControllerConfig", "LoopConfig", "PhysicalRoadLoad",
     "PlantActuator", "PlantConfig", "PlantDriver", "PlantPressure", "PlantShaft", "PlantTorqueCell", "RigConfig",
-    "SupervisorConfig", "VehicleConfig",
+    "RunConfig", "SupervisorConfig", "VehicleConfig",
     "codec_problem", "dump_yaml", "lbf_to_si", "load", "load_config", "load_plant", "parse_set",
     "safety_violations", "si_to_lbf", "unsafe_settings",
 ]

@@ -323,6 +323,24 @@ class MetricsConfig(StrictModel):
     derivative_cutoff_hz: Q(ge=0.01, le=1e4) = 10.0  # zero-phase low-pass for the speed derivative of eq. 5
 
 
+#: a run's identity field: printable text (no control characters: it goes into the journal, the report, exports)
+IdText = Annotated[str, Field(strict=True, max_length=64, pattern=r"^[^\x00-\x1f\x7f]*$")]
+
+
+class RunConfig(StrictModel):
+    """Who ran what (docs/run-database.md#meta): in the run's meta, every journal line, the report's header and
+    every export. `run --test-id --operator --vehicle-id` set them for one run; empty: not given."""
+
+    test_id: IdText = ""
+    operator: IdText = ""
+    vehicle_id: IdText = ""
+
+    def given(self) -> dict[str, str]:
+        """The fields that were given, as {name: value}."""
+        return {k: v for k, v in (("test_id", self.test_id), ("operator", self.operator),
+                                  ("vehicle_id", self.vehicle_id)) if v}
+
+
 class Config(StrictModel):
     """The controller's configuration (one YAML document, layered)."""
 
@@ -333,6 +351,7 @@ class Config(StrictModel):
     supervisor: SupervisorConfig = Field(default_factory=SupervisorConfig)
     metrics: MetricsConfig = Field(default_factory=MetricsConfig)
     can: CanConfig = Field(default_factory=CanConfig)
+    run: RunConfig = Field(default_factory=RunConfig)
 
     @model_validator(mode="after")
     def _protective(self, info: ValidationInfo) -> Config:

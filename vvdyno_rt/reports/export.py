@@ -166,8 +166,9 @@ def to_mf4(db: str | Path, out: str | Path | None = None, units: str = "si") -> 
     text = json.dumps(side, sort_keys=True, default=str)
     mdf = MDF(version="4.10")
     try:
+        ident = "".join(f", {k} {meta[k]}" for k in ("test_id", "operator", "vehicle_id") if meta.get(k))
         mdf.header.comment = (f"vvdyno-rt run {Path(db).name}, mode {meta.get('mode', '?')}, "
-                              f"version {meta.get('version', '?')}; meta in the attachment meta.json")
+                              f"version {meta.get('version', '?')}{ident}; meta in the attachment meta.json")
         mdf.append(signals, acq_name="samples", comment="vvdyno-rt samples (one row per control tick)")
         mdf.attach(text.encode(), file_name="meta.json", comment="run database meta, units and events",
                    mime="application/json", embedded=True)

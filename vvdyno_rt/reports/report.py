@@ -611,6 +611,15 @@ def figures(run: Run, out: Path, m: dict) -> list[dict]:
 # --------------------------------------------------------------------------------------------------
 # The report
 # --------------------------------------------------------------------------------------------------
+def identity_line(meta: dict) -> str:
+    """"Test **T-17**, operator **alice**, vehicle **VIN…**" from the run's meta (run --test-id / --operator /
+    --vehicle-id), or "" when none was given."""
+    given = [f"{label} **{meta[key]}**" for label, key in (("test", "test_id"), ("operator", "operator"),
+                                                          ("vehicle", "vehicle_id")) if meta.get(key)]
+    text = ", ".join(given)
+    return text[:1].upper() + text[1:]
+
+
 def default_out(db: str | Path) -> Path:
     p = Path(db)
     return p.parent / f"{p.stem}-report"
@@ -688,6 +697,9 @@ def _markdown(run: Run, m: dict, figs: list[dict]) -> str:
             ("missing ticks", _fmt(m.get("missing_ticks")), ""),
         ]
     L = [f"# Run report: {run.path.name}", ""]
+    ident = identity_line(meta)
+    if ident:
+        L += [ident, ""]
     f = first_fault(run)
     if f is not None:
         L.append(f"**Outcome: FAULT {f[0]} (code {f[1]}) at t = {f[2]:.3f} s** — the run's controlled part ended there; "

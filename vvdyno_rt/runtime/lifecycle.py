@@ -53,7 +53,8 @@ class Lifecycle:
         cfg = self.cfg
         self.meta = {"config_yaml": dump_yaml(cfg), "plant_yaml": "", "version": __version__,
                      "started_utc": _dt.datetime.now(_dt.timezone.utc).isoformat(), "mode": "daemon",
-                     "dt_s": repr(cfg.loop.dt_s), "bus": f"{cfg.can.interface}:{cfg.can.channel}"}
+                     "dt_s": repr(cfg.loop.dt_s), "bus": f"{cfg.can.interface}:{cfg.can.channel}",
+                     "test_id": cfg.run.test_id, "operator": cfg.run.operator, "vehicle_id": cfg.run.vehicle_id}
         if self.excitation is not None:
             self.meta["mode"] = "daemon-identify"
             self.meta["excitation_json"] = self.excitation[1]
