@@ -132,3 +132,19 @@ def pick_bus(args, cfg) -> tuple[str, str, str, str | None]:
 
     raise InputError("no bus found: give --interface and --channel (e.g. --interface socketcan --channel can0); "
                      "no running demo and no vcan0 found")
+
+
+def running_cell_bus(args, who: str):
+    """monitor / operate: the validated config and the bus of the running cell, (cfg, interface, channel, where it
+    came from, run database or None). --interface/--channel are validated as the config's can: fields (a remote relay
+    must be on loopback); `virtual` is refused, since it lives inside one process and `who` runs in another."""
+    from vvdyno_rt.cli.common import load_controller
+    from vvdyno_rt.errors import InputError
+
+    args.sets = list(args.sets) + bus_overrides(args)
+    cfg = load_controller(args, codec=True)
+    iface, chan, source, db = pick_bus(args, cfg)
+    if iface == "virtual" and source == "--interface":
+        raise InputError(f"--interface virtual: python-can's virtual bus lives inside one process; {who} in another "
+                         "process would not reach the daemon (use socketcan, remote or a hardware interface)")
+    return cfg, iface, chan, source, db

@@ -14,8 +14,8 @@ import math
 import sys
 import time
 
-from vvdyno_rt.cli.common import add_config_options, load_controller, positive_float, print_json
-from vvdyno_rt.cli.common_bus import add_bus_options, bus_overrides, pick_bus
+from vvdyno_rt.cli.common import add_config_options, positive_float, print_json
+from vvdyno_rt.cli.common_bus import add_bus_options, running_cell_bus
 
 HELP = "live view of a running cell, listen-only on its bus (--once --json: one snapshot)"
 
@@ -36,15 +36,7 @@ def add_arguments(p) -> None:
 
 
 def run(args) -> int:
-    from vvdyno_rt.errors import InputError
-
-    # --interface/--channel validated as the config's can: fields (a remote relay must be on loopback)
-    args.sets = list(args.sets) + bus_overrides(args)
-    cfg = load_controller(args, codec=True)
-    iface, chan, source, db = pick_bus(args, cfg)
-    if iface == "virtual" and source == "--interface":
-        raise InputError("--interface virtual: python-can's virtual bus lives inside one process; a monitor in "
-                         "another process would see nothing (use socketcan, remote or a hardware interface)")
+    cfg, iface, chan, source, db = running_cell_bus(args, "a monitor")
     from vvdyno_rt.bus.codec import Codec
     from vvdyno_rt.bus.factory import BusOpenError, open_bus
     from vvdyno_rt.runtime.monitor import ListenOnlyBus, Monitor, RunDbTail

@@ -24,8 +24,8 @@ import sys
 import threading
 import time
 
-from vvdyno_rt.cli.common import add_config_options, load_controller, positive_float, print_json
-from vvdyno_rt.cli.common_bus import add_bus_options, bus_overrides, pick_bus
+from vvdyno_rt.cli.common import add_config_options, positive_float, print_json
+from vvdyno_rt.cli.common_bus import add_bus_options, running_cell_bus
 from vvdyno_rt.units import RPM_RAD_S
 
 HELP = "enable / disable / reset / status of a running daemon (authenticated ControlRequest)"
@@ -128,12 +128,7 @@ def run(args) -> int:
     from vvdyno_rt.errors import InputError
     from vvdyno_rt.flags import State
 
-    args.sets = list(args.sets) + bus_overrides(args)
-    cfg = load_controller(args, codec=True)
-    iface, chan, source, _ = pick_bus(args, cfg)
-    if iface == "virtual" and source == "--interface":
-        raise InputError("--interface virtual: python-can's virtual bus lives inside one process; the daemon in "
-                         "another process would not hear this one (use socketcan, remote or a hardware interface)")
+    cfg, iface, chan, source, _ = running_cell_bus(args, "operate")
     out = _Out(args)
     key = None
     if args.action != "status":
