@@ -61,6 +61,13 @@ def w(tmp_path_factory) -> dict[str, str]:
     broken("nosamplestable", "DROP TABLE samples")
     broken("nometa", "DROP TABLE meta")
     broken("nostate", "UPDATE samples SET state=NULL")
+    broken("cfggarbage", "UPDATE meta SET value='vehicle: {mass_kg: [1, 2' WHERE key='config_yaml'")
+    bomb = "a: &a [x, x, x, x, x, x, x, x, x]\nb: &b [*a, *a, *a, *a, *a, *a, *a, *a, *a]\n" \
+           "c: &c [*b, *b, *b, *b, *b, *b, *b, *b, *b]\nd: [*c, *c, *c, *c, *c, *c, *c, *c, *c]\n"  # billion laughs
+    broken("cfgbomb", f"UPDATE meta SET value='{bomb}' WHERE key='config_yaml'")
+    broken("cfgvalue", "UPDATE meta SET value='vehicle: {mass_kg: -5}' WHERE key='config_yaml'")
+    broken("duptick", "INSERT INTO samples SELECT * FROM samples WHERE tick = 500")
+    broken("tback", "UPDATE samples SET t_s = t_s - 0.5 WHERE tick = 600")
     (d / "garbage.sqlite").write_text("not an SQLite file\n" * 20)
     out["garbage"] = str(d / "garbage.sqlite")
     (d / "afile").write_text("a regular file\n")
@@ -175,6 +182,18 @@ CASES = [
     ("report-no-samples", "report {nosamples} --out {tmp}/r11", "no samples"),
     ("report-one-sample", "report {onesample} --out {tmp}/r12", "at least"),
     ("report-no-running", "report {nostate} --out {tmp}/r13", "RUNNING"),
+    # the stored config is validated as a config file is; samples must have one row per tick, time increasing
+    ("report-config-garbage", "report {cfggarbage} --out {tmp}/r14", "meta config_yaml"),
+    ("report-config-alias-bomb", "report {cfgbomb} --out {tmp}/r15", "aliases"),
+    ("report-config-bad-value", "report {cfgvalue} --out {tmp}/r16", "vehicle.mass_kg"),
+    ("report-duplicate-tick", "report {duptick} --out {tmp}/r17", "tick 500 appears twice"),
+    ("report-time-backwards", "report {tback} --out {tmp}/r18", "does not come after"),
+    ("replay-from-run-alias-bomb", "replay {half_blf} --from-run {cfgbomb}", "aliases"),
+    # run's raw CAN log: a suffix no writer takes, an existing file (never overwritten)
+    ("run-raw-log-suffix", "run --interface remote --channel ws://127.0.0.1:1/ --raw-log {tmp}/x.xyz --no-db",
+     "expected a file name ending in one of"),
+    ("run-raw-log-exists", "run --interface remote --channel ws://127.0.0.1:1/ --raw-log {tmp}/whole.blf --no-db",
+     "the file exists"),
     # CAN logs for replay: cut short, never closed, not there
     ("replay-blf-half", "replay {half_blf}", "truncated"),
     ("replay-blf-unclosed", "replay {unclosed_blf}", "truncated"),

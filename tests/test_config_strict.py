@@ -312,6 +312,9 @@ def test_bad_catalogue_end_to_end_emulate():
     (bytes(range(256)) * 8, "not a UTF-8"),
     (b"time_s,speed_mps\n0,0\x00\n1,1\n", "NUL byte"),
     (b"time_s,speed_mps\n0,0\n1,1e9\n", "beyond any drive cycle"),
+    (b"time_s,speed_mps\n0,0\n1e9,1\n", "time 1e+09 s is outside a drive cycle"),
+    (b"time_s,speed_mps\n-1,0\n1,1\n", "time -1 s is outside a drive cycle"),
+    (b"time_s,speed_mps\n0,0\n0.000001,1\n2,1\n", "time step 1e-06 s after 0 s is below one loop period"),
 ])
 def test_cycle_csv_garbage_is_exit_2(tmp_path, capsys, data, what):
     f = write(tmp_path, data, "trace.csv")

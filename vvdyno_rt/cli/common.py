@@ -7,6 +7,7 @@ from vvdyno_rt import errors as _errors
 import argparse
 import json
 import math
+import os
 import sys
 
 from vvdyno_rt.config import Config, ConfigError, PlantConfig, load_config, load_plant
@@ -213,7 +214,26 @@ def check_run_paths(args, db_path: str | None, rate_hz: float) -> None:
         opt = "--db" if args.db else ("--db-dir" if args.db_dir else "--db (default)")
         check_writable_path(db_path, opt, need_bytes=rundb_need_bytes(rate_hz, args.duration))
     if getattr(args, "raw_log", None):
-        check_writable_path(args.raw_log, "--raw-log")
+        check_new_raw_log(args.raw_log)
+
+
+def check_new_raw_log(path) -> None:
+    """--raw-log: a suffix one of python-can's writers takes (.blf, .asc, ...; the logger process would otherwise log
+    the failure and run on without a raw log), a path that can be written, and a new file (never overwritten)."""
+    from pathlib import Path
+
+    from can.io.logger import MESSAGE_WRITERS
+
+    suffixes = [x.lower() for x in Path(str(path)).suffixes]
+    if suffixes and suffixes[-1] in (".gz",) and len(suffixes) > 1:
+        suffixes = suffixes[:-1]  # python-can compresses .xxx.gz
+    if not suffixes or suffixes[-1] not in MESSAGE_WRITERS:
+        raise InputError(f"--raw-log {path}: expected a file name ending in one of {', '.join(sorted(MESSAGE_WRITERS))} "
+                         "(python-can's log writers; .blf or .asc for replay)")
+    check_writable_path(path, "--raw-log")
+    if os.path.exists(path):
+        raise InputError(f"--raw-log {path}: the file exists; give a new path (a raw CAN log is never appended to or "
+                         "overwritten)")
 
 
 def check_readable_file(path, what: str) -> None:

@@ -25,7 +25,7 @@ from vvdyno_rt.flags import State
 from vvdyno_rt.telemetry.rundb import merge_truth, read_events, read_meta, read_samples, read_truth, settle, store_plant_truth
 from vvdyno_rt.offline.sim import default_db_path
 from vvdyno_rt.cli.common import add_config_options, load_both, print_json, print_table, new_db_ok
-from vvdyno_rt.cli.common import check_design, check_writable_path, positive_float, rundb_need_bytes
+from vvdyno_rt.cli.common import check_design, check_new_raw_log, check_writable_path, positive_float, rundb_need_bytes
 from vvdyno_rt.cli.common_bus import vcan0_exists
 from vvdyno_rt.cli.progress import Progress, enabled as progress_enabled
 
@@ -60,7 +60,7 @@ def run(args) -> int:
         return 2
     check_writable_path(db, "--db" if args.db else "--db (default)", need_bytes=rundb_need_bytes(cfg.loop.rate_hz, args.duration))
     if args.raw_log:
-        check_writable_path(args.raw_log, "--raw-log")
+        check_new_raw_log(args.raw_log)
     if args.keep_truth:
         check_writable_path(db.with_suffix(".truth.sqlite"), "--keep-truth (next to --db)")
     db.parent.mkdir(parents=True, exist_ok=True)

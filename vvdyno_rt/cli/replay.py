@@ -12,9 +12,8 @@ from __future__ import annotations
 import sqlite3
 import sys
 
-import yaml
 
-from vvdyno_rt.config import Config, ConfigError, load
+from vvdyno_rt.config import Config, ConfigError, load, stored_document
 from vvdyno_rt.offline.replay import LogTruncated, read_log, replay
 from vvdyno_rt.telemetry.rundb import read_events, read_meta
 from vvdyno_rt.cli.common import add_config_options, print_json, print_table, split_sets
@@ -60,9 +59,10 @@ def run(args) -> int:
     base = {}
     if args.from_run:
         try:
-            base = yaml.safe_load(read_meta(args.from_run)["config_yaml"]) or {}
-        except Exception as e:  # noqa: BLE001
+            raw = read_meta(args.from_run)["config_yaml"]
+        except Exception as e:  # noqa: BLE001 - not a run database, or one without a recorded config
             raise ConfigError(f"{args.from_run}: cannot read the recorded config ({type(e).__name__}: {e})") from None
+        base = stored_document(raw, f"{args.from_run}: meta config_yaml")  # as strict as a config file
     ctl_sets, plant_sets = split_sets(args.sets)
     if plant_sets:
         raise ConfigError(f"--set plant.{plant_sets[0]}: replay has no plant")

@@ -14,7 +14,7 @@ This module is the package's public face: each name below is defined once, in th
 
 from vvdyno_rt.config.fields import ConfigError
 from vvdyno_rt.config.loader import (MAX_DEPTH, MAX_FILE_BYTES, codec_problem, dump_yaml, load, load_config,
-                                     load_plant, parse_set)
+                                     load_plant, load_stored, parse_set, stored_document)
 from vvdyno_rt.config.models import (CoastdownRoadLoad, Config, ControllerConfig, LoopConfig, PhysicalRoadLoad,
                                      RigConfig, RunConfig, VehicleConfig, lbf_to_si, si_to_lbf)
 from vvdyno_rt.config.plant import (PlantActuator, PlantConfig, PlantDriver, PlantPressure, PlantShaft,
@@ -27,6 +27,6 @@ __all__ = [
     "CoastdownRoadLoad", "Config", "ConfigError", "ControllerConfig", "LoopConfig", "PhysicalRoadLoad",
     "PlantActuator", "PlantConfig", "PlantDriver", "PlantPressure", "PlantShaft", "PlantTorqueCell", "RigConfig",
     "RunConfig", "SupervisorConfig", "VehicleConfig",
-    "codec_problem", "dump_yaml", "lbf_to_si", "load", "load_config", "load_plant", "parse_set",
-    "safety_violations", "si_to_lbf", "unsafe_settings",
+    "codec_problem", "dump_yaml", "lbf_to_si", "load", "load_config", "load_plant", "load_stored", "parse_set",
+    "safety_violations", "si_to_lbf", "stored_document", "unsafe_settings",
 ]

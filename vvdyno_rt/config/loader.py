@@ -139,6 +139,23 @@ def _read_yaml(path: Path) -> dict:
             data = fh.read(MAX_FILE_BYTES + 1)
     except OSError as e:
         raise ConfigError(f"{path}: cannot read config file: {e.strerror or e}") from None
+    return _document(data, str(path))
+
+
+def stored_document(text: str | bytes, where: str) -> dict:
+    """A configuration stored in a run database (meta config_yaml / plant_yaml), parsed as strictly as a config
+    file (size, UTF-8, no aliases, nesting, duplicate keys, a mapping of sections); a ConfigError names `where`."""
+    if not isinstance(text, (str, bytes)):
+        raise ConfigError(f"{where}: expected the stored YAML text, got {type(text).__name__}")
+    return _document(text.encode("utf-8", "surrogatepass") if isinstance(text, str) else text, where)
+
+
+def load_stored(model: type[BaseModel], text: str | bytes, where: str) -> BaseModel:
+    """`model` from a stored configuration (stored_document), validated as a config file is."""
+    return load(model, base=stored_document(text, where), base_source=where)
+
+
+def _document(data: bytes, path: str) -> dict:
     if len(data) > MAX_FILE_BYTES:
         raise ConfigError(f"{path}: config file larger than {MAX_FILE_BYTES // 1024} KiB")
     try:
@@ -319,16 +336,19 @@ def load(
     *,
     set_prefix: str = "",
     check_codec: bool = False,
+    base_source: str = "",
 ) -> BaseModel:
     """Embedded defaults <- each file in order <- each --set; validate; raise ConfigError on any problem.
 
     ``set_prefix``: how the --set items were given (``plant.`` for the plant config), for the messages.
+    ``base_source``: where ``base`` came from (a stored config's meta key), for the messages.
     ``check_codec``: also build the CAN codec (DBC file, signal map, E2E exemptions) so a bad catalogue is a
     ConfigError now, not a traceback once the bus is open."""
     origin: dict[str, str] = {}
     # start from the embedded defaults as a document, so a partial override of a tagged union
     # (`--set vehicle.road_load.crr=0`) keeps its `kind`
-    doc: dict = _deep_merge(model().model_dump(mode="json"), dict(base or {}), {}, "")
+    doc: dict = _deep_merge(model().model_dump(mode="json"), dict(base or {}), origin if base_source else {},
+                            base_source)
     for f in files:
         p = Path(f)
         doc = _deep_merge(doc, _read_yaml(p), origin, str(p))

@@ -1,7 +1,8 @@
 """Drive cycles: the shipped EPA/UN traces (1 Hz, m/s) or a user CSV, scaled and floored like the paper's UDDS.
 
 A CSV has a header row with `time_s,speed_mps` (or `time_s,speed_mph` / `time_s,speed_kmh`), strictly
-increasing times and non-negative finite speeds. Errors name the file and the line.
+increasing times from 0 to MAX_CYCLE_S at least MIN_CYCLE_STEP_S apart, and non-negative finite speeds. Errors name
+the file and the line.
 """
 
 from __future__ import annotations
@@ -65,6 +66,8 @@ def _bisect(ts: tuple[float, ...], t: float) -> int:
 
 #: a cycle file larger than this is refused (the shipped ones are < 40 kB; 1 Hz for 10 days is ~ 10 MB)
 MAX_CYCLE_BYTES = 16 * 1024 * 1024
+MAX_CYCLE_S = 86_400.0  # a trace longer than a day is not a drive cycle (a time in ms or ns by mistake)
+MIN_CYCLE_STEP_S = 1e-3  # rows closer than one loop period (1 kHz) cannot be followed: a unit mistake
 
 
 def read_csv(path: str | Path) -> tuple[list[float], list[float]]:
@@ -120,8 +123,14 @@ def _rows(p: Path, reader) -> tuple[list[float], list[float]]:
             raise ConfigError(f"{p}:{line}: speed must be >= 0, got {v}")
         if v * factor > 100.0:
             raise ConfigError(f"{p}:{line}: speed {v:g} {header[1][6:]} is beyond any drive cycle (expected ≤ 100 m/s)")
+        if not 0.0 <= t <= MAX_CYCLE_S:
+            raise ConfigError(f"{p}:{line}: time {t:g} s is outside a drive cycle (expected 0 to {MAX_CYCLE_S:g} s; "
+                              "time_s is in seconds)")
         if ts and t <= ts[-1]:
             raise ConfigError(f"{p}:{line}: time must increase strictly ({t} after {ts[-1]})")
+        if ts and t - ts[-1] < MIN_CYCLE_STEP_S:
+            raise ConfigError(f"{p}:{line}: time step {t - ts[-1]:.3g} s after {ts[-1]:g} s is below one loop period "
+                              f"(expected ≥ {MIN_CYCLE_STEP_S:g} s; time_s is in seconds)")
         ts.append(t)
         vs.append(v * factor)
     return ts, vs

@@ -21,10 +21,9 @@ from functools import cached_property
 from pathlib import Path
 
 import numpy as np
-import yaml
 
 from vvdyno_rt.reports import metrics as M
-from vvdyno_rt.config import Config, PlantConfig
+from vvdyno_rt.config import Config, ConfigError, PlantConfig, load_stored, stored_document
 from vvdyno_rt.flags import State
 from vvdyno_rt.telemetry.rundb import read_events, read_meta, read_samples
 from vvdyno_rt.units import MPH_MPS, PSI_PA, RPM_RAD_S
@@ -68,8 +67,8 @@ class Run:
         if not py:
             return None
         try:
-            return PlantConfig.model_validate(yaml.safe_load(py) or {}).shaft.j_shaft_kgm2
-        except Exception:  # noqa: BLE001 - a foreign or damaged meta: the rig's values
+            return load_stored(PlantConfig, py, "meta plant_yaml").shaft.j_shaft_kgm2
+        except ConfigError:  # a foreign or damaged meta: the rig's values (the report's notes say so)
             return None
 
     @property
@@ -88,18 +87,35 @@ def load_run(path: str | Path) -> Run:
     except Exception as e:  # sqlite3.DatabaseError and friends: not a run database
         raise ReportError(f"{p}: not a vvdyno-rt run database ({e})") from None
     notes = []
-    try:
-        cfg = Config.model_validate(yaml.safe_load(meta.get("config_yaml") or "") or {})
-    except Exception as e:
+    raw = meta.get("config_yaml")
+    if raw:  # validated as strictly as a config file: a damaged one is an error, not silently the defaults
+        try:
+            cfg = load_stored(Config, raw, f"{p}: meta config_yaml")
+        except ConfigError as e:
+            raise ReportError(str(e)) from None
+    else:
         cfg = Config()
-        notes.append(f"config_yaml in the run database did not load ({type(e).__name__}); embedded defaults used")
+        notes.append("no config_yaml in the run database: embedded defaults used")
     n = len(s["t_s"])
     if n == 0:
         raise ReportError(f"{p}: the run has no samples")
     if n < MIN_SAMPLES:
         raise ReportError(f"{p}: the run has only {n} samples; a report needs at least {MIN_SAMPLES}")
-    states = s["state"]
     tk_all = s["tick"]
+    bad = np.flatnonzero(np.diff(tk_all) <= 0)  # the rows come ordered by tick: a repeat is a duplicate
+    if len(bad):
+        i = int(bad[0]) + 1
+        raise ReportError(f"{p}: samples row {i + 1}: tick {int(tk_all[i])} appears twice: expected one row per tick "
+                          "(a damaged or merged database)")
+    t_all = s["t_s"]
+    fin = np.isfinite(t_all)
+    back = np.flatnonzero(np.diff(t_all[fin]) <= 0)
+    if len(back):
+        rows = np.flatnonzero(fin)
+        i = int(rows[int(back[0]) + 1])
+        raise ReportError(f"{p}: samples row {i + 1} (tick {int(tk_all[i])}): t_s {float(t_all[i]):.9g} does not come "
+                          "after the row before it: expected time increasing with the tick")
+    states = s["state"]
     run_tk = tk_all[states == STATE_RUNNING]
     missing = (int(run_tk[-1] - run_tk[0] + 1) - int(((tk_all >= run_tk[0]) & (tk_all <= run_tk[-1])).sum())
                if len(run_tk) else None)
@@ -194,10 +210,10 @@ def cycle_name(run: Run) -> str:
     py = run.meta.get("plant_yaml")
     if py:
         try:
-            d = (yaml.safe_load(py) or {}).get("driver") or {}
-            if d.get("cycle"):
+            d = stored_document(py, "meta plant_yaml").get("driver") or {}
+            if isinstance(d, dict) and d.get("cycle"):
                 return f"{str(d['cycle']).upper()} × {d.get('speed_scale', 1):g}"
-        except Exception:  # noqa: BLE001
+        except ConfigError:
             pass
     return "not recorded"
 

@@ -17,9 +17,8 @@ import json
 from pathlib import Path
 
 import numpy as np
-import yaml
 
-from vvdyno_rt.config import Config
+from vvdyno_rt.config import Config, load_stored
 from vvdyno_rt.telemetry.rundb import read_meta, read_samples
 from vvdyno_rt.units import MPH_MPS
 
@@ -233,10 +232,8 @@ def make(db: str | Path, out: str | Path) -> dict:
     plt = _plt()
     out_dir = Path(out)
     out_dir.mkdir(parents=True, exist_ok=True)
-    try:
-        cfg = Config.model_validate(yaml.safe_load(meta.get("config_yaml") or "") or {})
-    except Exception:  # noqa: BLE001 - as report: the embedded defaults (the ratio sets only the mph axes)
-        cfg = Config()
+    raw = meta.get("config_yaml")  # as report: validated as strictly as a config file (ConfigError: exit 2)
+    cfg = load_stored(Config, raw, f"{db}: meta config_yaml") if raw else Config()
     ratio = cfg.vehicle.ratio_m_per_rad
     kind = res.get("kind") or meta["mode"].split("-", 1)[1]
     if kind == "response":
