@@ -18,7 +18,21 @@ if _TESTS not in sys.path:  # also works with --import-mode=importlib
 from harness.vcan_guest import VcanGuestPlugin  # noqa: E402
 
 
+def _compile_the_package() -> None:
+    """Bytecode for vvdyno_rt/ before the tests start their processes. With PYTHONDONTWRITEBYTECODE set (these
+    machines set it) no process writes any, so every daemon, emulator and CLI a test starts compiled the package
+    from source again: 0.4 s a start here, seconds in the QEMU guest (which reads this tree over 9p). compileall
+    writes regardless of the variable, only what is missing or stale; the guest uses what the host wrote."""
+    import compileall
+
+    from harness.vcan_guest import in_guest
+
+    if not in_guest():
+        compileall.compile_dir(str(Path(_TESTS).parent / "vvdyno_rt"), quiet=1, workers=1)
+
+
 def pytest_configure(config: pytest.Config) -> None:
+    _compile_the_package()
     if not config.pluginmanager.has_plugin("vvdyno-vcan-guest"):
         config.pluginmanager.register(VcanGuestPlugin(config), "vvdyno-vcan-guest")
     if not config.pluginmanager.has_plugin("vvdyno-systemd-guest"):

@@ -8,6 +8,7 @@ import json
 import signal
 import subprocess
 import sys
+import threading
 import time
 
 import pytest
@@ -65,8 +66,18 @@ def test_enable_runs_killed_it_expires_and_a_wrong_key_is_refused_and_counted(hu
         op = subprocess.Popen([sys.executable, "-m", "vvdyno_rt", "operate", "enable", *rig.sets(), *rig.bus_args(),
                                "--operator", "alice", "--json"], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                               text=True)
+        lines: list[dict] = []
+        reader = threading.Thread(target=lambda: lines.extend(json.loads(x) for x in op.stdout if x.strip()),
+                                  daemon=True)
+        reader.start()
         try:
             assert probe.wait_state(RUNNING, 30), diagnose(tmp_path, probe)
+            # operate reports what it sees on the bus: RUNNING, in its own output, before it is killed (it samples
+            # the daemon's ControllerStatus once a refresh, and a loaded machine may start it late)
+            t_end = time.monotonic() + 30
+            while not any(x.get("state") == "RUNNING" for x in list(lines)) and time.monotonic() < t_end:
+                time.sleep(0.05)
+            assert any(x.get("state") == "RUNNING" for x in list(lines)), lines
             time.sleep(1.0)
             assert probe.controller_state() == RUNNING  # kept alive past enable_timeout_ms (500 ms)
             t_kill = time.monotonic()
@@ -83,9 +94,8 @@ def test_enable_runs_killed_it_expires_and_a_wrong_key_is_refused_and_counted(hu
         print(f"operate killed -> first safe DynoCommand: {expiry_ms:.0f} ms (enable_timeout_ms 500)")
         # the last refresh came up to one refresh period (125 ms) before the kill; the enable lasts 500 ms after it
         assert 500 - 125 - 50 <= expiry_ms <= 500 + 100, expiry_ms
-        lines = [json.loads(x) for x in op.stdout.read().splitlines() if x.strip()]
+        reader.join(10)
         assert lines and all(x["operator"] == "alice" for x in lines)
-        assert any(x.get("state") == "RUNNING" for x in lines)
         # disable: a no-op from READY, then status still READY
         dis = operate(rig, "disable")
         assert dis.returncode == 0 and json.loads(dis.stdout.splitlines()[-1])["state"] == "READY", dis.stderr
