@@ -226,6 +226,37 @@ def test_units_bring_up_the_bus_and_the_daemon_is_active_only_after_ready(instal
     record_property("ready_to_active_ms", round((t_active - t_ready).total_seconds() * 1e3, 1))
 
 
+def test_journal_holds_rt_setup_every_state_change_and_the_fault_with_its_code(running):
+    inv = running
+    sh("systemctl", "kill", "--kill-who=main", "-s", "SIGUSR1", EMU)  # the emulator's torque cell goes silent
+    try:
+        fault = wait(lambda: next((e for e in events(RT, inv) if e.get("event") == "fault"), None), 60.0,
+                     "a fault line after the torque cell went silent")
+    finally:
+        sh("systemctl", "kill", "--kill-who=main", "-s", "SIGUSR1", EMU)  # cell back
+    ev = events(RT, inv)
+    setup = [e for e in ev if e.get("event") == "rt_setup"]
+    assert setup and "granted" in setup[0] and "refused" in setup[0], ev[:5]
+    states = [(e["from"], e["to"]) for e in ev if e.get("event") == "state"]
+    # start-up, then (a loaded guest may add gap resumes RUNNING -> READY -> RUNNING, each logged) the fault
+    assert states[:2] == [("WAIT_SENSORS", "READY"), ("READY", "RUNNING")], (states, diag())
+    to_fault = [i for i, (a, b) in enumerate(states) if b == "FAULT"]
+    assert to_fault and all(b in ("READY", "RUNNING") for _, b in states[2:to_fault[0]]), (states, diag())
+    gaps = [e for e in ev if e.get("event") == "state" and e.get("reason") == "gap"]
+    assert all("gap_ms" in e for e in gaps), gaps
+    assert fault["fault"] == "STALE_SENSOR" and fault["code"] == 1 and fault["level"] == "error", fault
+    assert "age_ms" in fault and "t_s" in fault and "timestamp" in fault, fault
+    # the daemon's own lines are one format: JSON objects with an event and a level
+    # (this invocation's main process: the PID of its rt_setup line -- not MainPID now, which a watchdog restart
+    # in a starved guest would have moved on to the next invocation)
+    lines = journal(RT, inv)
+    pid = next((str(e.get("_PID")) for e in lines if e["json"] and e["json"].get("event") == "rt_setup"), None)
+    own = [e for e in lines if pid is not None and str(e.get("_PID")) == pid]
+    assert own and all(e["json"] and "event" in e["json"] and "level" in e["json"] for e in own), \
+        ([e["MESSAGE"] for e in own if not e["json"]][:5], pid, show(RT, "MainPID", "NRestarts", "InvocationID"), diag())
+    # the fault stays latched: the watchdog test next stops the process and its restart is the next RUNNING (a
+    # restart here would cost another ~25 s guest start)
+
 
 def _truth_rows(path: Path, t_from_ns: int) -> list[tuple[int, float]]:
     con = sqlite3.connect(f"file:{path}?mode=ro", uri=True, timeout=10)
@@ -234,7 +265,6 @@ def _truth_rows(path: Path, t_from_ns: int) -> list[tuple[int, float]]:
                            (t_from_ns,)).fetchall()
     finally:
         con.close()
-
 
 
 def test_watchdog_kills_a_stopped_daemon_restart_brings_it_back_with_a_new_run_database(running, record_property):
@@ -311,37 +341,6 @@ def test_stop_leaves_the_safe_command_last_on_the_bus(running):
     assert len(frames) > 0.5 * RATE_HZ, log.read_text()[-2000:]
     assert any(d["DC_Enable"] == 1 for d in frames), "no enabled command before the stop"
     assert frames[-1]["DC_U"] == 0.0 and frames[-1]["DC_Enable"] == 0, frames[-3:]
-
-
-def test_journal_holds_rt_setup_every_state_change_and_the_fault_with_its_code(running):
-    inv = running
-    sh("systemctl", "kill", "--kill-who=main", "-s", "SIGUSR1", EMU)  # the emulator's torque cell goes silent
-    try:
-        fault = wait(lambda: next((e for e in events(RT, inv) if e.get("event") == "fault"), None), 60.0,
-                     "a fault line after the torque cell went silent")
-    finally:
-        sh("systemctl", "kill", "--kill-who=main", "-s", "SIGUSR1", EMU)  # cell back
-    ev = events(RT, inv)
-    setup = [e for e in ev if e.get("event") == "rt_setup"]
-    assert setup and "granted" in setup[0] and "refused" in setup[0], ev[:5]
-    states = [(e["from"], e["to"]) for e in ev if e.get("event") == "state"]
-    # start-up, then (a loaded guest may add gap resumes RUNNING -> READY -> RUNNING, each logged) the fault
-    assert states[:2] == [("WAIT_SENSORS", "READY"), ("READY", "RUNNING")], (states, diag())
-    to_fault = [i for i, (a, b) in enumerate(states) if b == "FAULT"]
-    assert to_fault and all(b in ("READY", "RUNNING") for _, b in states[2:to_fault[0]]), (states, diag())
-    gaps = [e for e in ev if e.get("event") == "state" and e.get("reason") == "gap"]
-    assert all("gap_ms" in e for e in gaps), gaps
-    assert fault["fault"] == "STALE_SENSOR" and fault["code"] == 1 and fault["level"] == "error", fault
-    assert "age_ms" in fault and "t_s" in fault and "timestamp" in fault, fault
-    # the daemon's own lines are one format: JSON objects with an event and a level
-    # (this invocation's main process: the PID of its rt_setup line -- not MainPID now, which a watchdog restart
-    # in a starved guest would have moved on to the next invocation)
-    lines = journal(RT, inv)
-    pid = next((str(e.get("_PID")) for e in lines if e["json"] and e["json"].get("event") == "rt_setup"), None)
-    own = [e for e in lines if pid is not None and str(e.get("_PID")) == pid]
-    assert own and all(e["json"] and "event" in e["json"] and "level" in e["json"] for e in own), \
-        ([e["MESSAGE"] for e in own if not e["json"]][:5], pid, show(RT, "MainPID", "NRestarts", "InvocationID"), diag())
-    # the fault stays latched: the next test stops the daemon (a restart here would cost a ~25 s guest start)
 
 
 def test_bad_config_fails_the_unit_with_status_2_and_the_journal_names_the_field(installed):

@@ -83,12 +83,12 @@ def _closed_loop_then_sigterm(rig, tmp_path, lockstep, files=()):
     probe, emu, dmn, db, truth = start_pair(rig, tmp_path, daemon_args=["--autostart", *layers], lockstep=lockstep)
     try:
         assert probe.wait_state(RUNNING, 60 * SLOW), diagnose(tmp_path, probe)
-        t_run = 12.0 if not IN_GUEST else 20.0
+        t_run = 12.0
         time.sleep(t_run)
         assert probe.controller_state() == RUNNING, diagnose(tmp_path, probe)
         rc, summary = finish(dmn, signal.SIGTERM, timeout=30 * SLOW)
         assert rc == 0, diagnose(tmp_path, probe)
-        time.sleep(0.3 * SLOW)
+        probe.quiet("DynoCommand", 0.3 * min(SLOW, 3.0))
         cmds = probe.decoded("DynoCommand")
         # the daemon's last frame: U = 0, enable off; before it, enabled commands while RUNNING
         assert cmds[-1][1]["DC_U"] == 0.0 and cmds[-1][1]["DC_Enable"] == 0
@@ -281,7 +281,9 @@ def test_sigkill_daemon_emulator_goes_to_zero_within_timeout(rig, tmp_path):
         dmn.kill()  # SIGKILL: no last frame from the daemon
         dmn.wait()
         t_kill = time.monotonic()
-        time.sleep(1.0 * SLOW)
+        # the emulator runs on in real time (its drive timeout is 3 periods): a second of it after the kill, three
+        # in the guest, whose processes stall for tens of ms at worst
+        time.sleep(3.0 if IN_GUEST else 1.0)
         finish(emu, timeout=30 * SLOW)
     finally:
         probe.close()

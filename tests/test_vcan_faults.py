@@ -149,7 +149,9 @@ def test_interop_and_faults_on_vcan(rig, tmp_path, capsys):
         emu, dmn = pr.emulator, pr.daemon
         assert probe.wait_state(int(State.READY), 5 * ev) or probe.controller_state() is not None
         reset_to_running(probe, ev, tmp_path)  # enable via ControlRequest (no --autostart here)
-        time.sleep(1.0 * slow)
+        # waits below count the daemon's ticks (its DynoCommands), not seconds: the guest's daemon keeps its
+        # period, where a sleep scaled for the guest's slowest moment wasted a minute of this test
+        assert probe.ticks(100, ev), diagnose(tmp_path, probe)
         cod = Codec(CanConfig(interface="socketcan", channel=ch))
 
         # 1. cansend: a TorqueCell frame with a bad CRC (counted, rejected; one is not enough to fault)
@@ -157,7 +159,7 @@ def test_interop_and_faults_on_vcan(rig, tmp_path, capsys):
         bad = bytearray(good.data)
         bad[0] ^= 0x5A
         cansend(ch, can.Message(arbitration_id=good.arbitration_id, data=bytes(bad), is_extended_id=False))
-        time.sleep(0.5 * slow)
+        assert probe.ticks(50, ev), diagnose(tmp_path, probe)
         assert_running(probe, "after one bad-CRC frame", tmp_path)
 
         # 2. a second sender on the TorqueCell ID: a stream with its own counter, three frames a period, kept
@@ -175,7 +177,7 @@ def test_interop_and_faults_on_vcan(rig, tmp_path, capsys):
             times["second_sender_to_safe_s"] = safe_after(probe, t_second, 1.0 * slow)
         if probe.controller_state() == FAULT:
             reset_to_running(probe, ev, tmp_path)
-        time.sleep(0.5 * slow)
+        assert probe.ticks(50, ev), diagnose(tmp_path, probe)
 
         # 3. the torque cell goes silent: safe command within 5 periods of the staleness limit
         t_mute = time.monotonic()
@@ -194,15 +196,15 @@ def test_interop_and_faults_on_vcan(rig, tmp_path, capsys):
         n_replay = 4
         for _ in range(n_replay):
             cansend(ch, replay)
-        time.sleep(0.3 * slow)
+        assert probe.ticks(30, ev), diagnose(tmp_path, probe)  # FAULT: the daemon sends its safe command each tick
         emu.send_signal(signal.SIGUSR1)
-        time.sleep(0.3 * slow)
+        assert probe.ticks(30, ev), diagnose(tmp_path, probe)
         reset_to_running(probe, ev, tmp_path)
 
         # 4. the interface goes down and comes back: fault, no crash, recovery after reset
         t_down = time.monotonic()
         subprocess.run(["ip", "link", "set", ch, "down"], check=True)
-        time.sleep(0.3 * slow)
+        time.sleep(1.0 if IN_GUEST else 0.3)  # no frame can show the daemon's ticks now: 100 (30) of them
         subprocess.run(["ip", "link", "set", ch, "up"], check=True)
         assert probe.wait_state(FAULT, ev), f"link down did not fault the daemon\n{diagnose(tmp_path, probe)}"
         # no frame leaves while the link is down (the drive's own 10 ms timeout stops the dyno): the
@@ -221,12 +223,12 @@ def test_interop_and_faults_on_vcan(rig, tmp_path, capsys):
         n_flood = int(2.0 * rig.rate_hz * factor)
         subprocess.run([need("cangen"), ch, "-g", f"{gap_ms:g}", "-I", "7A5", "-L", "8", "-n", str(n_flood)],
                        check=True, timeout=5 * ev)
-        time.sleep(0.5 * slow)
+        assert probe.ticks(50, ev), diagnose(tmp_path, probe)
         assert_running(probe, "after the flood of unknown IDs", tmp_path)
 
         # 6. SIGTERM: the last DynoCommand is safe
         rc, summary = finish(dmn, signal.SIGTERM, timeout=2 * ev)
-        time.sleep(0.3 * slow)
+        probe.quiet("DynoCommand", 1.0 if IN_GUEST else 0.3)
         assert rc == 0, diagnose(tmp_path, probe)
         last = probe.decoded("DynoCommand")[-1][1]
         assert last["DC_U"] == 0.0 and last["DC_Enable"] == 0

@@ -229,6 +229,7 @@ class Probe:
         # SocketCAN: kernel filters for what the probe watches (a flood of other IDs must not load it)
         self.bus = rig.open_bus([self.codec.messages[n].frame_id for n in ("DynoCommand", "ControllerStatus")])
         self.frames: list[tuple[float, can.Message]] = []
+        self._counts: dict[int, int] = {}  # frames seen per ID
         self._stop = False
         self._lock = threading.Lock()
         self._t = threading.Thread(target=self._run, daemon=True)
@@ -293,6 +294,7 @@ class Probe:
             if m is not None:
                 with self._lock:
                     self.frames.append((time.monotonic(), m))
+                    self._counts[m.arbitration_id] = self._counts.get(m.arbitration_id, 0) + 1
 
     def send(self, msg: can.Message) -> None:
         self.bus.send(msg)
@@ -312,13 +314,53 @@ class Probe:
                 continue
         return out
 
+    def newest(self, name: str) -> dict | None:
+        """The newest decodable frame of `name` (decoding backwards from the end: a poll every 20 ms that decoded
+        every frame seen so far cost the TCG guest's CPU more the longer a test ran)."""
+        msg = self.codec.messages[name]
+        with self._lock:
+            frames = list(self.frames)
+        for _, m in reversed(frames):
+            if m.arbitration_id == msg.frame_id and not m.is_error_frame:
+                try:
+                    return msg.decode(m.data, decode_choices=False)
+                except Exception:  # noqa: BLE001 - injected garbage
+                    continue
+        return None
+
     def controller_state(self) -> int | None:
-        d = self.decoded("ControllerStatus")
-        return int(d[-1][1]["CS_State"]) if d else None
+        d = self.newest("ControllerStatus")
+        return int(d["CS_State"]) if d else None
 
     def fault_code(self) -> int | None:
-        d = self.decoded("ControllerStatus")
-        return int(d[-1][1]["CS_FaultCode"]) if d else None
+        d = self.newest("ControllerStatus")
+        return int(d["CS_FaultCode"]) if d else None
+
+    def count(self, name: str) -> int:
+        with self._lock:
+            return self._counts.get(self.codec.messages[name].frame_id, 0)
+
+    def ticks(self, n: int, timeout: float) -> bool:
+        """Until the daemon has sent n more DynoCommands (one a tick): n of its ticks have run since the call,
+        whatever the machine's speed -- where a fixed sleep scaled for the slowest guest wastes the fast case."""
+        end = time.monotonic() + timeout
+        target = self.count("DynoCommand") + n
+        while time.monotonic() < end:
+            if self.count("DynoCommand") >= target:
+                return True
+            time.sleep(0.01)
+        return False
+
+    def quiet(self, name: str = "DynoCommand", quiet_s: float = 0.3, timeout: float = 30.0) -> None:
+        """Until no `name` frame has arrived for quiet_s: what was in flight when its sender stopped is in."""
+        fid = self.codec.messages[name].frame_id
+        end = time.monotonic() + timeout
+        while time.monotonic() < end:
+            with self._lock:
+                last = next((t for t, m in reversed(self.frames) if m.arbitration_id == fid), 0.0)
+            if time.monotonic() - last >= quiet_s:
+                return
+            time.sleep(0.05)
 
     def wait_state(self, state: int, timeout: float) -> bool:
         end = time.monotonic() + timeout

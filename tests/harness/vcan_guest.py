@@ -26,6 +26,10 @@ Environment knobs:
   VVDYNO_GUEST_ENV          extra comma-separated env var names to pass into the guest
   VVDYNO_GUEST_CPU          qemu -cpu model (max)
   VVDYNO_GUEST_KERNEL_ARGS  appended to the kernel command line (e.g. "loglevel=7" to debug a boot)
+  VVDYNO_GUEST_OVERLAP      1 (default): a pytest session boots its guests as soon as it starts, runs the host's
+                            tests meanwhile and reports the guests' items last; 0: each guest when its first
+                            item comes, the host waiting
+  VVDYNO_GUEST_NICE         nice value of qemu (10): the host's tests keep their CPU, a guest takes the rest
 Inside the guest: VVDYNO_IN_GUEST=1 (no recursion; tests may use it to relax timing: Python there is
 ~15-25x slower), VVDYNO_GUEST_RESULT, VVDYNO_GUEST_NODEIDS. The guest sees the host's files at the
 same paths, except /proc /sys /dev /run and /tmp: /tmp is a guest-private tmpfs (or, when the checkout,
@@ -576,11 +580,16 @@ def _systemd_units(job: Path) -> dict[str, str]:
 
 
 def _die_with_parent() -> None:
-    """preexec_fn: SIGKILL qemu when the process that started it dies (PR_SET_PDEATHSIG)."""
+    """preexec_fn: SIGKILL qemu when the process that started it dies (PR_SET_PDEATHSIG); qemu niced
+    (VVDYNO_GUEST_NICE, 10) so that host tests running beside a guest keep their CPU."""
     try:
         import ctypes
         ctypes.CDLL(None, use_errno=True).prctl(1, 9, 0, 0, 0)
     except Exception:  # noqa: BLE001 - best effort
+        pass
+    try:
+        os.nice(_env_int("VVDYNO_GUEST_NICE", 10))
+    except OSError:
         pass
 
 
@@ -827,9 +836,8 @@ class VcanGuestPlugin:
             tr.write_line(msg)
 
     # -- inside the guest -------------------------------------------------------------------------
-    @pytest.hookimpl(trylast=True)
-    def pytest_collection_modifyitems(self, session, config, items):
-        if not self.in_guest or not os.environ.get(ENV_NODEIDS):
+    def _keep_wanted(self, config, items) -> None:
+        if not os.environ.get(ENV_NODEIDS):
             return
         wanted = set(Path(os.environ[ENV_NODEIDS]).read_text().split("\n")) - {""}
         keep = [i for i in items if i.nodeid in wanted]
@@ -869,6 +877,24 @@ class VcanGuestPlugin:
                 self._out = None
 
     # -- on the host --------------------------------------------------------------------------------
+    def _overlap(self) -> bool:
+        return not self.in_guest and not self.passive and os.environ.get("VVDYNO_GUEST_OVERLAP", "1") != "0"
+
+    @pytest.hookimpl(trylast=True)
+    def pytest_collection_modifyitems(self, session, config, items):  # noqa: F811 - the guest-side one is above
+        if self.in_guest:
+            self._keep_wanted(config, items)
+            return
+        if self._overlap():  # this kind's items last: the host's tests run while the guest works
+            items[:] = [i for i in items if not self._mine(i)] + [i for i in items if self._mine(i)]
+
+    @pytest.hookimpl(tryfirst=True)
+    def pytest_runtestloop(self, session):
+        """With overlap: boot the guest before the first test (it runs its items while the host runs its own)."""
+        if (self._overlap() and not session.config.option.collectonly and self.run is None
+                and any(self._for_guest(i) for i in session.items) and self.mode().mode == "guest"):
+            self._start(session)
+
     def pytest_runtest_setup(self, item):
         if self.passive or not self._mine(item):
             return
@@ -907,7 +933,7 @@ class VcanGuestPlugin:
         if st is not None:
             st.teardown_exact(nextitem)
         if nextitem is None or not self._for_guest(nextitem):
-            # never run host tests while qemu eats both CPUs: wait for the guest to finish
+            # without overlap, no host test runs while qemu eats both CPUs: wait for the guest to finish
             self._finish_run()
         return True
 
