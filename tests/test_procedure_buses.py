@@ -82,3 +82,41 @@ def test_the_guard_sees_a_procedure_that_does_start_its_processes(no_process, tm
     monkeypatch.chdir(tmp_path)
     with pytest.raises(AssertionError, match="a process was started"):
         main(["verify", "response", "--interface", "remote", "--no-db"])
+
+
+def _ip(*argv: str) -> None:
+    subprocess.run(["ip", "link", *argv], check=True, capture_output=True, timeout=30)
+
+
+@pytest.mark.vcan
+def test_on_a_hardware_can_card_the_procedures_exit_2_whatever_its_name(vcan_channel, no_process, capsys, tmp_path,
+                                                                         monkeypatch):
+    """The real kernel's view, not a fake sysfs: in the vcan guest QEMU emulates a Kvaser PCIcan card (SJA1000,
+    the kvaser_pci driver), can0 -- a CAN device that is hardware to the kernel. identify and verify on it: exit 2
+    before any process, naming the device; renamed vcan5 it is refused the same; the guest's vcan0 is accepted."""
+    from harness.vcan_guest import in_guest
+
+    card = Path("/sys/class/net/can0")
+    if not card.exists():
+        if in_guest():
+            pytest.fail("the vcan guest has no can0: the emulated kvaser_pci card did not come up (console log)")
+        pytest.skip("no hardware CAN device on this machine (the QEMU guest has an emulated one)")
+    assert int((card / "type").read_text()) == ARPHRD_CAN and "/devices/virtual/" not in os.path.realpath(card)
+    assert emulator_bus_refusal("socketcan", vcan_channel) is None  # the control: the guest's vcan0 is accepted
+    monkeypatch.chdir(tmp_path)
+    name = "can0"
+    try:
+        for rename_to in (None, "vcan5"):
+            if rename_to:
+                _ip("set", name, "down")
+                _ip("set", name, "name", rename_to)
+                name = rename_to
+            for argv in (["identify", "--interface", "socketcan", "--channel", name],
+                         ["verify", "inertia", "--interface", "socketcan", "--channel", name]):
+                assert main(argv) == 2, argv
+                err = capsys.readouterr().err
+                assert "not a virtual bus" in err and "hardware device" in err and f"--channel {name}" in err, err
+        assert not list(tmp_path.iterdir())  # nothing written
+    finally:
+        if name != "can0":
+            _ip("set", name, "name", "can0")

@@ -29,6 +29,7 @@ Environment knobs:
   VVDYNO_GUEST_OVERLAP      1 (default): a pytest session boots its guests as soon as it starts, runs the host's
                             tests meanwhile and reports the guests' items last; 0: each guest when its first
                             item comes, the host waiting
+  VVDYNO_GUEST_HWCAN        1 (default): the vcan guest has an emulated PCI CAN card too (can0, kvaser_pci)
   VVDYNO_GUEST_NICE         nice value of qemu (10): the host's tests keep their CPU, a guest takes the rest
 Inside the guest: VVDYNO_IN_GUEST=1 (no recursion; tests may use it to relax timing: Python there is
 ~15-25x slower), VVDYNO_GUEST_RESULT, VVDYNO_GUEST_NODEIDS. The guest sees the host's files at the
@@ -81,7 +82,12 @@ INSTALL_HINT = "run tests/harness/install-guest-deps.sh (as root)"
 
 # Load order is computed from each module's .modinfo "depends="; these are the roots.
 REQUIRED_MODULES = ["virtio_pci", "9pnet_virtio", "9p", "can", "can_raw", "vcan"]
-OPTIONAL_MODULES = ["can_bcm", "can_gw", "can_isotp", "vxcan", "virtio_rng", "overlay"]  # overlay: systemd mode
+# overlay: systemd mode; kvaser_pci (sja1000, can-dev): the driver of the emulated PCI CAN card (HWCAN_ARGS)
+OPTIONAL_MODULES = ["can_bcm", "can_gw", "can_isotp", "vxcan", "virtio_rng", "overlay", "kvaser_pci"]
+# The vcan guest also has a CAN controller that is hardware to its kernel: QEMU's emulated Kvaser PCIcan
+# (SJA1000) on a bus of its own, nothing attached to the host -- can0 under /sys/devices/pci..., where a procedure
+# that would start the emulator must refuse it (tests/test_procedure_buses.py). VVDYNO_GUEST_HWCAN=0: without it.
+HWCAN_ARGS = ["-object", "can-bus,id=canbus0", "-device", "kvaser_pci,canbus=canbus0"]
 
 MARK_INIT_DONE = "vvdyno-guest: init done"
 MARK_STAGE2 = "vvdyno-guest: stage2 start"
@@ -580,15 +586,15 @@ def _systemd_units(job: Path) -> dict[str, str]:
 
 
 def _die_with_parent() -> None:
-    """preexec_fn: SIGKILL qemu when the process that started it dies (PR_SET_PDEATHSIG); qemu niced
-    (VVDYNO_GUEST_NICE, 10) so that host tests running beside a guest keep their CPU."""
+    """preexec_fn: SIGKILL qemu when the process that started it dies (PR_SET_PDEATHSIG); qemu's nice value
+    VVDYNO_GUEST_NICE (0)."""
     try:
         import ctypes
         ctypes.CDLL(None, use_errno=True).prctl(1, 9, 0, 0, 0)
     except Exception:  # noqa: BLE001 - best effort
         pass
     try:
-        os.nice(_env_int("VVDYNO_GUEST_NICE", 10))
+        os.nice(_env_int("VVDYNO_GUEST_NICE", 0))
     except OSError:
         pass
 
@@ -676,7 +682,7 @@ def start_guest(argv: list[str], cwd: str, extra_env: dict[str, str] | None = No
         "-fsdev", f"local,id=hostroot,path=/,security_model={secmodel},multidevs=remap",
         "-device", "virtio-9p-pci,fsdev=hostroot,mount_tag=host0",
         "-device", "virtio-rng-pci",
-    ]
+    ] + (HWCAN_ARGS if kind == "vcan" and os.environ.get("VVDYNO_GUEST_HWCAN", "1") != "0" else [])
     (job / "qemu.cmd").write_text(" ".join(shlex.quote(a) for a in run.qemu_argv) + "\n")
     run.t_start = time.monotonic()
     run._proc = subprocess.Popen(run.qemu_argv, stdin=subprocess.DEVNULL, stdout=subprocess.PIPE,
@@ -807,6 +813,9 @@ class VcanGuestPlugin:
         self.n_native = 0
         self.measured: list[tuple[str, list]] = []
         self._out = None
+        self._later: list[str] = []
+        self._scheduled = False  # overlap: this guest is started by a thread, after the guest before it
+        self._run_ready = threading.Event()
 
     # -- shared ---------------------------------------------------------------------------------
     def _mine(self, item) -> bool:
@@ -825,6 +834,9 @@ class VcanGuestPlugin:
         return self.decision
 
     def _say(self, msg: str) -> None:
+        if threading.current_thread() is not threading.main_thread():  # a guest started beside the tests
+            self._later.append(msg)  # printed in the terminal summary (the terminal is the tests' now)
+            return
         tr = self.config.pluginmanager.get_plugin("terminalreporter")
         capman = self.config.pluginmanager.get_plugin("capturemanager")
         if tr is None:
@@ -888,12 +900,39 @@ class VcanGuestPlugin:
         if self._overlap():  # this kind's items last: the host's tests run while the guest works
             items[:] = [i for i in items if not self._mine(i)] + [i for i in items if self._mine(i)]
 
+    def _wants_guest(self, session) -> bool:
+        return self.run is None and any(self._for_guest(i) for i in session.items) and self.mode().mode == "guest"
+
     @pytest.hookimpl(tryfirst=True)
     def pytest_runtestloop(self, session):
-        """With overlap: boot the guest before the first test (it runs its items while the host runs its own)."""
-        if (self._overlap() and not session.config.option.collectonly and self.run is None
-                and any(self._for_guest(i) for i in session.items) and self.mode().mode == "guest"):
-            self._start(session)
+        """With overlap (the vcan plugin schedules both kinds): the first guest boots before the first test and
+        runs its items while the host runs its own; the next guest boots when it is done -- one guest at a time
+        beside the host's tests (two at once starved each other: a daemon start in the systemd guest took
+        longer than its unit's start timeout)."""
+        if self.kind != "vcan" or not self._overlap() or session.config.option.collectonly:
+            return
+        others = [session.config.pluginmanager.get_plugin("vvdyno-systemd-guest")]
+        queue = [p for p in [self, *others] if isinstance(p, VcanGuestPlugin) and p._wants_guest(session)]
+        if not queue:
+            return
+        queue[0]._start(session)
+        rest = queue[1:]
+        for p in rest:
+            p._scheduled = True
+
+        def chain() -> None:
+            prev = queue[0].run
+            for p in rest:
+                if prev is not None:
+                    prev.wait()
+                try:
+                    p._start(session)
+                finally:
+                    p._run_ready.set()
+                prev = p.run
+
+        if rest:
+            threading.Thread(target=chain, name="guest-chain", daemon=True).start()
 
     def pytest_runtest_setup(self, item):
         if self.passive or not self._mine(item):
@@ -917,7 +956,10 @@ class VcanGuestPlugin:
             return None
         self.n_vcan += 1
         if self.run is None:
-            self._start(item.session)
+            if self._scheduled:
+                self._run_ready.wait()  # its turn after the guest before it (overlap)
+            if self.run is None:
+                self._start(item.session)
         reports = self._wait_for(item.nodeid)
         ihook = item.ihook
         ihook.pytest_runtest_logstart(nodeid=item.nodeid, location=item.location)
@@ -1057,6 +1099,8 @@ class VcanGuestPlugin:
             elif self.decision is not None and self.decision.mode == "skip":
                 terminalreporter.write_line(f"{self.kind}: tests skipped: {self.decision.reason}")
             return
+        for msg in self._later:
+            terminalreporter.write_line(msg)
         boot = f"booted in {run.boot_s:.1f} s" if run.boot_s is not None else "did not boot"
         ran = f"{self.n_vcan} tests in {run.run_s:.1f} s" if run.run_s is not None else f"{self.n_vcan} tests"
         line = (f"{self.kind} guest: {boot}, {ran} (qemu tcg, smp {run.smp}, {run.mem} MiB, kernel {run.kernel}); "

@@ -6,6 +6,15 @@ import argparse
 import importlib
 import sys
 
+class ShortErrorParser(argparse.ArgumentParser):
+    """argparse's parser with a two-line error (the long usage of `run` is ~8 lines): the message, which
+    names the option, and where to look. Exit 2 as argparse does. (Here, not in cli/common.py: that one pulls in
+    the config models and numpy, 0.5 s a start, which `finalize` -- every unit stop's ExecStopPost -- needs none of.)"""
+
+    def error(self, message: str):  # type: ignore[override]
+        self.exit(2, f"{self.prog}: {message}\n(see {self.prog} --help)\n")
+
+
 COMMANDS = ["design", "sim", "run", "emulate", "demo", "monitor", "operate", "check", "replay", "verify", "identify",
             "commission", "report", "export", "finalize"]
 
@@ -15,7 +24,6 @@ def build_parser(only: str | None = None) -> tuple[argparse.ArgumentParser, dict
     each module pulls in its own stack (scipy, matplotlib, the verification procedures), ~0.5 s on a PC and
     10-20 s in the CI guest for a daemon start or an ExecStopPost that needs none of it."""
     from vvdyno_rt import __version__
-    from vvdyno_rt.cli.common import ShortErrorParser
 
     parser = ShortErrorParser(prog="vvdyno-rt", description="Virtual-vehicle controller for a hydrostatic dynamometer (DSCC2014-6290).")
     parser.add_argument("--version", action="version", version=f"vvdyno-rt {__version__}")
@@ -49,7 +57,8 @@ def _keep_asammdf_out(argv: list[str]) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    _keep_asammdf_out(sys.argv[1:] if argv is None else argv)  # before anything imports can
+    if argv is None:  # a process of its own (not main([...]) called by a program, whose modules are its own)
+        _keep_asammdf_out(sys.argv[1:])  # before anything imports can
     from vvdyno_rt.errors import ConfigError, DesignError, InputError
 
     words = sys.argv[1:] if argv is None else argv

@@ -87,14 +87,6 @@ def new_db_ok(path, command: str) -> bool:
 InputError = _errors.InputError  # defined in vvdyno_rt/errors.py (the CLI catches it from there)
 
 
-class ShortErrorParser(argparse.ArgumentParser):
-    """argparse's parser with a two-line error (the long usage of `run` is ~8 lines): the message, which
-    names the option, and where to look. Exit 2 as argparse does."""
-
-    def error(self, message: str):  # type: ignore[override]
-        self.exit(2, f"{self.prog}: {message}\n(see {self.prog} --help)\n")
-
-
 def _number(text: str, kind=float) -> float:
     try:
         x = kind(text)
