@@ -59,8 +59,11 @@ def hub_rig(request, tmp_path):
     yield from _make_rig("hub", request, tmp_path)
 
 
-def start_pair(rig: Rig, tmp_path, *, daemon_args=(), emu_args=(), cycle="us06", lockstep=False):
-    probe = Probe(rig)
+def start_pair(rig: Rig, tmp_path, *, daemon_args=(), emu_args=(), cycle="us06", lockstep=False, files=()):
+    """files: config layers of both processes (and the probe's can: section), e.g. device profiles."""
+    probe = Probe(rig, tuple(files))
+    layers = [a for f in files for a in ("-c", f)]
+    daemon_args, emu_args = [*layers, *daemon_args], [*layers, *emu_args]
     truth = tmp_path / "truth.sqlite"
     sets = rig.sets()
     if lockstep:  # the plant advances one period per DynoCommand; the daemon steps on each TorqueCell frame
@@ -75,12 +78,14 @@ def start_pair(rig: Rig, tmp_path, *, daemon_args=(), emu_args=(), cycle="us06",
     return probe, pr.emulator, pr.daemon, db, truth
 
 
-def _closed_loop_then_sigterm(rig, tmp_path, lockstep, files=()):
+def _closed_loop_then_sigterm(rig, tmp_path, lockstep, files=(), both=()):
     """Closed loop on a US06 segment, then SIGTERM: the last DynoCommand is the safe one, a samples row per tick.
-    files: the daemon's config layers (the reference sim's too). Returns (the run's metrics over RUNNING, the offline
-    sim's on the same cycle segment)."""
+    files: the daemon's config layers (the reference sim's too); both: layers of both processes (device profiles:
+    the emulator speaks them). Returns (the run's metrics over RUNNING, the offline sim's on the same segment)."""
     layers = [a for f in files for a in ("-c", f)]
-    probe, emu, dmn, db, truth = start_pair(rig, tmp_path, daemon_args=["--autostart", *layers], lockstep=lockstep)
+    files = (*files, *both)
+    probe, emu, dmn, db, truth = start_pair(rig, tmp_path, daemon_args=["--autostart", *layers], lockstep=lockstep,
+                                            files=both)
     try:
         assert probe.wait_state(RUNNING, 60 * SLOW), diagnose(tmp_path, probe)
         t_run = 12.0
@@ -89,11 +94,11 @@ def _closed_loop_then_sigterm(rig, tmp_path, lockstep, files=()):
         rc, summary = finish(dmn, signal.SIGTERM, timeout=30 * SLOW)
         assert rc == 0, diagnose(tmp_path, probe)
         probe.quiet("DynoCommand", 0.3 * min(SLOW, 3.0))
-        cmds = probe.decoded("DynoCommand")
+        cmds = probe.commands()
         # the daemon's last frame: U = 0, enable off; before it, enabled commands while RUNNING
-        assert cmds[-1][1]["DC_U"] == 0.0 and cmds[-1][1]["DC_Enable"] == 0
+        assert cmds[-1][1] == 0.0 and not cmds[-1][2], cmds[-3:]
         if not lockstep:
-            assert sum(1 for _, d in cmds if d["DC_Enable"] == 1) > 0.8 * t_run * rig.rate_hz
+            assert sum(1 for _, _, en in cmds if en) > 0.8 * t_run * rig.rate_hz
         erc, esum = finish(emu, signal.SIGTERM, timeout=30 * SLOW)
         assert erc == 0
     finally:
@@ -273,8 +278,16 @@ def test_control_request_is_authenticated_and_the_enable_expires(hub_rig, tmp_pa
     assert any(e[2] == "enable_expired" for e in ev) and any(e[2] == "control_refused" for e in ev)
 
 
+PROFILES = ("config/devices/flange-t40.yaml", "config/devices/valve-d6.yaml")
+
+
 def test_sigkill_daemon_emulator_goes_to_zero_within_timeout(rig, tmp_path):
-    probe, emu, dmn, db, truth = start_pair(rig, tmp_path, daemon_args=["--autostart"])
+    """SIGKILL the daemon: no last frame, the emulated drive's own timeout takes U to 0. On vcan with the shipped
+    device profiles (tests/test_device_profiles.py): the emulator speaks the flange and the valve controller over
+    real SocketCAN (kernel filters on their IDs), the daemon drives through them, and the timeout holds in the
+    valve's own command frame."""
+    files = PROFILES if rig.interface == "socketcan" else ()
+    probe, emu, dmn, db, truth = start_pair(rig, tmp_path, daemon_args=["--autostart"], files=files)
     try:
         assert probe.wait_state(RUNNING, 60 * SLOW), diagnose(tmp_path, probe)
         time.sleep(3.0)

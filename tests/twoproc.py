@@ -224,10 +224,18 @@ def diagnose(tmp_path: Path, probe: "Probe | None" = None, db: Path | None = Non
 class Probe:
     """A third node on the bus: records every frame (with the monotonic time it arrived) and sends frames."""
 
-    def __init__(self, rig: Rig):
-        self.codec = Codec(rig.can_config())
+    def __init__(self, rig: Rig, files: tuple[str, ...] = ()):
+        """files: config layers whose can: section the processes use (a device profile: the drive's command is
+        then the profile's message, which `of("DynoCommand")` and the tick counts follow)."""
+        cfg = rig.can_config()
+        if files:
+            from vvdyno_rt.config import load_config
+
+            cfg = load_config(list(files)).can.model_copy(update={"interface": cfg.interface, "channel": cfg.channel,
+                                                                  "control_key_file": None})
+        self.codec = Codec(cfg)
         # SocketCAN: kernel filters for what the probe watches (a flood of other IDs must not load it)
-        self.bus = rig.open_bus([self.codec.messages[n].frame_id for n in ("DynoCommand", "ControllerStatus")])
+        self.bus = rig.open_bus([self._msg(n).frame_id for n in ("DynoCommand", "ControllerStatus")])
         self.frames: list[tuple[float, can.Message]] = []
         self._counts: dict[int, int] = {}  # frames seen per ID
         self._stop = False
@@ -299,13 +307,18 @@ class Probe:
     def send(self, msg: can.Message) -> None:
         self.bus.send(msg)
 
+    def _msg(self, name: str):  # noqa: ANN202
+        """Our message `name`; DynoCommand / DynoStatus: the drive profile's (ours by default)."""
+        return {"DynoCommand": self.codec.drive_command_message,
+                "DynoStatus": self.codec.drive_status_message}.get(name) or self.codec.messages[name]
+
     def of(self, name: str) -> list[tuple[float, can.Message]]:
-        fid = self.codec.messages[name].frame_id
+        fid = self._msg(name).frame_id
         with self._lock:
             return [(t, m) for t, m in self.frames if m.arbitration_id == fid and not m.is_error_frame]
 
     def decoded(self, name: str) -> list[tuple[float, dict]]:
-        msg = self.codec.messages[name]
+        msg = self._msg(name)
         out = []
         for t, m in self.of(name):
             try:
@@ -317,7 +330,7 @@ class Probe:
     def newest(self, name: str) -> dict | None:
         """The newest decodable frame of `name` (decoding backwards from the end: a poll every 20 ms that decoded
         every frame seen so far cost the TCG guest's CPU more the longer a test ran)."""
-        msg = self.codec.messages[name]
+        msg = self._msg(name)
         with self._lock:
             frames = list(self.frames)
         for _, m in reversed(frames):
@@ -327,6 +340,15 @@ class Probe:
                 except Exception:  # noqa: BLE001 - injected garbage
                     continue
         return None
+
+    def commands(self) -> list[tuple[float, float, bool]]:
+        """(arrival time, U, enable) of each drive command seen (the profile's message and scaling)."""
+        out = []
+        for t, m in self.of("DynoCommand"):
+            c = self.codec.decode_dyno_command(m)
+            if c is not None:
+                out.append((t, c.u, c.enable))
+        return out
 
     def controller_state(self) -> int | None:
         d = self.newest("ControllerStatus")
@@ -338,7 +360,7 @@ class Probe:
 
     def count(self, name: str) -> int:
         with self._lock:
-            return self._counts.get(self.codec.messages[name].frame_id, 0)
+            return self._counts.get(self._msg(name).frame_id, 0)
 
     def ticks(self, n: int, timeout: float) -> bool:
         """Until the daemon has sent n more DynoCommands (one a tick): n of its ticks have run since the call,
@@ -353,7 +375,7 @@ class Probe:
 
     def quiet(self, name: str = "DynoCommand", quiet_s: float = 0.3, timeout: float = 30.0) -> None:
         """Until no `name` frame has arrived for quiet_s: what was in flight when its sender stopped is in."""
-        fid = self.codec.messages[name].frame_id
+        fid = self._msg(name).frame_id
         end = time.monotonic() + timeout
         while time.monotonic() < end:
             with self._lock:

@@ -79,7 +79,15 @@ DYNO_FAULT_BITS: dict[int, str] = {
     1 << 4: "not ready",
     1 << 5: "emergency stop",
     1 << 6: "command conflict",
-    1 << 7: "reserved bit 7",
+    1 << 7: "interlock open",
+}
+
+#: the meaning of TorqueCell TC_Status (dbc/vvdyno.dbc): a cell frame with any of them set is not used
+CELL_STATUS_BITS: dict[int, str] = {
+    1 << 0: "speed invalid",
+    1 << 1: "torque invalid",
+    1 << 2: "overload",
+    1 << 3: "cell fault",
 }
 
 

@@ -26,11 +26,12 @@ Environment knobs:
   VVDYNO_GUEST_ENV          extra comma-separated env var names to pass into the guest
   VVDYNO_GUEST_CPU          qemu -cpu model (max)
   VVDYNO_GUEST_KERNEL_ARGS  appended to the kernel command line (e.g. "loglevel=7" to debug a boot)
-  VVDYNO_GUEST_OVERLAP      1 (default): a pytest session boots its guests as soon as it starts, runs the host's
-                            tests meanwhile and reports the guests' items last; 0: each guest when its first
-                            item comes, the host waiting
+  VVDYNO_GUEST_OVERLAP      0 (default): each guest when its first item comes, the host waiting; 1: a pytest
+                            session boots its first guest as soon as it starts and the next when that one is done,
+                            runs the host's tests meanwhile and reports the guests' items last (slower here: the
+                            host's SCHED_FIFO processes starve qemu)
   VVDYNO_GUEST_HWCAN        1 (default): the vcan guest has an emulated PCI CAN card too (can0, kvaser_pci)
-  VVDYNO_GUEST_NICE         nice value of qemu (10): the host's tests keep their CPU, a guest takes the rest
+  VVDYNO_GUEST_NICE         nice value of qemu (0)
 Inside the guest: VVDYNO_IN_GUEST=1 (no recursion; tests may use it to relax timing: Python there is
 ~15-25x slower), VVDYNO_GUEST_RESULT, VVDYNO_GUEST_NODEIDS. The guest sees the host's files at the
 same paths, except /proc /sys /dev /run and /tmp: /tmp is a guest-private tmpfs (or, when the checkout,
@@ -890,7 +891,9 @@ class VcanGuestPlugin:
 
     # -- on the host --------------------------------------------------------------------------------
     def _overlap(self) -> bool:
-        return not self.in_guest and not self.passive and os.environ.get("VVDYNO_GUEST_OVERLAP", "1") != "0"
+        # off by default: beside the host's suite a guest ran 4.5x slower (the host's SCHED_FIFO daemons and emulators
+        # preempt qemu outright) and the whole took longer than one after the other (docs/tests.md)
+        return not self.in_guest and not self.passive and os.environ.get("VVDYNO_GUEST_OVERLAP", "0") == "1"
 
     @pytest.hookimpl(trylast=True)
     def pytest_collection_modifyitems(self, session, config, items):  # noqa: F811 - the guest-side one is above

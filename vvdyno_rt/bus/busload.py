@@ -113,7 +113,9 @@ def bus_load_for_config(cfg=None) -> BusLoad:
     from vvdyno_rt.bus.codec import Codec
 
     codec = Codec(cfg)
-    # rx_messages() holds our TorqueCell only when it is the mapped cell message
-    own = [m for m in codec.tx_messages() if m.name != "TorqueCell"]
-    return bus_load(own + codec.rx_messages(), codec.cfg.bitrate,
+    # what is on the bus: the controller's own status, the automation's requests, and the device profiles' frames
+    # (the drive's command and status, the cell's message(s)) -- ours, or a vendor's instead
+    msgs = [codec.messages["ControllerStatus"], codec.messages["ControlRequest"], codec.drive_command_message,
+            codec.drive_status_message, *codec.cell_messages]
+    return bus_load(list({id(m): m for m in msgs}.values()), codec.cfg.bitrate,
                     warn_fraction=codec.cfg.busload_warn_fraction)

@@ -23,7 +23,11 @@ import can
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, field_validator, model_validator
 from pydantic_core import PydanticCustomError
 
-__all__ = ["CanConfig", "SpeedSignalMap", "TorqueSignalMap", "CellSignals", "read_control_key", "write_control_key"]
+from vvdyno_rt.flags import CELL_STATUS_BITS, DYNO_FAULT_BITS
+
+__all__ = ["CanConfig", "SpeedSignalMap", "TorqueSignalMap", "CellSignals", "CellStatusMap", "DriveProfile",
+           "DriveCommandMap", "DriveStatusMap", "StatusBit", "CELL_MEANINGS", "DRIVE_MEANINGS", "read_control_key",
+           "write_control_key"]
 
 #: message names of our own catalogue (dbc/vvdyno.dbc)
 OWN_MESSAGES = ("TorqueCell", "DynoCommand", "ControlRequest", "DynoStatus", "ControllerStatus")
@@ -113,9 +117,117 @@ class TorqueSignalMap(_Model):
                              description="added after sign and unit conversion")
 
 
+#: what a cell status bit can mean: our TorqueCell TC_Status layout, bit i = CELL_MEANINGS[i]; a cell frame with any
+#: of them set is not used (counted cell_status_bad; the supervisor's CELL_IMPLAUSIBLE)
+CELL_MEANINGS = tuple(CELL_STATUS_BITS.values())
+#: what a drive status bit can mean: our DynoStatus DS_FaultBits layout, bit i = DRIVE_MEANINGS[i]; any set is the
+#: supervisor's DYNO_FAULT naming them
+DRIVE_MEANINGS = tuple(DYNO_FAULT_BITS.values())
+
+
+class StatusBit(_Model):
+    """One condition of a device's status, by meaning: set when `signal` (default: the map's status signal) is
+    nonzero, or when its bit `bit` is 1; `active_low` when the device reports the opposite (a "ready" bit that is 1
+    when ready means "not ready" when it is 0)."""
+
+    means: str = Field(..., description="one of the meanings the section lists")
+    signal: str | None = Field(None, description="the signal; None = the map's status signal")
+    bit: int | None = Field(None, strict=True, ge=0, le=63, description="bit of the signal; None = the signal is nonzero")
+    active_low: bool = Field(False, strict=True)
+
+
+def _check_meanings(bits: tuple[StatusBit, ...] | None, allowed: tuple[str, ...], default_signal: str | None,
+                    where: str) -> None:
+    if bits is None:
+        return
+    for i, b in enumerate(bits):
+        if b.means not in allowed:
+            raise ValueError(f"{where}.bits[{i}].means: {b.means!r} is not a meaning this side knows; one of {list(allowed)}")
+        if b.signal is None and default_signal is None:
+            raise ValueError(f"{where}.bits[{i}]: no signal (give bits[{i}].signal or the map's status signal)")
+        if b.signal is None and b.bit is None:
+            raise ValueError(f"{where}.bits[{i}]: a bit of the status signal needs `bit`")
+
+
+class CellStatusMap(_Model):
+    """The torque cell's status bits, by meaning, in the cell's own frames (the speed and torque messages: a bit
+    is looked up in the one that has its signal, and a frame whose bits say invalid is not used). Default: our
+    TC_Status layout, in the cell message that has a TC_Status signal."""
+
+    signal: str | None = Field(None, description="the status signal of bits without one; None = TC_Status when a "
+                               "cell message has it")
+    bits: tuple[StatusBit, ...] | None = Field(None, max_length=64, description="None = our TC_Status layout "
+                                               "(bit i = CELL_MEANINGS[i])")
+
+    @model_validator(mode="after")
+    def _meanings(self) -> "CellStatusMap":
+        _check_meanings(self.bits, CELL_MEANINGS, self.signal, "can.signals.status")
+        return self
+
+
 class CellSignals(_Model):
     speed: SpeedSignalMap = SpeedSignalMap()
     torque: TorqueSignalMap = TorqueSignalMap()
+    status: CellStatusMap = CellStatusMap()
+    e2e: bool = Field(True, strict=True, description="the cell's messages carry E2E (with can.e2e); false: a cell "
+                      "without (a frozen frame cannot be told from a new one: check warns)")
+
+
+class DriveCommandMap(_Model):
+    """The command the drive (or valve controller) takes: U (normalized -1..1) as `u_signal` = u_sign * U *
+    u_full_scale in the DBC's unit, and an enable signal (None: the drive has none; the safe command is then U = 0
+    alone)."""
+
+    dbc: Path | None = None
+    message: str = "DynoCommand"
+    u_signal: str = "DC_U"
+    u_full_scale: float = Field(1.0, strict=True, allow_inf_nan=False, gt=0.0, le=1e9,
+                                description="the DBC value of U = 1 (100 for a percent signal)")
+    u_sign: Sign = 1
+    enable_signal: str | None = "DC_Enable"
+    enable_on: int = Field(1, strict=True, ge=0, le=2**32 - 1)
+    enable_off: int = Field(0, strict=True, ge=0, le=2**32 - 1)
+
+    @model_validator(mode="after")
+    def _distinct(self) -> "DriveCommandMap":
+        if self.enable_signal is not None and self.enable_on == self.enable_off:
+            raise ValueError("can.drive.command: enable_on and enable_off must differ")
+        return self
+
+
+class DriveStatusMap(_Model):
+    """What the drive reports: the pressure difference ΔP (`dp_signal` in `dp_unit`, value_pa = dp_sign * value *
+    unit + dp_offset_pa), the measured displacement (optional) and its status bits by meaning."""
+
+    dbc: Path | None = None
+    message: str = "DynoStatus"
+    dp_signal: str = "DS_DeltaP"
+    dp_unit: Literal["bar", "Pa", "kPa", "MPa", "psi"] = "bar"
+    dp_sign: Sign = 1
+    dp_offset_pa: float = Field(0.0, strict=True, allow_inf_nan=False, ge=-1e8, le=1e8)
+    swash_signal: str | None = Field("DS_Swash", description="measured displacement; None = not reported")
+    swash_full_scale: float = Field(1.0, strict=True, allow_inf_nan=False, gt=0.0, le=1e9)
+    swash_sign: Sign = 1
+    bits_signal: str | None = Field("DS_FaultBits", description="the status signal the bits without a signal of "
+                                    "their own are read from")
+    bits: tuple[StatusBit, ...] | None = Field(None, max_length=64, description="None = our DS_FaultBits layout "
+                                               "(bit i = DRIVE_MEANINGS[i])")
+
+    @model_validator(mode="after")
+    def _meanings(self) -> "DriveStatusMap":
+        _check_meanings(self.bits, DRIVE_MEANINGS, self.bits_signal, "can.drive.status")
+        if self.bits is None and self.bits_signal is None:
+            raise ValueError("can.drive.status: no status bits (bits_signal None and no bits): the drive's "
+                             "emergency stop would go unseen")
+        return self
+
+
+class DriveProfile(_Model):
+    """The drive's command and status frames (a device profile: config/devices/)."""
+
+    command: DriveCommandMap = DriveCommandMap()
+    status: DriveStatusMap = DriveStatusMap()
+    e2e: bool = Field(True, strict=True, description="the drive's messages carry E2E (with can.e2e)")
 
 
 class CanConfig(_Model):
@@ -153,8 +265,9 @@ class CanConfig(_Model):
         1000.0, strict=True, allow_inf_nan=False, ge=1.0, le=60_000.0,
         description="a ControlRequest's freshness value (sender's clock, ms) must be within this of ours")
 
-    # --- torque-cell signal mapping ---
+    # --- device profiles: the torque cell's signals and the drive's frames ---
     signals: CellSignals = CellSignals()
+    drive: DriveProfile = DriveProfile()
 
     # --- interface details ---
     receive_own_messages: bool = Field(False, strict=True)

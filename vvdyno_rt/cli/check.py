@@ -94,8 +94,8 @@ def run(args) -> int:
               f"DBC cycle {sl['drive']['cycle_ms']} ms)")
         pt = out["protection"]
         print("E2E: " + ", ".join(f"{n} {'on' if on else 'OFF'}" for n, on in pt["e2e"].items())
-              + f"; status bits checked: cell {', '.join(pt['status_bits']['cell']) or 'none'}, drive DS_FaultBits "
-              + ", ".join(f"{k} {v}" for k, v in pt["status_bits"]["drive"].items()))
+              + f"; status bits checked: cell {', '.join(pt['status_bits']['cell']) or 'none'}; drive "
+              + ", ".join(pt["status_bits"]["drive"]))
         print(f"feedback {des.structure}: discrete closed loop {'stable' if disc['stable'] else 'UNSTABLE'} "
               f"(max |z| {disc['max_pole_radius']:.6f}), PM {disc['phase_margin_deg']:.1f} deg")
         pm = mvr["params"]
@@ -141,7 +141,7 @@ def staleness(cfg, codec: Codec, warnings: list[str]) -> dict:
         elif sv.stale_ms < 2 * cyc:
             warnings.append(f"supervisor.stale_ms {sv.stale_ms:g} ms is below two cycles of {name} ({cyc} ms): "
                             "one late frame is STALE_SENSOR")
-    ds_cycle = codec.messages["DynoStatus"].cycle_time
+    ds_cycle = codec.drive_status_message.cycle_time
     limit = drive_stale_limit_ms(sv, ds_cycle)
     if not ds_cycle:
         warnings.append(f"DynoStatus has no cycle time in its DBC (GenMsgCycleTime): the drive limit is {limit:g} ms "
@@ -157,21 +157,22 @@ def protection(codec: Codec, warnings: list[str]) -> dict:
     """What protects each measurement the supervisor relies on: E2E (CRC and counter) per received cell / drive
     message, and the status bits the supervisor acts on. A message without E2E is a warning: a repeated, frozen or
     corrupted frame of it is then taken as new."""
-    from vvdyno_rt.flags import DYNO_FAULT_BITS
-
     out: dict = {"e2e": {}, "status_bits": {}}
-    for m in (*codec.cell_messages, codec.messages["DynoStatus"]):
+    for m in (*codec.cell_messages, codec.drive_status_message):
         chk = codec.checkers[m.name]
         out["e2e"][m.name] = chk.data_ids is not None
         if chk.data_ids is None:
             warnings.append(f"{m.name} ({hex(m.frame_id)}) is received without E2E (no CRC, no counter): a repeated, "
                             "frozen or corrupted frame is taken as new; only staleness and plausibility protect it")
-    cell_status = [f"{m.name}.TC_Status" for m in codec.cell_messages if any(s.name == "TC_Status" for s in m.signals)]
-    out["status_bits"]["cell"] = cell_status
-    if not cell_status:
-        warnings.append("the torque cell's messages have no TC_Status signal: its own fault / invalid bits are not "
-                        "checked (only staleness, steps and ranges)")
-    out["status_bits"]["drive"] = {f"bit {b.bit_length() - 1}": n for b, n in DYNO_FAULT_BITS.items()}
+    bits = codec.status_bits()
+    out["status_bits"] = bits
+    if not bits["cell"]:
+        warnings.append("the torque cell reports no status bits the supervisor checks (no TC_Status, no "
+                        "can.signals.status.bits): its own fault / invalid bits are not seen (only staleness, steps "
+                        "and ranges)")
+    if not any("emergency stop" in b for b in bits["drive"]):
+        warnings.append(f"the drive's status ({codec.drive_status_message.name}) maps no bit to 'emergency stop' "
+                        "(can.drive.status.bits): a pressed E-stop is not seen by the software")
     return out
 
 
@@ -205,7 +206,7 @@ def listen_to_bus(cfg, codec: Codec, listen_s: float, warnings: list[str], failu
     finally:
         bus.shutdown()
     snap = mon.snapshot(time.monotonic(), history=False)
-    expected = {rx.name for rx in codec.checkers.values() if rx.kind == "cell"} | {"DynoStatus"}
+    expected = {rx.name for rx in codec.checkers.values() if rx.kind == "cell"} | {codec.drive_status_message.name}
     msgs = {}
     for name, m in snap["messages"].items():
         m = dict(m, expected=name in expected)
@@ -219,7 +220,7 @@ def listen_to_bus(cfg, codec: Codec, listen_s: float, warnings: list[str], failu
                                 f"({', '.join(f'{k} {n}' for k, n in m['e2e'].items() if n)})")
             elif m["rate_status"] in ("low", "high"):
                 warnings.append(f"{name} ({m['id']}): {m['rate_hz']:.0f} Hz, the DBC says {m['expected_hz']:.0f} Hz")
-    if msgs.get("DynoCommand", {}).get("frames"):
+    if msgs.get(codec.drive_command_message.name, {}).get("frames"):
         warnings.append("DynoCommand is on the bus: another controller is running (a daemon started now would "
                         "fault SECOND_CONTROLLER)")
     if snap["unknown_frames"]:

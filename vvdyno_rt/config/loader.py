@@ -328,6 +328,24 @@ def _model_in(ann: Any) -> Any:
     return None
 
 
+#: where a config file names a DBC: a relative path there is relative to the file (a device profile and its DBC
+#: travel together: config/devices/); on the command line (--set) it is relative to the working directory
+_DBC_KEYS = (("can", "dbc"), ("can", "signals", "speed", "dbc"), ("can", "signals", "torque", "dbc"),
+             ("can", "drive", "command", "dbc"), ("can", "drive", "status", "dbc"))
+
+
+def _file_relative_dbcs(doc: dict, path: Path) -> dict:
+    for keys in _DBC_KEYS:
+        cur = doc
+        for k in keys[:-1]:
+            cur = cur.get(k) if isinstance(cur, dict) else None
+        if isinstance(cur, dict) and isinstance(cur.get(keys[-1]), str) and cur[keys[-1]]:
+            v = Path(cur[keys[-1]])
+            if not v.is_absolute():
+                cur[keys[-1]] = str((path.parent / v).resolve())
+    return doc
+
+
 def load(
     model: type[BaseModel],
     files: Sequence[str | Path] = (),
@@ -351,7 +369,7 @@ def load(
                             base_source)
     for f in files:
         p = Path(f)
-        doc = _deep_merge(doc, _read_yaml(p), origin, str(p))
+        doc = _deep_merge(doc, _file_relative_dbcs(_read_yaml(p), p), origin, str(p))
     for item in sets:
         label = short_value(f"--set {set_prefix}{item}", MAX_ECHO + 6)
         keys, value = parse_set(item, label)

@@ -95,6 +95,11 @@ class PlantFaults(StrictModel):
     drive_fault_bits: I(ge=0, le=255) = 0
     drive_fault_from_s: Q(ge=0, le=1e7) | None = None
     drive_fault_for_s: Q(gt=0, le=1e7) = 1e7  # ... for this long (a released E-stop clears its bit)
+    # the torque cell reports these status bits (our TC_Status layout, written into the cell profile's bits by
+    # meaning: 8 = cell fault) from this plant time [s] for cell_status_for_s (emulator only)
+    cell_status_bits: I(ge=0, le=15) = 0
+    cell_status_from_s: Q(ge=0, le=1e7) | None = None
+    cell_status_for_s: Q(gt=0, le=1e7) = 1e7
 
 
 class PlantConfig(StrictModel):

@@ -130,9 +130,12 @@ class RecordedSupervisor:
 def replay(cfg: Config, messages: list[can.Message], tare_offset_nm: float | None = None) -> ReplayResult:
     codec = Codec(cfg.can)
     out_codec = Codec(cfg.can)
-    dc_msg = codec.messages["DynoCommand"]
+    dc_msg = codec.drive_command_message  # DynoCommand, or the drive profile's command (can.drive)
     dc_id = dc_msg.frame_id
-    u_sig = next(s for s in dc_msg.signals if s.name == "DC_U")
+    dmap = cfg.can.drive.command
+    u_name, en_name = dmap.u_signal, dmap.enable_signal
+    u_sig = next(s for s in dc_msg.signals if s.name == u_name)
+    counter_name = next((s.name for s in dc_msg.signals if s.name.endswith("_Counter")), None)
     rx = RxState(codec)
     safe_u = cfg.controller.limits.safe_u
     sup = RecordedSupervisor(safe_u, tare_offset_nm)
@@ -161,7 +164,7 @@ def replay(cfg: Config, messages: list[can.Message], tare_offset_nm: float | Non
         # one tick: the frames before this command were what the loop drained
         ticks += 1
         rec = dc_msg.decode(m.data, decode_choices=False, scaling=False)
-        enabled = bool(rec["DC_Enable"])
+        enabled = rec[en_name] == dmap.enable_on if en_name is not None else True
         if rx.cell is not None:
             r.w, r.t_meas = rx.cell
         # a new cell pair since the last tick, or the held one (as the daemon decides it: the interval speed
@@ -174,17 +177,18 @@ def replay(cfg: Config, messages: list[can.Message], tare_offset_nm: float | Non
         u = core.update(float(ticks), r)
         if core.running:
             running += 1
-        if not counter_synced:
+        if not counter_synced and counter_name is not None:
             # start the replay's counter where the recording was, so whole payloads compare
-            out_codec._tx_dc.counter = (rec["DC_Counter"]) % 16  # noqa: SLF001
+            out_codec._tx_dc.counter = int(rec[counter_name]) % 16  # noqa: SLF001
             counter_synced = True
         mine = out_codec.encode_dyno_command(u, enabled)
         mine_raw = dc_msg.decode(mine.data, decode_choices=False, scaling=False)
         compared += 1
-        du = (int(mine_raw["DC_U"]) - int(rec["DC_U"])) * u_sig.scale
+        du = (int(mine_raw[u_name]) - int(rec[u_name])) * u_sig.scale / (dmap.u_full_scale)
         if bytes(mine.data) != bytes(m.data):
             payload_exact = False
-        if int(mine_raw["DC_U"]) != int(rec["DC_U"]) or int(mine_raw["DC_Enable"]) != int(rec["DC_Enable"]):
+        if int(mine_raw[u_name]) != int(rec[u_name]) or (en_name is not None
+                                                           and int(mine_raw[en_name]) != int(rec[en_name])):
             mismatches += 1
             if first_k is None:
                 first_k = ticks - 1

@@ -139,7 +139,8 @@ def run(
     io = PlantIO(plant, dt, hold=hold)
     drive_stale_s = math.inf  # the model's drive never falls silent, unless the plant config injects it
     if io.drive_faults_injected:
-        ds_msg = load_dbc(cfg.can.dbc).get_message_by_name("DynoStatus")
+        st = cfg.can.drive.status  # our DynoStatus, or the drive profile's status message
+        ds_msg = load_dbc(st.dbc or cfg.can.dbc).get_message_by_name(st.message)
         drive_stale_s = drive_stale_limit_ms(cfg.supervisor, ds_msg.cycle_time) / 1000.0
     sup = Supervisor(cfg.supervisor, dt, safe_u=cfg.controller.limits.safe_u, torque_sign=sn.torque_sign,
                      torque_offset_nm=sn.torque_offset_nm, drive_stale_s=drive_stale_s)

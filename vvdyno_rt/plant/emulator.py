@@ -90,7 +90,7 @@ class Emulator:
         self.stop_requested = False
         self.mute_cell = False  # fault injection (SIGUSR1 toggles): the torque cell goes silent
         # DynoStatus at its DBC cycle time in plant periods; plant.faults silence it or set its fault bits
-        cyc = codec.messages["DynoStatus"].cycle_time
+        cyc = codec.drive_status_message.cycle_time
         self.status_every = max(1, round(cyc * 1e-3 / self.dt)) if cyc else 10
         self._next_status = 0  # the step count at which the next DynoStatus is due
         f = plant_cfg.faults
@@ -99,6 +99,8 @@ class Emulator:
         self.drive_fault = ((f.drive_fault_from_s, f.drive_fault_from_s + f.drive_fault_for_s, f.drive_fault_bits)
                             if f.drive_fault_from_s is not None else None)
         self.drive_silent_publishes = 0  # DynoStatus frames left out (faults.drive_status_silent_from_s)
+        self.cell_status = ((f.cell_status_from_s, f.cell_status_from_s + f.cell_status_for_s, f.cell_status_bits)
+                            if f.cell_status_from_s is not None else None)
         self.cell_mutes = 0
         self.estop = False  # fault injection (SIGUSR2 toggles): the drive's emergency stop, DS_FaultBits bit 5
         self.u_applied = 0.0
@@ -108,7 +110,7 @@ class Emulator:
         self.steps = 0
         self.schedule: PeriodicSchedule | None = None
         # the drive's command-conflict latch
-        self._dc_stats = codec.checkers["DynoCommand"].stats
+        self._dc_stats = codec.checkers[codec.drive_command_message.name].stats
         self._conflicts_seen = 0
         self._conflict_ns = 0
         self._conflict_times: list[int] = []
@@ -137,7 +139,9 @@ class Emulator:
     def _publish(self) -> None:
         w, t, dp = self.plant.measure()
         if not self.mute_cell:
-            for m in self.codec.encode_cell(w, t):
+            cs = self.cell_status
+            status = cs[2] if cs is not None and cs[0] <= self.plant.t < cs[1] else 0
+            for m in self.codec.encode_cell(w, t, status):
                 self._send(m)
         k = self.steps + self.held_publishes
         if k >= self._next_status:  # also when a catch-up stepped over the multiple: a status is never skipped

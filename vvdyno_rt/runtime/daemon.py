@@ -83,7 +83,7 @@ class Daemon:
         if autostart is not None:
             sup_cfg.autostart = autostart
         sn = cfg.controller.sensors
-        self.drive_stale_ms = drive_stale_limit_ms(sup_cfg, codec.messages["DynoStatus"].cycle_time)
+        self.drive_stale_ms = drive_stale_limit_ms(sup_cfg, codec.drive_status_message.cycle_time)
         self.sup = Supervisor(sup_cfg, self.dt, safe_u=cfg.controller.limits.safe_u, torque_sign=sn.torque_sign,
                               torque_offset_nm=sn.torque_offset_nm, drive_stale_s=self.drive_stale_ms / 1000.0)
         self.core = Tick(self.ctl, self.sup, cfg.controller.limits.safe_u)

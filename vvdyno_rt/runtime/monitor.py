@@ -137,7 +137,8 @@ class Monitor:
         self.last_enable_request: bool | None = None
         # the controller's state changes seen on the bus: (t, from, to, fault)
         self.transitions: list[tuple[float, str | None, str, str]] = []
-        dc = codec.messages["DynoCommand"].cycle_time
+        dc = codec.drive_command_message.cycle_time
+        self.cmd_name = codec.drive_command_message.name
         self.cmd_period_s = (dc or 1.0) * 1e-3
         self.cmd_gaps = 0
         n = max(2, int(history_s / history_dt_s))
@@ -161,7 +162,7 @@ class Monitor:
         if view.last_t is not None:
             gap = t - view.last_t
             view.max_gap_s = max(view.max_gap_s, gap)
-            if view.name == "DynoCommand" and gap >= self.gap_periods * self.cmd_period_s:
+            if view.name == self.cmd_name and gap >= self.gap_periods * self.cmd_period_s:
                 self.cmd_gaps += 1
         view.last_t = t
         view.arrivals.append(t)
