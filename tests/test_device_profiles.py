@@ -151,15 +151,20 @@ def hub_rig(request, tmp_path):
 
 @pytest.mark.twoproc
 def test_over_the_hub_the_shipped_profiles_close_the_loop_as_our_catalogue_does(hub_rig, tmp_path, record_property):
+    """UDDS in lockstep, once on our catalogue and once on the flange and valve profiles: speed tracking and torque
+    fidelity within 10 % of ours. Each run is taken relative to the offline sim of its own cycle segment (where a run
+    starts on the cycle moves its figures by up to 18 % from run to run, measured on ours: 0.0480 and 0.0567 rpm)."""
     (tmp_path / "ours").mkdir()
     (tmp_path / "profiles").mkdir()
-    m0, _ = _closed_loop_then_sigterm(hub_rig, tmp_path / "ours", lockstep=True)
-    m1, ref = _closed_loop_then_sigterm(hub_rig, tmp_path / "profiles", lockstep=True, both=PROFILES)
+    m0, ref0 = _closed_loop_then_sigterm(hub_rig, tmp_path / "ours", lockstep=True, cycle="udds")
+    m1, ref1 = _closed_loop_then_sigterm(hub_rig, tmp_path / "profiles", lockstep=True, both=PROFILES, cycle="udds")
     for k in ("speed_track_rms_rpm", "torque_err_true_lowpass_std_nm"):
-        print(f"{k}: profiles {m1[k]:.4f}, our catalogue {m0[k]:.4f}, sim {ref[k]:.4f}")
+        r0, r1 = m0[k] / ref0[k], m1[k] / ref1[k]
+        print(f"{k}: profiles {m1[k]:.4f} (sim {ref1[k]:.4f}: x{r1:.3f}), our catalogue {m0[k]:.4f} "
+              f"(sim {ref0[k]:.4f}: x{r0:.3f})")
         record_property(k, round(m1[k], 4))
         record_property("ours_" + k, round(m0[k], 4))
-        assert abs(m1[k] - m0[k]) <= 0.10 * m0[k], (k, m1[k], m0[k])
+        assert abs(r1 - r0) <= 0.10 * r0, (k, m1[k], ref1[k], m0[k], ref0[k])
 
 
 def _profile_run(rig, tmp_path, *plant_sets):

@@ -78,14 +78,14 @@ def start_pair(rig: Rig, tmp_path, *, daemon_args=(), emu_args=(), cycle="us06",
     return probe, pr.emulator, pr.daemon, db, truth
 
 
-def _closed_loop_then_sigterm(rig, tmp_path, lockstep, files=(), both=()):
+def _closed_loop_then_sigterm(rig, tmp_path, lockstep, files=(), both=(), cycle="us06"):
     """Closed loop on a US06 segment, then SIGTERM: the last DynoCommand is the safe one, a samples row per tick.
     files: the daemon's config layers (the reference sim's too); both: layers of both processes (device profiles:
     the emulator speaks them). Returns (the run's metrics over RUNNING, the offline sim's on the same segment)."""
     layers = [a for f in files for a in ("-c", f)]
     files = (*files, *both)
     probe, emu, dmn, db, truth = start_pair(rig, tmp_path, daemon_args=["--autostart", *layers], lockstep=lockstep,
-                                            files=both)
+                                            files=both, cycle=cycle)
     try:
         assert probe.wait_state(RUNNING, 60 * SLOW), diagnose(tmp_path, probe)
         t_run = 12.0
@@ -129,10 +129,10 @@ def _closed_loop_then_sigterm(rig, tmp_path, lockstep, files=(), both=()):
     tr = read_truth(truth)
     t_cyc0 = float(np.interp(s["t_s"][run_][0] + int(meta["t0_monotonic_ns"]) * 1e-9, tr["t_mono_ns"] * 1e-9, tr["t_s"]))
     pc = PlantConfig()
-    cyc = load_cycle("us06", pc.driver.speed_scale, pc.driver.min_speed_mps)
+    cyc = load_cycle(cycle, pc.driver.speed_scale, pc.driver.min_speed_mps)
     from vvdyno_rt.cycles import Cycle
 
-    seg = Cycle("us06-seg", tuple(x - t_cyc0 for x in cyc.t if x >= t_cyc0), tuple(v for x, v in zip(cyc.t, cyc.v) if x >= t_cyc0))
+    seg = Cycle(f"{cycle}-seg", tuple(x - t_cyc0 for x in cyc.t if x >= t_cyc0), tuple(v for x, v in zip(cyc.t, cyc.v) if x >= t_cyc0))
     ref = sim_run(cfg, pc, duration_s=float(run_.sum()) * rig.dt, cycle=seg).metrics
     return m, ref
 
