@@ -313,7 +313,7 @@ def test_check_states_the_limits_and_warns_for_a_drive_limit_under_two_cycles(ca
     out = json.loads(capsys.readouterr().out)
     assert any("drive_stale_ms 15 ms is below two cycles of DynoStatus" in w for w in out["warnings"])
     assert out["protection"]["e2e"] == {"TorqueCell": True, "DynoStatus": True}
-    assert out["protection"]["status_bits"]["drive"]["bit 5"] == "emergency stop"
+    assert "DynoStatus.DS_FaultBits bit 5: emergency stop" in out["protection"]["status_bits"]["drive"]
     assert main(["check", "--no-rt-probe", "--json", "--set", "can.e2e_exempt=[DynoStatus]",
                  "--set", "supervisor.unsafe_acknowledge=[e2e]"]) == 0
     out = json.loads(capsys.readouterr().out)

@@ -141,13 +141,13 @@ def staleness(cfg, codec: Codec, warnings: list[str]) -> dict:
         elif sv.stale_ms < 2 * cyc:
             warnings.append(f"supervisor.stale_ms {sv.stale_ms:g} ms is below two cycles of {name} ({cyc} ms): "
                             "one late frame is STALE_SENSOR")
-    ds_cycle = codec.drive_status_message.cycle_time
+    ds_cycle, ds_name = codec.drive_status_message.cycle_time, codec.drive_status_message.name
     limit = drive_stale_limit_ms(sv, ds_cycle)
     if not ds_cycle:
-        warnings.append(f"DynoStatus has no cycle time in its DBC (GenMsgCycleTime): the drive limit is {limit:g} ms "
+        warnings.append(f"{ds_name} has no cycle time in its DBC (GenMsgCycleTime): the drive limit is {limit:g} ms "
                         "(an assumed 100 ms cycle); set supervisor.drive_stale_ms")
     elif limit < 2 * ds_cycle:
-        warnings.append(f"supervisor.drive_stale_ms {limit:g} ms is below two cycles of DynoStatus ({ds_cycle} ms): "
+        warnings.append(f"supervisor.drive_stale_ms {limit:g} ms is below two cycles of {ds_name} ({ds_cycle} ms): "
                         "one late status is DRIVE_STALE")
     return {"cell": {"stale_ms": sv.stale_ms, "cycle_ms": cell_cycles},
             "drive": {"limit_ms": limit, "cycle_ms": ds_cycle, "derived": sv.drive_stale_ms is None}}
