@@ -408,8 +408,9 @@ def test_identify_over_the_bus_agrees_with_offline(tmp_path, capsys):
     are wider (the relay's latency jitter: held cell samples, a delay that is not sharp) and the distance to the
     offline estimate is printed in units of the two intervals combined (the closing note has a series)."""
     frag = tmp_path / "bus.yaml"
+    runs = tmp_path / "runs"
     rc = main(["identify", "-c", RIG, "--plant", PLANT, "--passive-s", "10", "--vehicle-s", "10", "--interface",
-               "remote", "--json", "--out", str(frag), *BUS_SETS])
+               "remote", "--json", "--out", str(frag), "--runs-dir", str(runs), *BUS_SETS])
     cap = capsys.readouterr()
     assert rc == 0, _bus_failure(cap.err)
     bus = json.loads(cap.out.strip().splitlines()[-1])
@@ -435,6 +436,38 @@ def test_identify_over_the_bus_agrees_with_offline(tmp_path, capsys):
         assert b == pytest.approx(o, rel=0.015), k
         assert bus["ci95"][k] > 0 and math.isfinite(bus["ci95"][k]), k
     assert yaml.safe_load(frag.read_text())["rig"]
+
+    # the same recordings fitted again from the run databases alone (identify --from-runs: what a rig's recordings
+    # get): the daemon's measured signals and its stored config and segment, no emulator, no truth -- the same fit
+    dbs = sorted(str(p) for p in runs.glob("run-*.sqlite"))
+    assert len(dbs) == 2, dbs
+    timeout_ms = pc.actuator.command_timeout_ms  # the emulated drive's timeout, as the live fit took it
+    rc = main(["identify", "--from-runs", *dbs, "--drive-timeout-ms", repr(timeout_ms), "--json",
+               "--out", str(tmp_path / "again.yaml")])
+    cap = capsys.readouterr()
+    assert rc == 0, cap.err
+    again = json.loads(cap.out.strip().splitlines()[-1])
+    assert again["runner"] == "from-runs" and again["emulator_truth"] is None and len(again["runs"]) == 2
+    for k in REQUIRED:
+        assert again["params"][k] == pytest.approx(bus["params"][k], rel=1e-9), k
+    assert yaml.safe_load((tmp_path / "again.yaml").read_text())["rig"] == yaml.safe_load(frag.read_text())["rig"]
+
+
+def test_from_runs_refuses_what_is_not_an_excitation_recording(tmp_path, capsys):
+    sim_db = tmp_path / "sim.sqlite"
+    assert main(["sim", "--duration", "1", "--db", str(sim_db)]) == 0
+    junk = tmp_path / "junk.sqlite"
+    junk.write_bytes(b"not a database at all" * 50)
+    capsys.readouterr()
+    for argv, says in ((["--from-runs", str(sim_db)], "not an excitation run"),
+                       (["--from-runs", str(junk)], "not a vvdyno-rt run database"),
+                       (["--from-runs", str(tmp_path / "missing.sqlite")], "missing.sqlite"),
+                       (["--from-runs", str(sim_db), "--interface", "remote"], "takes no --interface"),
+                       (["--runs-dir", str(tmp_path / "r")], "needs --interface")):
+        assert main(["identify", *argv]) == 2, argv
+        err = capsys.readouterr().err
+        assert says in err and "Traceback" not in err, (argv, err)
+    assert not (tmp_path / "r").exists()
 
 
 @pytest.mark.twoproc

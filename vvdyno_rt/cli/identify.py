@@ -47,11 +47,48 @@ def add_arguments(p) -> None:
     p.add_argument("--interface", help="run each segment through the daemon (run --excitation) and the emulator as "
                    "processes on this bus, in real time (socketcan, remote, ...), as verify does")
     p.add_argument("--channel", help="the bus channel (vcan0, ...; remote without it: a loopback hub)")
+    p.add_argument("--runs-dir", metavar="DIR", help="with --interface: keep each segment's run database here "
+                   "(run-<N>-<kind>.sqlite), to fit again later with --from-runs")
+    p.add_argument("--from-runs", nargs="+", metavar="DB", help="fit these run databases instead of running an "
+                   "excitation: recordings of `vvdyno-rt run --excitation PLAN --segment N` (on a rig, or kept by "
+                   "--runs-dir); measured signals only, no emulator, no truth")
+    p.add_argument("--drive-timeout-ms", type=positive_float, default=10.0, metavar="MS",
+                   help="with --from-runs: the drive's own command timeout (a tick the daemon skipped holds the last "
+                        "command this long, then U = 0; default 10, the DBC's DynoCommand note)")
     p.add_argument("--json", action="store_true", help="print exactly one JSON object on stdout")
+
+
+def _from_runs(args, me: str) -> int:
+    if args.interface or args.channel:
+        print(f"{me}: --from-runs fits recordings: it takes no --interface / --channel", file=sys.stderr)
+        return 2
+    if args.out:
+        check_writable_path(args.out, "--out")
+    try:
+        res, cfg = ident.from_runs(args.from_runs, command_timeout_ms=args.drive_timeout_ms, delay_samples=args.delay)
+    except ident.IdentifyError as e:
+        print(f"{me}: {e}", file=sys.stderr)
+        return 2
+    res["runner"] = "from-runs"
+    res["emulator_truth"] = None
+    if args.out:
+        write_fragment(args.out, res, cfg)
+        res["out"] = args.out
+    if args.json:
+        print_json(res)
+    else:
+        print_text(res)
+    return 1 if any("did not converge" in n or "singular" in n for n in res["notes"]) else 0
 
 
 def run(args) -> int:
     me = "vvdyno-rt identify"
+    if args.from_runs:
+        return _from_runs(args, me)
+    if args.runs_dir and not args.interface:
+        print(f"{me}: --runs-dir keeps the segments' run databases of an identify over a bus: it needs --interface",
+              file=sys.stderr)
+        return 2
     why = runner_options_error(args)
     if why:
         print(f"{me}: {why}", file=sys.stderr)
@@ -78,6 +115,16 @@ def run(args) -> int:
         res["bus"] = f"{runner.interface}:{runner.channel}"
         res["bus_segments"] = runner.segments
         import shutil
+
+        if args.runs_dir:
+            from pathlib import Path
+
+            keep = Path(args.runs_dir)
+            keep.mkdir(parents=True, exist_ok=True)
+            for n, seg in enumerate(runner.segments):
+                dst = keep / f"run-{n:03d}-{plan.segments[n].kind}.sqlite"
+                shutil.copyfile(seg["run_db"], dst)
+                seg["run_db"] = str(dst)
 
         # the segments' files (configs, run databases, truth, logs) are kept only when a segment failed (above)
         shutil.rmtree(runner.work, ignore_errors=True)
@@ -112,10 +159,14 @@ def write_fragment(path: str, res: dict, cfg) -> None:
 
 def print_text(res: dict) -> None:
     p, ci, tr = res["params"], res["ci95"], res.get("emulator_truth") or {}
-    pl = res["plan"]
-    print(f"excitation: PRBS +-{pl['amplitude_u']:g} U over set speeds, band {pl['speed_band_rpm'][0]:.0f}-"
-          f"{pl['speed_band_rpm'][1]:.0f} rpm (max reached {res['max_speed_rpm']:.0f} rpm); segments "
-          + ", ".join(f"{s['kind']} {s['duration_s']:g} s" for s in pl["segments"]))
+    pl = res.get("plan")
+    if pl is not None:
+        print(f"excitation: PRBS +-{pl['amplitude_u']:g} U over set speeds, band {pl['speed_band_rpm'][0]:.0f}-"
+              f"{pl['speed_band_rpm'][1]:.0f} rpm (max reached {res['max_speed_rpm']:.0f} rpm); segments "
+              + ", ".join(f"{s['kind']} {s['duration_s']:g} s" for s in pl["segments"]))
+    for r in res.get("runs", []):
+        print(f"from {r['db']}: segment {r['segment']} ({r['kind']}), {r['ticks']} ticks, {r['ticks_held']} held, "
+              f"{r['ticks_not_running']} not RUNNING")
     print(f"{'parameter':24s} {'identified':>12s} {'95 % CI':>12s} {'emulator':>12s} {'error':>8s}")
     for k in ident.PARAMS:
         c = f"+-{ci[k]:.3g}" if math.isfinite(ci[k]) else "fixed"

@@ -20,7 +20,6 @@ from vvdyno_rt.config import Config, PlantConfig, dump_yaml
 from vvdyno_rt.telemetry.rundb import merge_truth, read_truth
 from vvdyno_rt.runtime.procs import ProcessPair, last_json_line
 from vvdyno_rt.telemetry.rundb import read_events, read_meta, read_samples
-from vvdyno_rt.flags import FLAG_NO_NEW_CELL, State
 from vvdyno_rt.procedures.runner import Profile, VerifyError
 
 IDENTIFY_TAIL_S = 1.0  # the emulator runs this much past an identify segment: the daemon has all of it RUNNING
@@ -125,27 +124,8 @@ class BusRunner:
                                   ["--excitation", "@plan.json", "--segment", str(i)], {"plan.json": plan.to_json()})
         except VerifyError as e:
             raise ident.IdentifyError(f"segment {seg.kind}: {e}; the excitation was stopped (safe command)") from None
-        s = read_samples(db)
-        run = np.nonzero(s["state"] == int(State.RUNNING))[0]
-        if not len(run):
-            raise ident.IdentifyError(f"segment {seg.kind} over the bus: the daemon never ran the excitation; "
-                                      f"logs in {db.parent}")
-        i0 = int(run[0])
-        k = s["tick"][i0:].astype(np.int64)
-        n = int(k[-1] - k[0]) + 1
-        idx = np.searchsorted(k, k[0] + np.arange(n), side="right") - 1  # each tick: the last sample at or before it
-        out = {c: v[i0:][idx] for c, v in s.items()}
-        # a tick the daemon skipped has no measurement of its own: the one repeated in its place is stale, flagged
-        # as a held cell sample (identify.measured leaves those out of the fit; the command is the drive's, held)
-        filled = np.concatenate(([False], idx[1:] == idx[:-1]))
-        out["flags"] = np.where(filled, out["flags"].astype(np.int64) | FLAG_NO_NEW_CELL, out["flags"])
-        # ... and no command went out in it: the drive held the last one for its command timeout, then U = 0
-        since = np.arange(n) - np.maximum.accumulate(np.where(filled, 0, np.arange(n)))  # ticks since one was sent
-        timeout = pc.actuator.command_timeout_ms * 1e-3 / cfg.loop.dt_s
-        out["u"] = np.where(since > timeout, 0.0, out["u"])
-        m = min(n, int(round(seg.duration_s / cfg.loop.dt_s)))  # the segment's ticks (what the fit takes)
-        got = int(np.searchsorted(k, k[0] + m))
-        held = int(np.count_nonzero(out["flags"][:m].astype(np.int64) & FLAG_NO_NEW_CELL))
-        self.segments[-1]["identify"] = {"ticks": m, "ticks_skipped_filled": m - got, "ticks_held": held,
-                                         "ticks_not_running": int(np.count_nonzero(out["state"][:m] != int(State.RUNNING)))}
+        out, stats = ident.daemon_segment(read_samples(db), seg, cfg.loop.dt_s, pc.actuator.command_timeout_ms,
+                                          f"segment {seg.kind} over the bus (logs in {db.parent})")
+        self.segments[-1]["identify"] = stats
+        self.segments[-1]["run_db"] = str(db)
         return out

@@ -36,7 +36,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from vvdyno_rt.config import Config, PlantConfig
 from vvdyno_rt.control.core import Step
-from vvdyno_rt.flags import FLAG_NO_NEW_CELL
+from vvdyno_rt.flags import FLAG_NO_NEW_CELL, State
 from vvdyno_rt.units import RPM_RAD_S
 from vvdyno_rt.procedures.runner import Profile
 
@@ -315,6 +315,83 @@ def measured(cfg: Config, seg: SegmentPlan, s: dict[str, np.ndarray]) -> dict:
         tm[hi] = np.interp(hi, ok, tm[ok])
     return {"kind": seg.kind, "u": s["u"][:n], "w": w, "tm": tm,
             "dp": s["dp_pa"][:n], "w_max": float(np.max(w)), "held": held}
+
+
+def daemon_segment(s: dict[str, np.ndarray], seg: SegmentPlan, dt: float, command_timeout_ms: float,
+                   where: str) -> tuple[dict[str, np.ndarray], dict]:
+    """A daemon's recording of an excitation segment (`run --excitation`), from its first RUNNING tick on, one
+    sample per tick, and what was done to it: a tick the daemon skipped (a late wake-up) repeats the one before it,
+    flagged as a held cell sample (measured() leaves those out of the fit), with the command the drive then applied
+    (the last one for the drive's command timeout, then U = 0). Measured signals only."""
+    run = np.nonzero(s["state"] == int(State.RUNNING))[0]
+    if not len(run):
+        raise IdentifyError(f"{where}: the daemon never ran the excitation (no RUNNING tick)")
+    i0 = int(run[0])
+    k = s["tick"][i0:].astype(np.int64)
+    n = int(k[-1] - k[0]) + 1
+    idx = np.searchsorted(k, k[0] + np.arange(n), side="right") - 1  # each tick: the last sample at or before it
+    out = {c: v[i0:][idx] for c, v in s.items()}
+    filled = np.concatenate(([False], idx[1:] == idx[:-1]))
+    out["flags"] = np.where(filled, out["flags"].astype(np.int64) | FLAG_NO_NEW_CELL, out["flags"])
+    since = np.arange(n) - np.maximum.accumulate(np.where(filled, 0, np.arange(n)))  # ticks since one was sent
+    out["u"] = np.where(since > command_timeout_ms * 1e-3 / dt, 0.0, out["u"])
+    m = min(n, int(round(seg.duration_s / dt)))  # the segment's ticks (what the fit takes)
+    got = int(np.searchsorted(k, k[0] + m))
+    held = int(np.count_nonzero(out["flags"][:m].astype(np.int64) & FLAG_NO_NEW_CELL))
+    stats = {"ticks": m, "ticks_skipped_filled": m - got, "ticks_held": held,
+             "ticks_not_running": int(np.count_nonzero(out["state"][:m] != int(State.RUNNING)))}
+    return out, stats
+
+
+def from_runs(paths: list[str], *, command_timeout_ms: float = 10.0,
+              delay_samples: float | None = None) -> tuple[dict, Config]:
+    """identify --from-runs: fit run databases the daemon recorded with `run --excitation PLAN --segment i` (on a
+    rig, or wherever): each one's segment (meta excitation_json) and configuration (meta config_yaml, read as
+    strictly as a config file) and its measured samples only -- U, the encoder speed, the cell torque, ΔP; no truth.
+    The runs must share one loop rate and one cell sign convention (the fit takes the first one's configuration)."""
+    from vvdyno_rt.config import load_stored
+    from vvdyno_rt.errors import ConfigError
+    from vvdyno_rt.telemetry.rundb import read_meta, read_samples
+
+    if not paths:
+        raise IdentifyError("--from-runs: no run database given")
+    cfg0, segs, runs = None, [], []
+    for path in paths:
+        try:
+            meta = read_meta(path)
+        except Exception as e:  # noqa: BLE001 - not a database, or not ours
+            raise IdentifyError(f"--from-runs {path}: not a vvdyno-rt run database ({e})") from None
+        ex = meta.get("excitation_json")
+        if not ex:
+            raise IdentifyError(f"--from-runs {path}: not an excitation run (meta has no excitation_json: record it "
+                                "with `vvdyno-rt run --excitation PLAN --segment N`)")
+        try:
+            cfg = load_stored(meta.get("config_yaml") or "", "config_yaml")
+        except ConfigError as e:
+            raise IdentifyError(f"--from-runs {path}: {e}") from None
+        try:
+            d = json.loads(ex)
+            seg = SegmentPlan(kind=str(d["kind"]), duration_s=float(d["duration_s"]),
+                              set_speeds_rad_s=[float(x) for x in d["set_speeds_rad_s"]], seed=int(d["seed"]),
+                              vehicle_torque_nm=float(d.get("vehicle_torque_nm", 0.0)))
+            if not 0 < seg.duration_s <= MAX_SEGMENT_S:
+                raise ValueError(f"duration_s {seg.duration_s:g}")
+        except (ValueError, KeyError, TypeError) as e:
+            raise IdentifyError(f"--from-runs {path}: meta excitation_json is damaged ({e})") from None
+        if cfg0 is None:
+            cfg0 = cfg
+        elif cfg.loop.dt_s != cfg0.loop.dt_s or cfg.controller.sensors != cfg0.controller.sensors:
+            raise IdentifyError(f"--from-runs {path}: recorded at another loop rate or cell sign / offset than "
+                                f"{paths[0]}: one fit takes one rig's recordings")
+        s, stats = daemon_segment(read_samples(path), seg, cfg.loop.dt_s, command_timeout_ms, f"--from-runs {path}")
+        segs.append(measured(cfg, seg, s))
+        runs.append({"db": str(path), "segment": d.get("segment"), "kind": seg.kind, **stats})
+    assert cfg0 is not None
+    fr = fit(segs, cfg0, delay_samples=delay_samples, over_bus=True)
+    return {"runs": runs, "params": fr.params, "ci95": fr.ci95, "fixed": fr.fixed, "residuals": fr.residuals,
+            "delay_samples": fr.delay_samples, "cost": fr.cost, "nfev": fr.nfev, "notes": fr.notes,
+            "controller_model": controller_model(fr.params), "fragment": fragment(fr.params, cfg0),
+            "max_speed_rpm": max(x["w_max"] for x in segs) / RPM_RAD_S}, cfg0
 
 
 def run_excitation(cfg: Config, pc: PlantConfig, p: Plan, runner=None) -> list[dict]:
@@ -617,7 +694,7 @@ def identify(cfg: Config, pc: PlantConfig, p: Plan | None = None, runner=None, *
             "max_speed_rpm": max(s["w_max"] for s in segs) / RPM_RAD_S}
 
 
-__all__ = ["IdentifyError", "Excitation", "Plan", "plan", "check_plan", "segment_profile", "offline_segment", "measured", "run_excitation", "fit", "fit_traces", "controller_model", "fragment",
+__all__ = ["IdentifyError", "Excitation", "Plan", "plan", "check_plan", "segment_profile", "offline_segment", "measured", "daemon_segment", "from_runs", "run_excitation", "fit", "fit_traces", "controller_model", "fragment",
            "identify", "plant_truth", "model_vs_rig", "model_vs_rig_warning"]
 
 
