@@ -435,12 +435,21 @@ def test_sigstop_of_the_daemon_then_the_first_command_is_the_safe_one(hub_rig, t
     ev = read_events(db)
     gaps = [e for e in ev if e[2] == "state" and e[3].get("reason") in ("gap", "late")]
     assert any(g[3].get("gap_ms", g[3].get("late_ms", 0)) >= 15.0 for g in gaps), gaps  # the 20 ms stop
-    # every tick that came 15 ms or more after the one before (the stops) commanded the safe U, enable off
+    # the first command after each stop is the safe U, enable off. A stop that landed in the sleep shows as the
+    # next tick's period (15 ms or more): that tick is the gap, safe. A stop that landed inside a tick, after its
+    # clock read, makes that tick late: it sends the safe command after SIGCONT (Supervisor.late) and the next one
+    # -- whose period then spans the stop -- resumes with a bumpless restart from fresh measurements (seen in CI
+    # on 2026-12-24: tick 1055 RUNNING after a 20 ms period, tick 1054 the late, safe one)
     s = read_samples(db)
-    after = s["period_us"] >= 15_000
-    assert after.any(), "no gap in the samples"
-    assert np.all(s["u"][after] == 0.0) and np.all(s["state"][after] != RUNNING), \
-        list(zip(s["tick"][after], s["state"][after], s["u"][after]))
+    gaps_at = np.nonzero(s["period_us"] >= 15_000)[0]
+    assert len(gaps_at), "no gap in the samples"
+
+    def safe(i: int) -> bool:
+        return bool(s["u"][i] == 0.0 and s["state"][i] != RUNNING)
+
+    for i in gaps_at:
+        assert safe(i) or (i > 0 and safe(i - 1)), [(int(s["tick"][j]), int(s["state"][j]), float(s["u"][j]),
+                                                     float(s["period_us"][j])) for j in range(max(0, i - 2), i + 1)]
 
 
 @pytest.mark.skipif(os.geteuid() != 0, reason="needs root to mount a small tmpfs for the run database")

@@ -366,7 +366,7 @@ def from_runs(paths: list[str], *, command_timeout_ms: float = 10.0,
             raise IdentifyError(f"--from-runs {path}: not an excitation run (meta has no excitation_json: record it "
                                 "with `vvdyno-rt run --excitation PLAN --segment N`)")
         try:
-            cfg = load_stored(meta.get("config_yaml") or "", "config_yaml")
+            cfg = load_stored(Config, meta.get("config_yaml") or "", f"{path} meta config_yaml")
         except ConfigError as e:
             raise IdentifyError(f"--from-runs {path}: {e}") from None
         try:
