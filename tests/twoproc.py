@@ -331,14 +331,14 @@ class Probe:
         """The newest decodable frame of `name` (decoding backwards from the end: a poll every 20 ms that decoded
         every frame seen so far cost the TCG guest's CPU more the longer a test ran)."""
         msg = self._msg(name)
-        with self._lock:
-            frames = list(self.frames)
-        for _, m in reversed(frames):
-            if m.arbitration_id == msg.frame_id and not m.is_error_frame:
-                try:
-                    return msg.decode(m.data, decode_choices=False)
-                except Exception:  # noqa: BLE001 - injected garbage
-                    continue
+        with self._lock:  # newest first, without copying what has been recorded
+            found = (m for _, m in reversed(self.frames) if m.arbitration_id == msg.frame_id and not m.is_error_frame)
+            candidates = [m for _, m in zip(range(64), found)]  # garbage frames are skipped: a few more than one
+        for m in candidates:
+            try:
+                return msg.decode(m.data, decode_choices=False)
+            except Exception:  # noqa: BLE001 - injected garbage
+                continue
         return None
 
     def commands(self) -> list[tuple[float, float, bool]]:

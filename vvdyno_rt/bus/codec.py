@@ -450,11 +450,10 @@ class _BitMap:
     """A device's status bits <-> ours, by meaning. `entries`: (signal, bit or None, our mask, active_low); with
     `identity` (no bits configured) the status signal already is in our layout."""
 
-    __slots__ = ("entries", "identity", "signal", "names")
+    __slots__ = ("entries", "identity")
 
     def __init__(self, entries, identity: str | None) -> None:
         self.entries, self.identity = tuple(entries), identity
-        self.names = sorted({e[0] for e in self.entries} | ({identity} if identity else set()))
 
     def describe(self, ours: dict[int, str]) -> list[str]:
         """What is checked, a line per bit: "signal bit n: meaning" (`ours`: our layout's bit -> meaning)."""

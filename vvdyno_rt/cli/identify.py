@@ -71,14 +71,7 @@ def _from_runs(args, me: str) -> int:
         return 2
     res["runner"] = "from-runs"
     res["emulator_truth"] = None
-    if args.out:
-        write_fragment(args.out, res, cfg)
-        res["out"] = args.out
-    if args.json:
-        print_json(res)
-    else:
-        print_text(res)
-    return 1 if any("did not converge" in n or "singular" in n for n in res["notes"]) else 0
+    return _report(args, res, cfg)
 
 
 def run(args) -> int:
@@ -129,6 +122,11 @@ def run(args) -> int:
         # the segments' files (configs, run databases, truth, logs) are kept only when a segment failed (above)
         shutil.rmtree(runner.work, ignore_errors=True)
     res["emulator_truth"] = ident.plant_truth(pc, cfg)
+    return _report(args, res, cfg)
+
+
+def _report(args, res: dict, cfg) -> int:
+    """--out, then the result (JSON or text); exit 1 when the fit did not converge or is singular."""
     if args.out:
         write_fragment(args.out, res, cfg)
         res["out"] = args.out
