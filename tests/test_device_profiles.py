@@ -188,14 +188,14 @@ def test_over_the_hub_the_flange_s_fault_bit_is_cell_implausible(hub_rig, tmp_pa
         assert probe.fault_code() == int(Fault.CELL_IMPLAUSIBLE), diagnose(tmp_path, probe)
         probe.ticks(20, 10)
         cmds = probe.commands()
-        assert cmds[-1][1] == 0.0 and not cmds[-1][2]  # the valve's own frame, safe
+        assert cmds[-1][1] == 0.0 and not cmds[-1][2], (cmds[-3:], diagnose(tmp_path, probe))  # the valve's frame, safe
         rc, summary = finish(dmn)
         finish(emu)
     finally:
         probe.close()
     assert summary["rx"]["cell_status_bad"] > 0, summary["rx"]
     ev = _first_fault(db)
-    assert ev["fault"] == "CELL_IMPLAUSIBLE" and ev.get("reason") == "status", ev
+    assert ev is not None and ev["fault"] == "CELL_IMPLAUSIBLE" and ev.get("reason") == "status", (ev, diagnose(tmp_path))
 
 
 @pytest.mark.twoproc
@@ -220,7 +220,7 @@ def test_over_the_hub_the_valve_s_silence_is_drive_stale_and_its_e_stop_a_fault_
     # the hub's limit is derived as for our DynoStatus (the valve's DBC cycle 10 ms): max(3 cycles, stale_ms + cycle)
     limit_ms = max(30.0, float(hub_rig.stale_ms) + 10.0)
     assert stale_ms <= limit_ms + 10.0 + 25.0, (stale_ms, limit_ms)  # + one status period + the hub's delivery
-    assert _first_fault(db)["fault"] == "DRIVE_STALE"
+    assert _first_fault(db)["fault"] == "DRIVE_STALE", diagnose(tmp_path)
 
     # the valve's E-stop flag (SIGUSR2 presses it in the emulator): DYNO_FAULT naming it
     (tmp_path / "estop").mkdir()
@@ -230,10 +230,10 @@ def test_over_the_hub_the_valve_s_silence_is_drive_stale_and_its_e_stop_a_fault_
         time.sleep(0.5)
         emu.send_signal(signal.SIGUSR2)
         assert probe.wait_state(FAULT, 30), diagnose(tmp_path / "estop", probe)
-        assert probe.fault_code() == int(Fault.DYNO_FAULT)
+        assert probe.fault_code() == int(Fault.DYNO_FAULT), diagnose(tmp_path / "estop", probe)
         finish(dmn)
         finish(emu)
     finally:
         probe.close()
     ev = _first_fault(db)
-    assert ev["fault"] == "DYNO_FAULT" and "emergency stop" in ev["names"], ev
+    assert ev is not None and ev["fault"] == "DYNO_FAULT" and "emergency stop" in ev["names"], (ev, diagnose(tmp_path / "estop"))
